@@ -1,0 +1,57 @@
+"""The ``duet`` command: parses arguments and hands over to the stage that does the work.
+
+Each stage module exposes ``add_parser(subparsers)``, which adds its sub-command and sets
+``func(args) -> int | None`` on the parsed namespace. Heavy imports stay inside ``func`` so that
+``duet --help`` is quick.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import sys
+
+from duetwm.errors import DuetError
+
+# (module providing add_parser). Order = order in `duet --help`.
+COMMAND_MODULES = (
+    "duetwm.models.info",  # duet info
+    "duetwm.data.cli",  # duet data index|inspect|clip
+    "duetwm.sim.cli",  # duet collect
+    "duetwm.train.cli",  # duet encode, duet train
+    "duetwm.eval.cli",  # duet eval, duet demo
+    "duetwm.analysis.cli",  # duet analyze latents|patches
+    "duetwm.serve.cli",  # duet serve
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="duet", description="Cross-view latent world models and latent planning (DUET-DINO)."
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name in COMMAND_MODULES:
+        if importlib.util.find_spec(name) is None:
+            continue
+        importlib.import_module(name).add_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        rc = args.func(args)
+    except DuetError as e:
+        print(f"duet {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"duet {args.command}: interrupted", file=sys.stderr)
+        return 130
+    return int(rc or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

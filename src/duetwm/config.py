@@ -1,0 +1,190 @@
+"""Typed experiment configuration: dataclasses loaded from YAML, validated with errors naming the field.
+
+One :class:`Config` is everything needed to rebuild a run: which frozen encoder, which world model,
+which data, how to train and how to plan. Each stage owns its section's dataclass
+(``duetwm.encoders.config``, ``duetwm.models.config``, ...); this module composes them and holds
+the strict loader. YAML never overrides code silently: an unknown key is an error, and so is a
+value of the wrong type.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from pathlib import Path
+from typing import Any, Literal, get_args, get_origin
+
+import yaml
+
+from duetwm.data.config import DataConfig
+from duetwm.errors import ConfigError, check  # noqa: F401  (re-exported)
+from duetwm.encoders.config import EncoderConfig
+from duetwm.models.config import ModelConfig
+from duetwm.plan.config import PlanConfig
+from duetwm.train.config import TrainConfig
+
+CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+
+
+def _convert(tp: Any, value: Any, where: str) -> Any:
+    """Convert a YAML value to the annotated type ``tp`` or raise naming ``where``."""
+    origin = get_origin(tp)
+    if tp is Any:
+        return value
+    if origin in (typing.Union, types.UnionType):
+        args = get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _convert(arg, value, where)
+            except ConfigError as e:
+                errors.append(str(e))
+        raise ConfigError(errors[0] if errors else f"config field '{where}' = {value!r}: wrong type")
+    if origin is Literal:
+        if value not in get_args(tp):
+            raise ConfigError(f"config field '{where}' = {value!r}: must be one of {list(get_args(tp))}")
+        return value
+    if origin in (tuple, list):
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"config field '{where}' = {value!r}: expected a list")
+        args = get_args(tp)
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            if len(args) != len(value):
+                raise ConfigError(f"config field '{where}' = {value!r}: expected {len(args)} items")
+            items = [_convert(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value))]
+        else:
+            item_tp = args[0] if args else Any
+            items = [_convert(item_tp, v, f"{where}[{i}]") for i, v in enumerate(value)]
+        return tuple(items) if origin is tuple else items
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"config field '{where}' = {value!r}: expected a mapping")
+        _, vt = get_args(tp) or (Any, Any)
+        return {k: _convert(vt, v, f"{where}.{k}") for k, v in value.items()}
+    if dataclasses.is_dataclass(tp):
+        if isinstance(value, tp):
+            return value
+        return from_dict(tp, value, where)
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"config field '{where}' = {value!r}: expected true or false")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"config field '{where}' = {value!r}: expected an integer")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"config field '{where}' = {value!r}: expected a number")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"config field '{where}' = {value!r}: expected a string")
+        return value
+    return value
+
+
+def from_dict(cls: type, data: dict | None, where: str = "") -> Any:
+    """Build dataclass ``cls`` from a mapping, rejecting unknown keys and wrong types.
+
+    Validation in each dataclass's ``__post_init__`` runs afterwards; a ``ValueError`` raised there
+    is re-raised as :class:`ConfigError` with the field path prefixed.
+    """
+    data = {} if data is None else data
+    if not isinstance(data, dict):
+        raise ConfigError(f"config section '{where or cls.__name__}' = {data!r}: expected a mapping")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        prefix = f"{where}." if where else ""
+        raise ConfigError(f"unknown config field(s) {[prefix + u for u in unknown]} (known: {sorted(fields)})")
+    kwargs = {}
+    for name, value in data.items():
+        kwargs[name] = _convert(hints[name], value, f"{where}.{name}" if where else name)
+    try:
+        return cls(**kwargs)
+    except ConfigError as e:
+        if where and not str(e).startswith(f"config field '{where}"):
+            raise ConfigError(str(e).replace("config field '", f"config field '{where}.", 1)) from None
+        raise
+
+
+def to_dict(obj: Any) -> Any:
+    """Dataclass -> plain YAML/JSON-able structure (tuples become lists)."""
+    if dataclasses.is_dataclass(obj):
+        return {f.name: to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, (list, tuple)):
+        return [to_dict(v) for v in obj]
+    if isinstance(obj, dict):
+        return {k: to_dict(v) for k, v in obj.items()}
+    return obj
+
+
+@dataclasses.dataclass
+class Config:
+    """A whole experiment.
+
+    Attributes:
+        name: run name used in logs and result tables.
+        encoder: the frozen image encoder (``duetwm.encoders.config.EncoderConfig``).
+        model: the world model variant and sizes (``duetwm.models.config.ModelConfig``).
+        data: datasets and clip sampling (``duetwm.data.config.DataConfig``).
+        train: optimiser, schedule, checkpoints (``duetwm.train.config.TrainConfig``).
+        plan: planner settings used by ``duet eval`` / ``duet serve`` (``duetwm.plan.config.PlanConfig``).
+    """
+
+    name: str = "duet"
+    encoder: EncoderConfig = dataclasses.field(default_factory=EncoderConfig)
+    model: ModelConfig = dataclasses.field(default_factory=ModelConfig)
+    data: DataConfig = dataclasses.field(default_factory=DataConfig)
+    train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
+    plan: PlanConfig = dataclasses.field(default_factory=PlanConfig)
+
+    def to_dict(self) -> dict:
+        return to_dict(self)
+
+    def to_yaml(self) -> str:
+        return yaml.safe_dump(self.to_dict(), sort_keys=False)
+
+
+def resolve_config_path(name_or_path: str | Path) -> Path:
+    """A path to a YAML file, or a preset name from the packaged ``configs/`` (``cpu-duet``)."""
+    p = Path(name_or_path)
+    if p.is_file():
+        return p
+    for cand in (CONFIG_DIR / p.name, CONFIG_DIR / f"{p.name}.yaml"):
+        if cand.is_file():
+            return cand
+    presets = sorted(q.stem for q in CONFIG_DIR.glob("*.yaml"))
+    raise ConfigError(f"config {str(name_or_path)!r} is neither a file nor a preset (presets: {presets})")
+
+
+def load_config(name_or_path: str | Path | dict, overrides: dict | None = None) -> Config:
+    """Load and validate a :class:`Config` from a YAML file, preset name or mapping.
+
+    ``overrides`` is a nested mapping applied on top (used by command-line flags).
+    """
+    if isinstance(name_or_path, dict):
+        data = name_or_path
+    else:
+        path = resolve_config_path(name_or_path)
+        try:
+            data = yaml.safe_load(path.read_text()) or {}
+        except yaml.YAMLError as e:
+            raise ConfigError(f"config file {path} is not valid YAML: {e}") from None
+    if overrides:
+        data = _merge(data, overrides)
+    return from_dict(Config, data)
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
