@@ -7,6 +7,8 @@ from typing import Literal
 
 from duetwm.errors import check
 
+ENCODER_NAMES = ("efficientnet-lite0", "dinov3", "vjepa2")
+
 
 @dataclass
 class EncoderConfig:
@@ -14,7 +16,7 @@ class EncoderConfig:
 
     Attributes:
         name: ``efficientnet-lite0`` (offline default, PyPI weights), ``dinov3`` or ``vjepa2``
-            (Hugging Face transformers).
+            (Hugging Face transformers).  ``describe_encoder`` / ``build_encoder`` accept these only.
         path: hub id or local directory of the transformers checkpoint (``dinov3``/``vjepa2``);
             ``None`` uses the paper's checkpoint id. Ignored by ``efficientnet-lite0``.
         image_size: square input side in pixels (224 for DINOv3, 256 for V-JEPA 2, 128 for the CPU presets).
@@ -31,6 +33,9 @@ class EncoderConfig:
     block: int = 10
 
     def __post_init__(self):
+        check(self.name in ENCODER_NAMES, "encoder.name", self.name, f"unknown encoder (known: {list(ENCODER_NAMES)})")
+        check(self.dtype in ("auto", "float32", "bfloat16", "float16"), "encoder.dtype", self.dtype,
+              "must be auto, float32, bfloat16 or float16")
         check(self.image_size >= 32 and self.image_size % 16 == 0, "encoder.image_size", self.image_size,
               "must be a multiple of 16 and at least 32")
         check(self.batch_size >= 1, "encoder.batch_size", self.batch_size, "must be >= 1")

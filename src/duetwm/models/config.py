@@ -8,6 +8,7 @@ from typing import Literal
 from duetwm.errors import check
 
 VIEWS = ("side", "wrist")
+VARIANTS = ("duet", "single", "noxattn", "independent")
 
 
 @dataclass
@@ -16,23 +17,29 @@ class ModelConfig:
 
     Attributes:
         variant: ``duet`` (cross-view blocks + one head per view, trained jointly), ``single``
-            (one view, see ``views``), ``noxattn`` (two heads trained jointly, no cross-view blocks).
-            The independent dual-view baseline is two ``single`` runs combined at planning time.
-        views: views the model predicts; ``("side", "wrist")`` for duet/noxattn, one view for single.
+            (one view, see ``views``), ``noxattn`` (two heads trained jointly, no cross-view blocks;
+            the planner normalises the summed dual-view cost jointly) or ``independent`` (two
+            single-view heads in one module with no shared parameters; the planner normalises each
+            view's cost on its own and sums them, as for two separately trained single-view models).
+        views: views the model predicts; ``("side", "wrist")`` for duet/noxattn/independent, one view
+            for single.
         depth: predictor blocks per head (paper 24).
         width: predictor width (paper 1024).
         heads: attention heads of the predictor (paper 16, head dim 64).
-        mlp_ratio: MLP hidden width / width (paper 4).
-        xattn_depth: cross-view blocks per view (duet only).
-        xattn_heads: heads of the cross-view attention; its width is the encoder width.
+        mlp_ratio: MLP hidden width / width of the predictor blocks (paper 4).
+        xattn_depth: cross-view blocks per target view (duet only, >= 1 there; ignored otherwise).
+        xattn_heads: heads of the cross-view attention; its width is the encoder width, which must
+            be divisible by it (checked when the model is built, where the encoder width is known).
+        xattn_mlp_ratio: MLP hidden width / encoder width of the cross-view blocks.
         rope_theta: RoPE base frequency.
-        max_frames: longest clip (frames) the time RoPE is built for.
+        max_frames: longest clip (frames) the predictor accepts (bounds rollouts: context + horizon).
         ar_steps: K, the autoregressive rollout length of the loss (paper 2).
-        normalize_targets: layer-normalise encoder features (inputs and targets) as V-JEPA 2 does.
+        normalize_targets: layer-normalise encoder features (no affine; inputs and targets) as
+            V-JEPA 2 does, so the L1 loss and planning costs are on a per-patch unit scale.
         action_dim / state_dim: 7 (xyz, roll-pitch-yaw, gripper).
     """
 
-    variant: Literal["duet", "single", "noxattn"] = "duet"
+    variant: Literal["duet", "single", "noxattn", "independent"] = "duet"
     views: tuple[str, ...] = VIEWS
     depth: int = 24
     width: int = 1024
@@ -40,6 +47,7 @@ class ModelConfig:
     mlp_ratio: float = 4.0
     xattn_depth: int = 2
     xattn_heads: int = 16
+    xattn_mlp_ratio: float = 4.0
     rope_theta: float = 10000.0
     max_frames: int = 64
     ar_steps: int = 2
@@ -48,19 +56,37 @@ class ModelConfig:
     state_dim: int = 7
 
     def __post_init__(self):
+        check(self.variant in VARIANTS, "model.variant", self.variant, f"must be one of {list(VARIANTS)}")
+        check(isinstance(self.views, (list, tuple)), "model.views", self.views, "must be a list of view names")
         self.views = tuple(self.views)
-        check(all(v in VIEWS for v in self.views) and len(set(self.views)) == len(self.views),
+        check(len(self.views) >= 1 and all(v in VIEWS for v in self.views)
+              and len(set(self.views)) == len(self.views),
               "model.views", self.views, f"views must be distinct names from {VIEWS}")
         if self.variant == "single":
             check(len(self.views) == 1, "model.views", self.views, "a single-view model has exactly one view")
         else:
             check(self.views == VIEWS, "model.views", self.views, f"variant {self.variant!r} needs both views {VIEWS}")
         check(self.depth >= 1, "model.depth", self.depth, "must be >= 1")
+        check(self.heads >= 1, "model.heads", self.heads, "must be >= 1")
         check(self.width >= 8 and self.width % self.heads == 0, "model.width", self.width,
               f"must be >= 8 and divisible by model.heads={self.heads}")
-        check((self.width // self.heads) % 2 == 0, "model.heads", self.heads, "head dim must be even for RoPE")
+        head_dim = self.width // self.heads
+        check(head_dim >= 6 and head_dim % 2 == 0, "model.heads", self.heads,
+              f"head dim width/heads={head_dim} must be even and >= 6 for 3-D RoPE (time, row, column)")
         check(self.mlp_ratio > 0, "model.mlp_ratio", self.mlp_ratio, "must be > 0")
         check(self.xattn_depth >= 0, "model.xattn_depth", self.xattn_depth, "must be >= 0")
+        if self.variant == "duet":
+            check(self.xattn_depth >= 1, "model.xattn_depth", self.xattn_depth,
+                  "duet needs at least one cross-view block (use variant 'noxattn' for none)")
         check(self.xattn_heads >= 1, "model.xattn_heads", self.xattn_heads, "must be >= 1")
+        check(self.xattn_mlp_ratio > 0, "model.xattn_mlp_ratio", self.xattn_mlp_ratio, "must be > 0")
+        check(self.rope_theta > 0, "model.rope_theta", self.rope_theta, "must be > 0")
         check(self.ar_steps >= 1, "model.ar_steps", self.ar_steps, "must be >= 1")
         check(self.max_frames >= 2, "model.max_frames", self.max_frames, "must be >= 2")
+        check(self.action_dim >= 1, "model.action_dim", self.action_dim, "must be >= 1")
+        check(self.state_dim >= 1, "model.state_dim", self.state_dim, "must be >= 1")
+
+    @property
+    def cost_normalization(self) -> str:
+        """How the planner normalises dual-view costs: ``joint`` (duet, noxattn) or ``per_view``."""
+        return "per_view" if self.variant in ("independent", "single") else "joint"

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
-from duetwm.errors import check
+from duetwm.errors import ConfigError, check
 
 
 @dataclass
@@ -13,20 +13,24 @@ class PlanConfig:
     """Planner settings. Defaults are the paper's simulation setting (N=800, top-k 50, 2 iterations).
 
     Attributes:
-        optimizer: ``cem`` (weighted top-k) or ``mppi``.
+        optimizer: ``cem`` (weighted top-k, the paper's) or ``mppi`` (all samples weighted by
+            ``exp((min J - J) / temperature)``, mean update only).
         samples: N action sequences per iteration.
-        topk: k elites for the weighted update.
+        topk: k elites for the weighted update (``cem`` only).
         iterations: I optimiser iterations per planning step.
-        horizon: H, actions per planned sequence.
-        temperature: softmax temperature over negative (normalised) costs of the elites.
+        horizon: H, actions per planned sequence; the cost is taken at the last predicted frame.
+        temperature: softmax temperature over the negative normalised costs of the elites
+            (the costs are ~1 at "no progress", so 1.0 weights the elites almost uniformly).
         init_std: initial standard deviation per action dimension ``[dx,dy,dz,droll,dpitch,dyaw,dgrip]``.
-        max_action: clipping bound per action dimension (metres, radians, gripper units).
+        max_action: clipping bound per action dimension (metres, radians, gripper units); samples
+            are clipped to ``[-max_action, +max_action]``.
         min_std: floor on the proposal standard deviation.
-        momentum: blend of the previous mean/std into the update (0 = paper).
-        warm_start: initialise the mean from the previous step's shifted plan.
+        momentum: blend of the previous mean/std into each update (0 = paper).
+        warm_start: initialise the mean from the previous step's plan shifted by ``execute``.
         execute: m, actions executed before replanning.
-        chunk_size: samples per rollout chunk (bounds memory).
-        seed: seed of the planner's torch.Generator.
+        chunk_size: samples per rollout call (bounds memory; results do not depend on it).
+        dtype: ``float32`` or ``bfloat16`` (CPU/GPU autocast around the rollouts).
+        seed: seed of the planner's torch.Generator when the caller does not pass one.
     """
 
     optimizer: Literal["cem", "mppi"] = "cem"
@@ -42,16 +46,40 @@ class PlanConfig:
     warm_start: bool = False
     execute: int = 1
     chunk_size: int = 1024
+    dtype: Literal["float32", "bfloat16"] = "float32"
     seed: int = 0
 
     def __post_init__(self):
+        self.init_std = tuple(float(v) for v in self.init_std)
+        self.max_action = tuple(float(v) for v in self.max_action)
+        check(self.optimizer in ("cem", "mppi"), "plan.optimizer", self.optimizer, "must be 'cem' or 'mppi'")
         check(self.samples >= 1, "plan.samples", self.samples, "must be >= 1")
         check(1 <= self.topk <= self.samples, "plan.topk", self.topk, f"must be in [1, plan.samples={self.samples}]")
         check(self.iterations >= 1, "plan.iterations", self.iterations, "must be >= 1")
         check(self.horizon >= 1, "plan.horizon", self.horizon, "must be >= 1")
         check(self.temperature > 0, "plan.temperature", self.temperature, "must be > 0")
         check(len(self.init_std) == 7, "plan.init_std", self.init_std, "needs 7 values")
+        check(all(v >= 0 for v in self.init_std), "plan.init_std", self.init_std, "must be >= 0")
         check(len(self.max_action) == 7, "plan.max_action", self.max_action, "needs 7 values")
+        check(all(v > 0 for v in self.max_action), "plan.max_action", self.max_action, "must be > 0")
+        check(self.min_std >= 0, "plan.min_std", self.min_std, "must be >= 0")
         check(0 <= self.momentum < 1, "plan.momentum", self.momentum, "must be in [0, 1)")
         check(1 <= self.execute <= self.horizon, "plan.execute", self.execute, f"must be in [1, plan.horizon={self.horizon}]")
         check(self.chunk_size >= 1, "plan.chunk_size", self.chunk_size, "must be >= 1")
+        check(self.dtype in ("float32", "bfloat16"), "plan.dtype", self.dtype, "must be 'float32' or 'bfloat16'")
+
+
+# Named planner settings. ``paper-sim`` is the default above; ``paper-hardware`` is the paper's real-robot
+# budget (1 iteration, 500 samples); ``cpu`` fits the 2-core CPU demo (tiny predictor, seconds per step).
+PLAN_PRESETS: dict[str, dict] = {
+    "paper-sim": {},
+    "paper-hardware": {"samples": 500, "iterations": 1},
+    "cpu": {"samples": 128, "topk": 16, "iterations": 2, "temperature": 0.1, "chunk_size": 256},
+}
+
+
+def plan_preset(name: str, **overrides) -> PlanConfig:
+    """A :class:`PlanConfig` from a preset name in :data:`PLAN_PRESETS`, with field overrides."""
+    if name not in PLAN_PRESETS:
+        raise ConfigError(f"config field 'plan' = {name!r}: unknown planner preset (known: {sorted(PLAN_PRESETS)})")
+    return replace(PlanConfig(**PLAN_PRESETS[name]), **overrides)

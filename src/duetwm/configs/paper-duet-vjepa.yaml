@@ -1,0 +1,18 @@
+# DUET with a frozen V-JEPA 2 ViT-g/16 encoder.
+# Fields not written here keep the code defaults, which are the paper's: predictor heads of depth 24,
+# width 1024, 16 heads, MLP ratio 4 (304,951,552 parameters each); 2 cross-view blocks per view;
+# AdamW 120k steps, batch 256, lr 4.25e-4; CEM N=800, top-k 50, 2 iterations.
+# `duet info --config paper-duet-vjepa` prints the exact parameter counts and FLOPs.
+name: paper-duet-vjepa
+encoder:
+  name: vjepa2
+  path: facebook/vjepa2-vitg-fpc64-256   # hub id (gated) or a local directory with a save_pretrained checkpoint
+  image_size: 256
+model:
+  variant: duet
+  views: [side, wrist]
+data:
+  # Point the roots at your copies; weights are the paper's trajectory counts after filtering.
+  sources:
+    - {format: droid-raw, root: data/droid_raw, weight: 62877}
+    - {format: roboarena, root: data/roboarena, weight: 5856}

@@ -1,0 +1,18 @@
+# Single-view baseline: side camera only, V-JEPA 2 ViT-g/16.
+# Fields not written here keep the code defaults, which are the paper's: predictor heads of depth 24,
+# width 1024, 16 heads, MLP ratio 4 (304,951,552 parameters each); 2 cross-view blocks per view;
+# AdamW 120k steps, batch 256, lr 4.25e-4; CEM N=800, top-k 50, 2 iterations.
+# `duet info --config paper-single-side-vjepa` prints the exact parameter counts and FLOPs.
+name: paper-single-side-vjepa
+encoder:
+  name: vjepa2
+  path: facebook/vjepa2-vitg-fpc64-256   # hub id (gated) or a local directory with a save_pretrained checkpoint
+  image_size: 256
+model:
+  variant: single
+  views: [side]
+data:
+  # Point the roots at your copies; weights are the paper's trajectory counts after filtering.
+  sources:
+    - {format: droid-raw, root: data/droid_raw, weight: 62877}
+    - {format: roboarena, root: data/roboarena, weight: 5856}

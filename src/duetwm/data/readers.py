@@ -1,0 +1,118 @@
+"""One entry point for every format: ``read_episode`` and ``list_episodes``.
+
+An episode is addressed by ``(path, key)``: ``path`` is a DROID trajectory folder, a RoboArena npz,
+a TFRecord shard or a LeRobot root; ``key`` is ``""``, the record (``"i:offset"`` for RLDS) or the
+LeRobot episode index. The index stores both, so training reopens episodes without rescanning.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from pathlib import Path
+
+from duetwm.data.config import FORMATS
+from duetwm.data.droid import SIDE_CAMERAS, find_droid_raw, find_rlds_shards, iter_tfrecord, read_droid_raw, read_droid_rlds
+from duetwm.data.episode import Episode
+from duetwm.data.lerobot import LeRobotDataset
+from duetwm.data.roboarena import find_roboarena, read_roboarena
+from duetwm.errors import DataError
+
+LEROBOT_DEFAULTS = {
+    "side_key": "observation.images.side",
+    "wrist_key": "observation.images.wrist",
+    "state_key": "observation.state",
+    "gripper_key": None,
+}
+
+
+def _check_format(format: str) -> None:
+    if format not in FORMATS:
+        raise DataError(f"unknown dataset format {format!r} (known: {list(FORMATS)})")
+
+
+@functools.lru_cache(maxsize=16)
+def _lerobot_cached(root, side_key, wrist_key, state_key, gripper_key, stamp) -> LeRobotDataset:
+    return LeRobotDataset(root, side_key=side_key, wrist_key=wrist_key, state_key=state_key, gripper_key=gripper_key)
+
+
+def _lerobot(root: str, side_key: str, wrist_key: str, state_key: str, gripper_key: str | None) -> LeRobotDataset:
+    """Metadata of a LeRobot dataset, read once per process and again when its episodes table changes."""
+    stamp = tuple(
+        (str(p), p.stat().st_mtime_ns) for p in sorted(Path(root, "meta", "episodes").glob("chunk-*/file-*.parquet"))
+    )
+    return _lerobot_cached(root, side_key, wrist_key, state_key, gripper_key, stamp)
+
+
+def lerobot_options(side_camera: str = "right", **format_options) -> dict:
+    """LeRobot keys from reader options: ``side_camera`` is a video key unless it is a DROID camera name."""
+    opts = dict(LEROBOT_DEFAULTS)
+    unknown = set(format_options) - set(opts) - {"wrist_camera"}
+    if unknown:
+        raise DataError(f"unknown LeRobot reader option(s) {sorted(unknown)} (known: {sorted(opts)})")
+    opts.update({k: v for k, v in format_options.items() if k in opts})
+    if format_options.get("wrist_camera"):
+        opts["wrist_key"] = format_options["wrist_camera"]
+    if side_camera not in SIDE_CAMERAS:
+        opts["side_key"] = side_camera
+    return opts
+
+
+def read_episode(
+    path: str | os.PathLike,
+    format: str = "droid-raw",
+    side_camera: str = "right",
+    episode: int | str | None = None,
+    **format_options,
+) -> Episode:
+    """Read one episode (frames stay on disk until asked for).
+
+    Args:
+        path: trajectory folder (droid-raw), TFRecord shard (droid-rlds), dataset root (lerobot),
+            run npz (roboarena).
+        format: ``droid-raw``, ``droid-rlds``, ``lerobot`` or ``roboarena``.
+        side_camera: ``right`` (default), ``left``, ``ext1``, ``ext2``; for LeRobot a video key
+            (a DROID name selects ``observation.images.side``).
+        episode: record number (RLDS, or ``"i:offset"``) / episode index (LeRobot); unused otherwise.
+        format_options: droid-raw ``frame_slack``; LeRobot ``side_key``, ``wrist_key`` (or
+            ``wrist_camera``), ``state_key``, ``gripper_key``.
+    """
+    _check_format(format)
+    path = str(path)
+    if format == "droid-raw":
+        return read_droid_raw(path, side_camera=side_camera, **format_options)
+    if format == "roboarena":
+        if format_options:
+            raise DataError(f"unknown RoboArena reader option(s) {sorted(format_options)}")
+        return read_roboarena(path, side_camera=side_camera)
+    if format == "droid-rlds":
+        if format_options:
+            raise DataError(f"unknown RLDS reader option(s) {sorted(format_options)}")
+        key = "0" if episode in (None, "") else str(episode)
+        num, _, off = key.partition(":")
+        return read_droid_rlds(path, episode=int(num), side_camera=side_camera, offset=int(off) if off else None)
+    opts = lerobot_options(side_camera, **format_options)
+    if not Path(path, "meta", "info.json").exists():
+        raise DataError(f"{path}: not a LeRobot dataset (meta/info.json is missing)")
+    ds = _lerobot(str(Path(path).resolve()), opts["side_key"], opts["wrist_key"], opts["state_key"], opts["gripper_key"])
+    return ds.episode(int(episode or 0))
+
+
+def list_episodes(root: str | os.PathLike, format: str, **format_options) -> list[tuple[str, str]]:
+    """Every episode ``(path, key)`` under ``root`` without reading frames (RLDS shards are walked once)."""
+    _check_format(format)
+    root = str(root)
+    if not os.path.exists(root):
+        raise DataError(f"{root}: dataset root not found")
+    if format == "droid-raw":
+        return [(p, "") for p in find_droid_raw(root)]
+    if format == "roboarena":
+        return [(p, "") for p in find_roboarena(root)]
+    if format == "droid-rlds":
+        out = []
+        for shard in find_rlds_shards(root):
+            out += [(shard, f"{i}:{off}") for i, (off, _) in enumerate(iter_tfrecord(shard))]
+        return out
+    opts = lerobot_options(**format_options)
+    ds = _lerobot(str(Path(root).resolve()), opts["side_key"], opts["wrist_key"], opts["state_key"], opts["gripper_key"])
+    return [(root, str(r["episode_index"])) for r in ds.episodes]

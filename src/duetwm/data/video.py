@@ -1,0 +1,215 @@
+"""Video files through PyAV: atomic MP4 writing and lazy, seek-aware frame reading.
+
+Frames are addressed by their position in presentation order (frame 0 is the first frame shown),
+never by the container's frame-rate tag: DROID's and RoboArena's tags are unreliable (RoboArena writes
+``fps=10`` for a 15 Hz stream). Opening a :class:`VideoReader` demuxes the packets once (no decoding)
+to learn every frame's timestamp and where the keyframes are; :meth:`VideoReader.read` then seeks to
+the keyframe before the first wanted frame and decodes forward only as far as needed.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+from fractions import Fraction
+from pathlib import Path
+
+import numpy as np
+
+from duetwm.errors import DataError
+
+
+def _av():
+    import av  # heavy; imported on first use
+
+    return av
+
+
+def encode_video(
+    path: str | os.PathLike,
+    frames: np.ndarray,
+    fps: float,
+    codec: str = "libx264",
+    pix_fmt: str = "yuv420p",
+    crf: int | None = 18,
+    gop: int = 8,
+) -> None:
+    """Write ``frames`` ``uint8 [N, H, W, 3]`` (RGB) to an MP4 at ``path`` atomically (tmp + replace).
+
+    ``gop`` is the keyframe interval: small values make random access cheap (a clip of 8 frames
+    4 rows apart decodes at most ``gop`` frames per wanted frame). ``codec="libx264rgb"`` with
+    ``pix_fmt="rgb24"`` and ``crf=0`` is lossless. yuv420p needs even height and width.
+    """
+    av = _av()
+    frames = np.asarray(frames)
+    if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
+        raise DataError(f"{path}: frames must be uint8 [N, H, W, 3], got {frames.dtype} {list(frames.shape)}")
+    if len(frames) == 0:
+        raise DataError(f"{path}: cannot write a video with no frames")
+    n, h, w, _ = frames.shape
+    if pix_fmt.startswith("yuv420") and (h % 2 or w % 2):
+        raise DataError(f"{path}: {pix_fmt} needs even frame sizes, got {h}x{w}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    rate = Fraction(fps).limit_denominator(1001)
+    options = {"g": str(gop)}
+    if crf is not None:
+        options["crf"] = str(crf)
+    with av.open(str(tmp), mode="w", format="mp4") as out:
+        stream = out.add_stream(codec, rate=rate, options=options)
+        stream.width, stream.height, stream.pix_fmt = w, h, pix_fmt
+        stream.codec_context.time_base = 1 / rate
+        for i in range(n):
+            frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(frames[i]), format="rgb24")
+            frame.pts = i
+            for packet in stream.encode(frame):
+                out.mux(packet)
+        for packet in stream.encode(None):
+            out.mux(packet)
+    os.replace(tmp, path)
+
+
+class VideoReader:
+    """Random access to the frames of one video file (opened on first use, kept open).
+
+    ``num_frames``, ``height``, ``width``, ``fps_tag`` (the container's claim, for reporting only),
+    ``times`` (seconds of each frame in presentation order). Errors name the file.
+    """
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = str(path)
+        self._container = None
+        self._pts: np.ndarray | None = None  # [F] int64, sorted presentation timestamps
+        self._key_idx: np.ndarray | None = None  # frame indices of keyframes, sorted
+        self._next = -1  # index of the frame the decoder yields next after the last read (-1: unknown)
+        self._decoder = None
+
+    # -- opening and scanning -------------------------------------------------------------
+    def _open(self):
+        if self._container is not None:
+            return
+        av = _av()
+        if not os.path.exists(self.path):
+            raise DataError(f"{self.path}: video file is missing")
+        try:
+            container = av.open(self.path)
+            if not container.streams.video:
+                container.close()
+                raise DataError(f"{self.path}: no video stream in the file")
+            stream = container.streams.video[0]
+            pts, keys = [], []
+            for packet in container.demux(stream):
+                if packet.pts is None or packet.size == 0:
+                    continue
+                pts.append(packet.pts)
+                keys.append(bool(packet.is_keyframe))
+        except av.error.FFmpegError as e:
+            raise DataError(f"{self.path}: unreadable video ({e})") from None
+        if not pts:
+            container.close()
+            raise DataError(f"{self.path}: video has no frames (empty or truncated file)")
+        order = np.argsort(pts, kind="stable")
+        self._pts = np.asarray(pts, dtype=np.int64)[order]
+        key_pts = {p for p, k in zip(pts, keys) if k}
+        self._key_idx = np.asarray([i for i, p in enumerate(self._pts) if p in key_pts] or [0], dtype=np.int64)
+        self._container, self._stream = container, stream
+        self._time_base = float(stream.time_base)
+        self.height, self.width = stream.codec_context.height, stream.codec_context.width
+        rate = stream.average_rate or stream.guessed_rate
+        self.fps_tag = float(rate) if rate else float("nan")
+        self._next = -1
+
+    @property
+    def num_frames(self) -> int:
+        self._open()
+        return len(self._pts)
+
+    @property
+    def times(self) -> np.ndarray:
+        """Presentation time in seconds of every frame ``[F]``."""
+        self._open()
+        return self._pts * self._time_base
+
+    def index_at_time(self, t: float) -> int:
+        """Index of the frame shown at time ``t`` seconds (nearest timestamp)."""
+        times = self.times
+        i = int(np.searchsorted(times, t - 1e-6))
+        if i >= len(times):
+            return len(times) - 1
+        if i > 0 and abs(times[i - 1] - t) < abs(times[i] - t):
+            return i - 1
+        return i
+
+    # -- decoding ---------------------------------------------------------------------------
+    def _seek(self, index: int) -> None:
+        """Position the decoder at the keyframe at or before frame ``index``."""
+        k = int(self._key_idx[np.searchsorted(self._key_idx, index, side="right") - 1])
+        self._container.seek(int(self._pts[k]), stream=self._stream, backward=True, any_frame=False)
+        self._decoder = self._container.decode(self._stream)
+        self._next = k
+
+    def read(self, indices) -> np.ndarray:
+        """Frames at ``indices`` (any order, repeats allowed) -> ``uint8 [T, H, W, 3]`` RGB."""
+        self._open()
+        av = _av()
+        indices = np.asarray(indices, dtype=np.int64).reshape(-1)
+        n = len(self._pts)
+        if len(indices) and (indices.min() < 0 or indices.max() >= n):
+            raise DataError(f"{self.path}: frame index out of range (asked {indices.min()}..{indices.max()}, has {n})")
+        wanted = sorted(set(indices.tolist()))
+        got: dict[int, np.ndarray] = {}
+        for idx in wanted:
+            # Continue decoding forward if no keyframe lies between the decoder's position and idx.
+            k = int(self._key_idx[np.searchsorted(self._key_idx, idx, side="right") - 1])
+            if self._next < 0 or self._next > idx or self._next < k:
+                self._seek(idx)
+            try:
+                while True:
+                    frame = next(self._decoder, None)
+                    if frame is None:
+                        raise DataError(f"{self.path}: video ended before frame {idx} (truncated file?)")
+                    pos = int(np.searchsorted(self._pts, frame.pts)) if frame.pts is not None else self._next
+                    self._next = pos + 1
+                    if pos == idx:
+                        got[idx] = frame.to_ndarray(format="rgb24")
+                        break
+                    if pos > idx:
+                        raise DataError(f"{self.path}: could not decode frame {idx} (decoder skipped to {pos})")
+            except av.error.FFmpegError as e:
+                self._next = -1
+                raise DataError(f"{self.path}: corrupt video data near frame {idx} ({e})") from None
+        if not len(indices):
+            return np.zeros((0, self.height, self.width, 3), np.uint8)
+        return np.stack([got[i] for i in indices.tolist()])
+
+    def close(self) -> None:
+        if self._container is not None:
+            self._container.close()
+        self._container, self._decoder, self._next = None, None, -1
+
+    def __getstate__(self):  # an open container cannot cross a process boundary; reopen lazily
+        return {"path": self.path}
+
+    def __setstate__(self, state):
+        self.__init__(state["path"])
+
+
+def decode_jpeg(data: bytes, where: str) -> np.ndarray:
+    """JPEG (or PNG) bytes -> ``uint8 [H, W, 3]`` RGB; :class:`DataError` naming ``where`` if corrupt."""
+    from PIL import Image  # pillow comes with matplotlib
+
+    try:
+        with Image.open(io.BytesIO(bytes(data))) as im:
+            return np.asarray(im.convert("RGB"))
+    except Exception as e:  # PIL raises OSError, SyntaxError, ValueError... for bad data
+        raise DataError(f"{where}: corrupt image ({type(e).__name__}: {e})") from None
+
+
+def encode_jpeg(image: np.ndarray, quality: int = 95) -> bytes:
+    """``uint8 [H, W, 3]`` -> JPEG bytes (used by fixtures and exporters)."""
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.asarray(image, dtype=np.uint8)).save(buf, format="JPEG", quality=quality)
+    return buf.getvalue()

@@ -1,0 +1,202 @@
+"""DINOv3 and V-JEPA 2 through Hugging Face transformers, from a hub id or a local directory.
+
+* ``dinov3``: ``DINOv3ViTModel``; ``last_hidden_state`` is ``[B, 1 + R + P, D]`` (CLS, R register
+  tokens, patches row-major) — we keep the patches only.
+* ``vjepa2``: ``VJEPA2Model.get_vision_features`` on a video ``[B, T, C, H, W]``; a single image is
+  duplicated into the 2-frame tubelet, which yields exactly one frame of ``P`` patch tokens. Its RoPE
+  grid is built from ``config.crop_size``, so we set ``crop_size = image_size`` when loading (a
+  mismatch would silently use wrong positions).
+
+The weights of the paper's checkpoints cannot be downloaded on an offline machine; their configs are
+known here so that ``describe_encoder`` (and ``duet info``) work without network access.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+from pathlib import Path
+
+import torch
+
+from duetwm.encoders.base import FrozenEncoder
+from duetwm.encoders.config import EncoderConfig
+from duetwm.errors import CheckpointError
+
+# The paper's checkpoints (the DINOv3 one is gated: accept the licence on the hub, then `huggingface-cli login`).
+DEFAULT_PATHS = {
+    "dinov3": "facebook/dinov3-vith16plus-pretrain-lvd1689m",
+    "vjepa2": "facebook/vjepa2-vitg-fpc64-256",
+}
+MODEL_TYPES = {"dinov3": "dinov3_vit", "vjepa2": "vjepa2"}
+
+# Architectures of known hub checkpoints (only the fields that differ from the class defaults).
+KNOWN_CONFIGS = {
+    "facebook/dinov3-vith16plus-pretrain-lvd1689m": dict(
+        hidden_size=1280, intermediate_size=5120, num_hidden_layers=32, num_attention_heads=20,
+        num_register_tokens=4, use_gated_mlp=True, hidden_act="silu", patch_size=16, layerscale_value=1e-5),
+    "facebook/vjepa2-vitg-fpc64-256": dict(
+        hidden_size=1408, num_hidden_layers=40, num_attention_heads=22, mlp_ratio=48 / 11,  # MLP 6144
+        patch_size=16, tubelet_size=2, crop_size=256, frames_per_clip=64),
+    "facebook/vjepa2-vitl-fpc64-256": dict(
+        hidden_size=1024, num_hidden_layers=24, num_attention_heads=16, mlp_ratio=4.0,
+        patch_size=16, tubelet_size=2, crop_size=256, frames_per_clip=64),
+}
+
+_HUB_ID = re.compile(r"^[A-Za-z0-9][\w.\-]*/[\w.\-]+$")
+
+
+def _classes(kind: str):
+    if kind == "dinov3":
+        from transformers import DINOv3ViTConfig, DINOv3ViTModel
+        return DINOv3ViTConfig, DINOv3ViTModel
+    from transformers import VJEPA2Config, VJEPA2Model
+    return VJEPA2Config, VJEPA2Model
+
+
+def resolve_path(cfg: EncoderConfig) -> tuple[str, bool]:
+    """``(path, is_local_dir)`` for the checkpoint of ``cfg``; raises if a local directory is missing."""
+    path = cfg.path or DEFAULT_PATHS[cfg.name]
+    p = Path(path).expanduser()
+    if p.is_dir():
+        if not (p / "config.json").is_file():
+            raise CheckpointError(f"encoder checkpoint directory {p} has no config.json "
+                                  "(expected a directory written by save_pretrained)")
+        return str(p), True
+    if p.exists():
+        raise CheckpointError(f"encoder.path {path!r} is a file; expected a hub id or a directory "
+                              "written by save_pretrained")
+    looks_local = path.startswith((".", "/", "~")) or os.sep in path.replace("/", "", 1) or not _HUB_ID.match(path)
+    if looks_local:
+        raise CheckpointError(f"encoder checkpoint directory {path!r} does not exist "
+                              "(encoder.path is a local directory or a hub id like 'facebook/dinov3-...')")
+    return path, False
+
+
+def _local_config_dict(path: str, kind: str) -> dict:
+    try:
+        data = json.loads((Path(path) / "config.json").read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"cannot read {Path(path) / 'config.json'}: {e}") from None
+    mt = data.get("model_type")
+    if mt != MODEL_TYPES[kind]:
+        raise CheckpointError(f"{Path(path) / 'config.json'} has model_type {mt!r}; encoder {kind!r} "
+                              f"needs a {MODEL_TYPES[kind]!r} checkpoint")
+    return data
+
+
+def load_config(cfg: EncoderConfig):
+    """The transformers config of ``cfg``'s checkpoint without loading weights (local dir, known id or hub cache)."""
+    config_cls, _ = _classes(cfg.name)
+    path, local = resolve_path(cfg)
+    if local:
+        _local_config_dict(path, cfg.name)
+        config = config_cls.from_pretrained(path)
+    elif path in KNOWN_CONFIGS:
+        config = config_cls(**KNOWN_CONFIGS[path])
+    else:
+        try:
+            config = config_cls.from_pretrained(path)
+        except OSError as e:
+            raise CheckpointError(f"cannot fetch the config of hub checkpoint {path!r} ({e}); "
+                                  "download it first or point encoder.path at a local directory") from None
+    if cfg.name == "vjepa2":
+        config.crop_size = cfg.image_size  # the RoPE grid follows crop_size
+    _check_size(cfg, config)
+    return config
+
+
+def _check_size(cfg: EncoderConfig, config) -> None:
+    ps = config.patch_size if isinstance(config.patch_size, int) else config.patch_size[0]
+    if cfg.image_size % ps:
+        raise CheckpointError(f"encoder.image_size={cfg.image_size} is not a multiple of the "
+                              f"{cfg.name} patch size {ps}")
+
+
+def _weights_hash(path: str) -> str:
+    """Content hash of a local checkpoint: config.json plus size and head/tail bytes of each weight file."""
+    h = hashlib.sha256((Path(path) / "config.json").read_bytes())
+    for f in sorted(Path(path).iterdir()):
+        if f.suffix in (".safetensors", ".bin", ".pt", ".pth") and f.is_file():
+            size = f.stat().st_size
+            h.update(f"{f.name}:{size}".encode())
+            with open(f, "rb") as fh:
+                h.update(fh.read(1 << 20))
+                if size > 2 << 20:
+                    fh.seek(-(1 << 20), os.SEEK_END)
+                    h.update(fh.read())
+    return h.hexdigest()
+
+
+def describe(cfg: EncoderConfig) -> dict:
+    """Name, width, patch grid, image size and parameter count, counted on the meta device (no weights)."""
+    config = load_config(cfg)
+    _, model_cls = _classes(cfg.name)
+    with torch.device("meta"):
+        model = model_cls(config)
+    module = model.encoder if cfg.name == "vjepa2" else model  # V-JEPA 2's masked predictor is not used
+    n = sum(p.numel() for p in module.parameters())
+    g = cfg.image_size // (config.patch_size if isinstance(config.patch_size, int) else config.patch_size[0])
+    return {"name": cfg.name, "dim": int(config.hidden_size), "patch_grid": (g, g),
+            "image_size": cfg.image_size, "params": int(n)}
+
+
+class _HFEncoder(FrozenEncoder):
+    """Shared loading for the transformers backbones."""
+
+    def __init__(self, cfg: EncoderConfig, device="cpu"):
+        super().__init__(cfg, device)
+        config = load_config(cfg)
+        _, model_cls = _classes(cfg.name)
+        self.source, self.local = resolve_path(cfg)
+        try:
+            model = model_cls.from_pretrained(self.source, config=config, dtype=self.dtype)
+        except OSError as e:
+            hint = (" — the DINOv3 checkpoints are gated: accept the licence on huggingface.co and run "
+                    "`huggingface-cli login`" if cfg.name == "dinov3" else "")
+            raise CheckpointError(f"cannot load {cfg.name} weights from {self.source!r}: {e}{hint}") from None
+        ps = config.patch_size if isinstance(config.patch_size, int) else config.patch_size[0]
+        self.patch_size = ps
+        self.patch_grid = (cfg.image_size // ps, cfg.image_size // ps)
+        self.dim = int(config.hidden_size)
+        self._revision = getattr(config, "_commit_hash", None)
+        self.model = model
+        self._freeze()
+
+    def _weights_identity(self) -> str:
+        if self.local:
+            if not hasattr(self, "_hash"):
+                self._hash = _weights_hash(self.source)
+            return self._hash
+        return f"{self.source}@{self._revision}"
+
+
+class DINOv3Encoder(_HFEncoder):
+    """DINOv3 ViT patch tokens (CLS and register tokens dropped), 224 px by default."""
+
+    name = "dinov3"
+
+    def __init__(self, cfg: EncoderConfig, device="cpu"):
+        super().__init__(cfg, device)
+        self.num_register_tokens = int(self.model.config.num_register_tokens)
+
+    def _forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = self.model(pixel_values=x).last_hidden_state  # [b, 1 + R + P, D]
+        return h[:, 1 + self.num_register_tokens:]  # [b, P, D], row-major
+
+
+class VJEPA2Encoder(_HFEncoder):
+    """V-JEPA 2 encoder tokens of one image duplicated into a 2-frame tubelet, 256 px by default."""
+
+    name = "vjepa2"
+
+    def __init__(self, cfg: EncoderConfig, device="cpu"):
+        super().__init__(cfg, device)
+        del self.model.predictor  # the masked-prediction predictor is never used
+        self.tubelet = int(self.model.config.tubelet_size)
+
+    def _forward(self, x: torch.Tensor) -> torch.Tensor:
+        video = x.unsqueeze(1).expand(-1, self.tubelet, -1, -1, -1)  # [b, T=tubelet, 3, S, S]
+        return self.model.get_vision_features(pixel_values_videos=video)  # [b, P, D]

@@ -1,0 +1,290 @@
+"""Run planners on simulated task suites: every entry on every task with shared per-run seeds.
+
+An *entry* is one row of the results table: a world model loaded from a run directory (planned
+with CEM/MPPI), the independent dual-view baseline (two single-view runs joined with ``+``), or a
+model-free baseline (``oracle``, ``random``, ``zero``).
+
+Jobs are ``(entry, task, run)`` triples. Run ``r`` of task ``t`` uses the seed
+``seed + 1000 * t + r`` both for the environment reset and for the planner's ``torch.Generator``,
+so every entry meets the same initial scene and the same CEM noise. Each finished job writes
+``OUT/runs/<entry>/<task>/run<r>.json`` atomically; existing files are skipped (resumable), and
+``shard=(i, n)`` keeps every n-th job starting at i (cluster job arrays). After the jobs, all
+per-run files found under ``OUT/runs`` for the requested entries and tasks are aggregated into
+``OUT/results.json``, ``OUT/results.md`` (paper-style tables) and ``OUT/results.png``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from duetwm.errors import ConfigError, DataError
+from duetwm.eval import tables
+from duetwm.plan.config import PlanConfig
+from duetwm.plan.mpc import write_json
+
+BASELINES = ("oracle", "random", "zero")
+SEED_STRIDE = 1000
+
+
+@dataclass
+class Entry:
+    """One row of the results: ``planner`` ``cem``/``mppi`` with ``checkpoints``, or a baseline with none.
+
+    Attributes:
+        name: row name (file-system safe).
+        planner: ``cem`` (uses ``plan.optimizer``), ``oracle``, ``random`` or ``zero``.
+        checkpoints: run directories; two joined entries form the independent dual-view baseline.
+        plan: planner settings (random uses its ``init_std`` / ``max_action``).
+        views: the views the entry plans with (for the table's check marks).
+        image_size: render size the entry's encoder wants (``None``: the environment's default).
+    """
+
+    name: str
+    planner: str
+    checkpoints: list[str] = field(default_factory=list)
+    plan: PlanConfig = field(default_factory=PlanConfig)
+    views: list[str] = field(default_factory=list)
+    image_size: int | None = None
+
+
+def parse_shard(text: str | None) -> tuple[int, int]:
+    """``"i/n"`` -> ``(i, n)`` with ``0 <= i < n``; ``None`` -> ``(0, 1)``."""
+    if text is None:
+        return 0, 1
+    try:
+        i, n = (int(p) for p in str(text).split("/"))
+    except ValueError:
+        raise ConfigError(f"--shard {text!r}: expected 'i/n' with integers, e.g. 0/4") from None
+    if not (n >= 1 and 0 <= i < n):
+        raise ConfigError(f"--shard {text!r}: need 0 <= i < n")
+    return i, n
+
+
+def run_seed(seed: int, task_index: int, run: int) -> int:
+    """The shared seed of run ``run`` of the ``task_index``-th task of a suite."""
+    return int(seed) + SEED_STRIDE * int(task_index) + int(run)
+
+
+def case_dir(task: str) -> str:
+    """File-system name of a suite case (``reach_red_cube/bg=wood/layout=L2`` -> ``reach_red_cube__bg=wood__layout=L2``)."""
+    return str(task).replace("/", "__")
+
+
+def run_path(out: Path, entry: str, task: str, run: int) -> Path:
+    return Path(out) / "runs" / entry / case_dir(task) / f"run{run:04d}.json"
+
+
+def suite_cases(suite: str) -> list:
+    """The suite's cases (``duetwm.sim.tasks.EvalCase``: task + background / layout / camera perturbation)."""
+    from duetwm.sim.tasks import get_suite
+
+    return get_suite(suite)
+
+
+def suite_tasks(suite: str) -> list[str]:
+    """The suite's case names, in the suite's order."""
+    return [c.name for c in suite_cases(suite)]
+
+
+def case_of(task) -> dict:
+    """``make_env`` keyword arguments of a case (an ``EvalCase``, or a plain task name)."""
+    if isinstance(task, str):
+        if "/" not in task:
+            return {"task": task}
+        name, *parts = task.split("/")
+        out = {"task": name}
+        keys = {"bg": "background", "layout": "layout", "cam": "camera_seed"}
+        for part in parts:
+            k, _, v = part.partition("=")
+            if k not in keys:
+                raise ConfigError(f"suite case {task!r}: unknown part {part!r} (expected bg=, layout=, cam=)")
+            out[keys[k]] = int(v) if k == "cam" else v
+        return out
+    return {"task": task.task, "background": task.background, "layout": task.layout, "camera_seed": task.camera_seed}
+
+
+def build_jobs(entries: list[Entry], tasks: list, runs: int, seed: int, shard: tuple[int, int] = (0, 1)) -> list[dict]:
+    """All ``(entry, task, run)`` jobs in a fixed order, then this shard's share of them."""
+    jobs = []
+    for e in entries:
+        for t_idx, task in enumerate(tasks):
+            name = task if isinstance(task, str) else task.name
+            for r in range(runs):
+                jobs.append({"entry": e.name, "task": name, "case": case_of(task), "task_index": t_idx, "run": r,
+                             "seed": run_seed(seed, t_idx, r)})
+    i, n = shard
+    return jobs[i::n]
+
+
+# ------------------------------------------------------------------ per-process caches (worker side)
+
+_MODELS: dict[str, object] = {}
+_ENVS: dict[tuple, object] = {}
+
+
+def load_entry_model(entry: Entry):
+    """The entry's world model (cached per process): one run, or ``IndependentDualView`` of two."""
+    if entry.name in _MODELS:
+        return _MODELS[entry.name]
+    from duetwm.train import load_world_model
+
+    models = [load_world_model(c, device="cpu", with_encoder=True)[0] for c in entry.checkpoints]
+    if len(models) == 1:
+        model = models[0]
+    else:
+        from duetwm.models import IndependentDualView
+
+        by_view = {}
+        for c, m in zip(entry.checkpoints, models):
+            if len(m.views) != 1:
+                raise ConfigError(f"--checkpoint {'+'.join(entry.checkpoints)}: {c} is not a single-view model "
+                                  f"(views {m.views}); '+' joins single-view runs into the independent baseline")
+            by_view[m.views[0]] = m
+        model = IndependentDualView(by_view)
+    model.eval()
+    _MODELS[entry.name] = model
+    return model
+
+
+def get_env(case: dict, image_size: int | None):
+    """The case's environment (cached per process and image size; episodes differ by reset seed)."""
+    key = (tuple(sorted(case.items())), image_size)
+    if key not in _ENVS:
+        from duetwm.sim import make_env
+
+        kwargs = {k: v for k, v in case.items() if k != "task" and v is not None}
+        if image_size:
+            kwargs["image_size"] = image_size
+        _ENVS[key] = make_env(case["task"], **kwargs)
+    return _ENVS[key]
+
+
+def make_policy(entry: Entry, seed: int, env):
+    """The policy an entry runs with for one episode."""
+    from duetwm.plan import mpc
+
+    if entry.planner == "zero":
+        return mpc.ZeroPolicy()
+    if entry.planner == "random":
+        return mpc.RandomPolicy(entry.plan, seed=seed)
+    if entry.planner == "oracle":
+        return mpc.CallablePolicy(oracle_fn(env), name="oracle")
+    return mpc.PlannerPolicy(load_entry_model(entry), entry.plan, seed=seed)
+
+
+def oracle_fn(env):
+    """``(obs, goal_obs) -> action``: the simulator's scripted controller toward the goal pose."""
+    from duetwm.sim import oracle_action
+
+    limits = getattr(env, "action_limits", None)
+    return lambda obs, goal: oracle_action(obs["state"], goal["state"], limits)
+
+
+def run_job(entry: Entry, job: dict, out: Path, video: bool = False, max_steps: int | None = None,
+            stop_on_success: bool = False) -> dict:
+    """Run one episode and write its per-run JSON; returns the record (without the per-step log)."""
+    import torch
+
+    from duetwm.plan.mpc import run_episode
+
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    env = get_env(job["case"], entry.image_size)
+    policy = make_policy(entry, job["seed"], env)
+    path = run_path(out, entry.name, job["task"], job["run"])
+    vid = path.with_suffix(".mp4") if video and job["run"] == 0 else None
+    rec = run_episode(env, policy, job["seed"], max_steps=max_steps, video=vid, stop_on_success=stop_on_success)
+    rec.update({"entry": entry.name, "task": job["task"], "run": job["run"], "views": entry.views})
+    write_json(path, rec)
+    return {k: v for k, v in rec.items() if k != "log"}
+
+
+def _worker(args):
+    entry, job, out, video, threads, max_steps, stop = args
+    import torch
+
+    torch.set_num_threads(threads)
+    return run_job(entry, job, out, video, max_steps, stop)
+
+
+def evaluate(entries: list[Entry], tasks: list[str], runs: int, seed: int, out: str | Path,
+             shard: tuple[int, int] = (0, 1), workers: int = 1, video: bool = False, title: str = "",
+             progress: bool = True, max_steps: int | None = None, stop_on_success: bool = False) -> dict:
+    """Run the (remaining) jobs of this shard, then aggregate everything finished into results files."""
+    from tqdm import tqdm
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if len({e.name for e in entries}) != len(entries):
+        raise ConfigError(f"entry names must be unique: {[e.name for e in entries]}")
+    by_name = {e.name: e for e in entries}
+    names = [t if isinstance(t, str) else t.name for t in tasks]
+    jobs = build_jobs(entries, tasks, runs, seed, shard)
+    todo = [j for j in jobs if not run_path(out, j["entry"], j["task"], j["run"]).is_file()]
+    write_json(out / "eval_config.json", {"entries": [_entry_dict(e) for e in entries], "tasks": names,
+                                          "runs": runs, "seed": seed, "shard": list(shard),
+                                          "max_steps": max_steps, "stop_on_success": stop_on_success})
+    bar = tqdm(total=len(todo), desc="eval", disable=not progress)
+    if workers <= 1 or len(todo) <= 1:
+        for j in todo:
+            rec = run_job(by_name[j["entry"]], j, out, video, max_steps, stop_on_success)
+            bar.set_postfix_str(f"{j['entry']}/{j['task']} {'ok' if rec['success'] else 'fail'}")
+            bar.update(1)
+    else:
+        import concurrent.futures as cf
+        import multiprocessing as mp
+
+        threads = max(1, (os.cpu_count() or 1) // workers)
+        with cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+            futs = [pool.submit(_worker, (by_name[j["entry"]], j, out, video, threads, max_steps,
+                                               stop_on_success)) for j in todo]
+            for f in cf.as_completed(futs):
+                f.result()
+                bar.update(1)
+    bar.close()
+    return write_results(out, entries, names, runs, title=title)
+
+
+def _entry_dict(e: Entry) -> dict:
+    d = asdict(e)
+    d["plan"] = asdict(e.plan)
+    return d
+
+
+def load_records(out: Path, entry: str, tasks: list[str], runs: int) -> list[dict]:
+    """The finished per-run records of one entry (corrupt files are an error naming the file)."""
+    recs = []
+    for task in tasks:
+        for r in range(runs):
+            p = run_path(out, entry, task, r)
+            if not p.is_file():
+                continue
+            try:
+                rec = json.loads(p.read_text())
+            except json.JSONDecodeError as e:
+                raise DataError(f"per-run result {p} is not valid JSON ({e}); delete it to re-run") from None
+            rec.pop("log", None)
+            recs.append(rec)
+    return recs
+
+
+def write_results(out: Path, entries: list[Entry], tasks: list[str], runs: int, title: str = "") -> dict:
+    """Aggregate per-run files into ``results.json`` / ``results.md`` / ``results.png``."""
+    out = Path(out)
+    recs = {e.name: load_records(out, e.name, tasks, runs) for e in entries}
+    meta = {e.name: {"views": e.views, "kind": e.planner} for e in entries}
+    results = tables.aggregate(recs, meta)
+    expected = len(tasks) * runs
+    results.update({"tasks": tasks, "runs_per_task": runs, "expected_runs_per_entry": expected,
+                    "complete": all(len(r) == expected for r in recs.values())})
+    write_json(out / "results.json", results)
+    md = tables.markdown_tables(results, title=title)
+    if not results["complete"]:
+        md = f"_Incomplete: {sum(len(r) for r in recs.values())} of {expected * len(entries)} runs finished._\n\n" + md
+    tmp = out / "results.md.tmp"
+    tmp.write_text(md)
+    os.replace(tmp, out / "results.md")
+    tables.plot(results, out / "results.png", title=title)
+    return results

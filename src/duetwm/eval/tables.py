@@ -1,0 +1,132 @@
+"""Aggregate per-run results into the paper's metrics, Markdown tables and a plot.
+
+Metrics per entry (a model or a baseline), over all its runs and per task:
+
+- SR: success rate in percent;
+- FPE: final position error in cm (at the last step, whether or not the run succeeded), mean +- std;
+- FAE: final angular error in degrees (``2 acos |q_e . q_g|``), mean +- std;
+- stage-wise SR for multi-stage tasks (lift: reach, grasp, lift), from each run's ``stages`` record.
+
+The aggregate table is laid out like the paper's: ``| Side | Wrist | Predictor | SR | FPE | FAE |``
+with check marks for the views the entry uses (baselines use none).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+CHECK, DASH = "✓", "--"
+
+
+def summarize(records: list[dict]) -> dict:
+    """Metrics of a list of per-run records (``success``, ``final_position_error`` m, ``final_orientation_error`` deg)."""
+    n = len(records)
+    if n == 0:
+        return {"runs": 0, "sr": math.nan, "fpe_mean": math.nan, "fpe_std": math.nan,
+                "fae_mean": math.nan, "fae_std": math.nan, "stage_sr": {}}
+    succ = np.array([bool(r["success"]) for r in records], dtype=np.float64)
+    fpe = np.array([r["final_position_error"] for r in records], dtype=np.float64) * 100.0  # cm
+    fae = np.array([r["final_orientation_error"] for r in records], dtype=np.float64)
+    stages: dict[str, list[float]] = {}
+    for r in records:
+        for name, ok in (r.get("stages") or {}).items():
+            stages.setdefault(name, []).append(float(bool(ok)))
+    return {
+        "runs": n,
+        "sr": 100.0 * float(succ.mean()),
+        "fpe_mean": float(fpe.mean()), "fpe_std": float(fpe.std()),
+        "fae_mean": float(fae.mean()), "fae_std": float(fae.std()),
+        "stage_sr": {k: 100.0 * float(np.mean(v)) for k, v in stages.items()},
+    }
+
+
+def aggregate(records_by_entry: dict[str, list[dict]], entries_meta: dict[str, dict] | None = None) -> dict:
+    """``{entry: [records]}`` -> ``{"entries": {entry: {"views", "overall", "tasks": {task: metrics}}}}``."""
+    entries_meta = entries_meta or {}
+    out = {}
+    for entry, recs in records_by_entry.items():
+        tasks: dict[str, list[dict]] = {}
+        for r in recs:
+            tasks.setdefault(r["task"], []).append(r)
+        out[entry] = {
+            "views": list(entries_meta.get(entry, {}).get("views", [])),
+            "kind": entries_meta.get(entry, {}).get("kind", ""),
+            "overall": summarize(recs),
+            "tasks": {t: summarize(rs) for t, rs in sorted(tasks.items())},
+        }
+    return {"entries": out}
+
+
+def _pm(mean: float, std: float) -> str:
+    return "n/a" if math.isnan(mean) else f"{mean:.1f} ± {std:.1f}"
+
+
+def _sr(v: float) -> str:
+    return "n/a" if math.isnan(v) else f"{v:.1f}%"
+
+
+def markdown_tables(results: dict, title: str = "") -> str:
+    """The aggregate table (paper layout) followed by one per-task breakdown table per entry."""
+    entries = results["entries"]
+    stage_names = sorted({s for e in entries.values() for s in e["overall"]["stage_sr"]})
+    lines = []
+    if title:
+        lines += [f"## {title}", ""]
+    head = ["Side", "Wrist", "Predictor", "Runs", "SR (%) ↑", "FPE (cm) ↓", "FAE (°) ↓"]
+    head += [f"{s} SR (%) ↑" for s in stage_names]
+    lines += ["| " + " | ".join(head) + " |", "|" + "|".join([":-:", ":-:", ":--"] + [":-:"] * (len(head) - 3)) + "|"]
+    for name, e in entries.items():
+        m = e["overall"]
+        views = e.get("views", [])
+        row = [CHECK if "side" in views else DASH, CHECK if "wrist" in views else DASH, name, str(m["runs"]),
+               _sr(m["sr"]), _pm(m["fpe_mean"], m["fpe_std"]), _pm(m["fae_mean"], m["fae_std"])]
+        row += [_sr(m["stage_sr"].get(s, math.nan)) for s in stage_names]
+        lines.append("| " + " | ".join(row) + " |")
+    lines.append("")
+    for name, e in entries.items():
+        lines += [f"### {name}: per task", "", "| Task | Runs | SR (%) | FPE (cm) | FAE (°) |", "|:--|:-:|:-:|:-:|:-:|"]
+        for task, m in e["tasks"].items():
+            lines.append(f"| {task} | {m['runs']} | {_sr(m['sr'])} | {_pm(m['fpe_mean'], m['fpe_std'])} | "
+                         f"{_pm(m['fae_mean'], m['fae_std'])} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def plot(results: dict, path: str | Path, title: str = "") -> None:
+    """Bar plots of SR and FPE (+- std) per task for every entry, saved as PNG (atomically)."""
+    import os
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    entries = results["entries"]
+    tasks = sorted({t for e in entries.values() for t in e["tasks"]})
+    if not tasks:
+        return
+    fig, axes = plt.subplots(2, 1, figsize=(max(6.0, 0.9 * len(tasks) * max(1, len(entries)) / 2 + 3), 7))
+    width = 0.8 / max(1, len(entries))
+    x = np.arange(len(tasks))
+    for i, (name, e) in enumerate(entries.items()):
+        sr = [e["tasks"].get(t, {}).get("sr", np.nan) for t in tasks]
+        fpe = [e["tasks"].get(t, {}).get("fpe_mean", np.nan) for t in tasks]
+        fstd = [e["tasks"].get(t, {}).get("fpe_std", np.nan) for t in tasks]
+        axes[0].bar(x + i * width, sr, width, label=name)
+        axes[1].bar(x + i * width, fpe, width, yerr=fstd, label=name, capsize=2)
+    for ax, ylabel in zip(axes, ("SR (%)", "FPE (cm)")):
+        ax.set_xticks(x + width * (len(entries) - 1) / 2)
+        ax.set_xticklabels(tasks, rotation=30, ha="right", fontsize=8)
+        ax.set_ylabel(ylabel)
+    axes[0].legend(fontsize=8)
+    if title:
+        axes[0].set_title(title)
+    fig.tight_layout()
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp.png")
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    os.replace(tmp, path)

@@ -1,0 +1,239 @@
+"""The action-conditioned predictor head (the V-JEPA 2-AC architecture).
+
+Per frame the tokens are ``[action, state, patch_1 .. patch_P]`` (N = P + 2 tokens): the action and
+the state each go through their own linear map to the predictor width, the patch latents through a
+linear map from the encoder width. Pre-norm transformer blocks attend block-causally over frames
+(every token of frame t sees every token of frames <= t); positions are 3-D RoPE on the patches
+(time, row, column) and the time part only on the two conditioning tokens. A final norm and a linear
+map back to the encoder width give the predicted next-frame patch latents.
+
+Because attention is block-causal, the keys/values of earlier frames never change when a frame is
+appended. :class:`KVCache` keeps them, so an autoregressive rollout processes only the new frame at
+each step (``forward(..., cache=...)``); ``forward`` without a cache recomputes the whole sequence
+(the reference path).
+
+Reading order: config (``duetwm.models.config.ModelConfig``), RoPE, KV cache, attention, MLP, block,
+predictor.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from duetwm.models.config import ModelConfig
+
+LN_EPS = 1e-6
+
+
+# ----------------------------------------------------------------------------------------- RoPE
+
+
+def rope_angles(head_dim: int, patch_grid: tuple[int, int], theta: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rotation angles of one frame's tokens, split into a spatial part and a per-frame time part.
+
+    The head dimension is cut into three equal even chunks (time, row, column) of ``2 * (head_dim // 6)``
+    dims; any remainder is left unrotated. Angles are per rotated pair (``head_dim / 2`` of them).
+    Returns ``spatial [N, head_dim/2]`` (row/column angles of the patches, zero on the two conditioning
+    tokens and on the time chunk) and ``time [N, head_dim/2]`` (angles for time position 1, on every token),
+    so the angles of frame ``t`` are ``spatial + t * time``.
+    """
+    h, w = patch_grid
+    n_pairs = head_dim // 2
+    axis_pairs = head_dim // 6  # rotated pairs per axis
+    freqs = 1.0 / theta ** (torch.arange(axis_pairs, dtype=torch.float64) / axis_pairs)  # [A]
+    rows = torch.arange(h, dtype=torch.float64).repeat_interleave(w)  # [P] row-major
+    cols = torch.arange(w, dtype=torch.float64).repeat(h)  # [P]
+    n_tok = h * w + 2
+    spatial = torch.zeros(n_tok, n_pairs, dtype=torch.float64)
+    spatial[2:, axis_pairs:2 * axis_pairs] = rows[:, None] * freqs  # conditioning tokens: no spatial part
+    spatial[2:, 2 * axis_pairs:3 * axis_pairs] = cols[:, None] * freqs
+    time = torch.zeros(n_tok, n_pairs, dtype=torch.float64)
+    time[:, :axis_pairs] = freqs  # every token, conditioning ones included
+    return spatial.float(), time.float()
+
+
+def apply_rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    """Rotate ``x [B, H, L, hd]`` by angles given as ``cos, sin [L, hd/2]`` (pairs = (i, i + hd/2))."""
+    x1, x2 = x.chunk(2, dim=-1)  # [B, H, L, hd/2] each
+    return torch.cat([x1 * cos - x2 * sin, x1 * sin + x2 * cos], dim=-1)
+
+
+# ------------------------------------------------------------------------------------- KV cache
+
+
+@dataclass
+class KVCache:
+    """Keys and values of the frames a predictor has already processed, per block.
+
+    ``keys[i]``/``values[i]`` are ``[B, heads, frames * N, head_dim]`` (RoPE already applied to keys).
+    The cache is functional: :meth:`ActionConditionedPredictor.forward` returns a new one, so it can be
+    used under autograd (the training loss's autoregressive steps) as well as in inference.
+    """
+
+    keys: list[torch.Tensor] = field(default_factory=list)
+    values: list[torch.Tensor] = field(default_factory=list)
+    frames: int = 0
+
+
+# ------------------------------------------------------------------------------------ the blocks
+
+
+class Attention(nn.Module):
+    """Multi-head self-attention with qkv bias, RoPE, an explicit mask and an optional KV cache."""
+
+    def __init__(self, width: int, heads: int):
+        super().__init__()
+        self.heads = heads
+        self.qkv = nn.Linear(width, 3 * width, bias=True)
+        self.proj = nn.Linear(width, width)
+
+    def forward(self, x, cos, sin, mask=None, past_kv=None):
+        B, L, C = x.shape  # [B, L, C], L = new tokens
+        q, k, v = self.qkv(x).view(B, L, 3, self.heads, C // self.heads).permute(2, 0, 3, 1, 4)  # [B, H, L, hd]
+        q, k = apply_rope(q, cos, sin), apply_rope(k, cos, sin)
+        if past_kv is not None:
+            k = torch.cat([past_kv[0], k], dim=2)  # [B, H, L_past + L, hd]
+            v = torch.cat([past_kv[1], v], dim=2)
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # [B, H, L, hd]
+        return self.proj(y.transpose(1, 2).reshape(B, L, C)), (k, v)
+
+
+class MLP(nn.Module):
+    """Linear -> GELU -> linear."""
+
+    def __init__(self, width: int, hidden: int):
+        super().__init__()
+        self.fc1 = nn.Linear(width, hidden)
+        self.act = nn.GELU()
+        self.fc2 = nn.Linear(hidden, width)
+
+    def forward(self, x):
+        return self.fc2(self.act(self.fc1(x)))
+
+
+class Block(nn.Module):
+    """Pre-norm transformer block: ``x + attn(norm(x))``, then ``x + mlp(norm(x))``."""
+
+    def __init__(self, width: int, heads: int, mlp_ratio: float):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(width, eps=LN_EPS)
+        self.attn = Attention(width, heads)
+        self.norm2 = nn.LayerNorm(width, eps=LN_EPS)
+        self.mlp = MLP(width, int(width * mlp_ratio))
+
+    def forward(self, x, cos, sin, mask=None, past_kv=None):
+        y, kv = self.attn(self.norm1(x), cos, sin, mask, past_kv)
+        x = x + y
+        x = x + self.mlp(self.norm2(x))
+        return x, kv
+
+
+# ----------------------------------------------------------------------------------- the predictor
+
+
+class ActionConditionedPredictor(nn.Module):
+    """One view's predictor head: ``(z_t, a_t, s_t)`` for frames ``t < T`` -> predicted ``z_{t+1}``."""
+
+    def __init__(self, cfg: ModelConfig, enc_dim: int, patch_grid: tuple[int, int]):
+        super().__init__()
+        self.enc_dim, self.patch_grid = enc_dim, tuple(patch_grid)
+        self.num_patches = patch_grid[0] * patch_grid[1]
+        self.tokens_per_frame = self.num_patches + 2
+        self.width, self.depth, self.heads, self.max_frames = cfg.width, cfg.depth, cfg.heads, cfg.max_frames
+        self.mlp_hidden = int(cfg.width * cfg.mlp_ratio)
+        self.action_dim, self.state_dim = cfg.action_dim, cfg.state_dim
+        self.action_embed = nn.Linear(cfg.action_dim, cfg.width)
+        self.state_embed = nn.Linear(cfg.state_dim, cfg.width)
+        self.patch_embed = nn.Linear(enc_dim, cfg.width)
+        self.blocks = nn.ModuleList(Block(cfg.width, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.depth))
+        self.norm = nn.LayerNorm(cfg.width, eps=LN_EPS)
+        self.out = nn.Linear(cfg.width, enc_dim)
+        spatial, time = rope_angles(cfg.width // cfg.heads, self.patch_grid, cfg.rope_theta)
+        self.register_buffer("rope_spatial", spatial, persistent=False)  # [N, hd/2]
+        self.register_buffer("rope_time", time, persistent=False)  # [N, hd/2]
+        self._init_weights()
+
+    def _init_weights(self):
+        """Truncated-normal(0.02) linears, zero biases; residual projections scaled by 1/sqrt(2 * layer)."""
+        for m in self.modules():
+            if isinstance(m, nn.Linear):
+                nn.init.trunc_normal_(m.weight, std=0.02)
+                nn.init.zeros_(m.bias)
+            elif isinstance(m, nn.LayerNorm):
+                nn.init.ones_(m.weight)
+                nn.init.zeros_(m.bias)
+        with torch.no_grad():
+            for i, blk in enumerate(self.blocks):
+                blk.attn.proj.weight.div_(math.sqrt(2.0 * (i + 1)))
+                blk.mlp.fc2.weight.div_(math.sqrt(2.0 * (i + 1)))
+
+    def _rope(self, first_frame: int, frames: int, dtype: torch.dtype):
+        """``cos, sin [frames * N, hd/2]`` for frames ``first_frame .. first_frame + frames - 1``."""
+        t = torch.arange(first_frame, first_frame + frames, device=self.rope_time.device, dtype=torch.float32)
+        ang = self.rope_spatial[None] + t[:, None, None] * self.rope_time[None]  # [F, N, hd/2]
+        ang = ang.reshape(frames * self.tokens_per_frame, -1)
+        return ang.cos().to(dtype), ang.sin().to(dtype)
+
+    def _mask(self, past_frames: int, frames: int, device) -> torch.Tensor | None:
+        """Block-causal boolean mask ``[frames * N, (past + frames) * N]`` (True = may attend)."""
+        if frames == 1:
+            return None  # one new frame sees all earlier frames and itself: nothing to mask
+        n = self.tokens_per_frame
+        q_frame = torch.arange(past_frames, past_frames + frames, device=device).repeat_interleave(n)
+        k_frame = torch.arange(past_frames + frames, device=device).repeat_interleave(n)
+        return q_frame[:, None] >= k_frame[None, :]
+
+    def forward(self, z: torch.Tensor, actions: torch.Tensor, states: torch.Tensor,
+                cache: KVCache | None = None, use_cache: bool = False):
+        """Predict the next latents of each given frame.
+
+        Args:
+            z: ``[B, T, P, D]`` (conditioned) latents of T frames, which follow the ``cache.frames``
+                frames already in ``cache`` (if given).
+            actions: ``[B, T, 7]``, the action taken at each of these frames.
+            states: ``[B, T, 7]``, the end-effector state at each of these frames.
+            cache: keys/values of earlier frames; the new frames attend to them.
+            use_cache: also return the cache extended by these frames.
+        Returns:
+            ``[B, T, P, D]`` predicted latents of the frames after each given frame, and the extended
+            :class:`KVCache` when ``use_cache`` (or ``cache``) is given.
+        """
+        B, T, P, D = z.shape
+        past = cache.frames if cache is not None else 0
+        x = torch.cat([self.action_embed(actions)[:, :, None],  # [B, T, 1, W]
+                       self.state_embed(states)[:, :, None],  # [B, T, 1, W]
+                       self.patch_embed(z)], dim=2)  # [B, T, N, W]
+        x = x.reshape(B, T * self.tokens_per_frame, self.width)  # [B, T*N, W]
+        cos, sin = self._rope(past, T, x.dtype)
+        mask = self._mask(past, T, x.device)
+        new_k, new_v = [], []
+        for i, blk in enumerate(self.blocks):
+            past_kv = (cache.keys[i], cache.values[i]) if cache is not None else None
+            x, (k, v) = blk(x, cos, sin, mask, past_kv)
+            new_k.append(k)
+            new_v.append(v)
+        x = x.view(B, T, self.tokens_per_frame, self.width)[:, :, 2:]  # [B, T, P, W] patch tokens only
+        out = self.out(self.norm(x))  # [B, T, P, D]
+        if use_cache or cache is not None:
+            return out, KVCache(new_k, new_v, past + T)
+        return out
+
+    def flops(self, new_frames: int = 1, past_frames: int = 0) -> int:
+        """Forward FLOPs for one sample: ``new_frames`` frames after ``past_frames`` cached ones.
+
+        Matrix multiplies count 2 FLOPs per multiply-add; attention counts the dense score and value
+        products the kernel computes (QK^T and AV over all keys, masked or not).
+        """
+        n, p, w = self.tokens_per_frame, self.num_patches, self.width
+        tokens = new_frames * n
+        keys = (past_frames + new_frames) * n
+        embed = new_frames * (p * self.enc_dim * w + (self.action_dim + self.state_dim) * w)
+        per_block = tokens * (3 * w * w + w * w + 2 * w * self.mlp_hidden)
+        out = new_frames * p * w * self.enc_dim
+        attn = self.depth * 2 * tokens * keys * w
+        return 2 * (embed + self.depth * per_block + out) + 2 * attn

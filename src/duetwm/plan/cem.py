@@ -1,0 +1,172 @@
+"""Sampling-based latent planners over the full 7-DoF action space: CEM (the paper's) and MPPI.
+
+One planning step (paper eq. 5-8):
+
+1. sample ``N`` action sequences ``[N, H, 7]`` from ``N(mu, diag(std^2))`` with the caller's
+   ``torch.Generator`` (so every model sees the same noise for the same seed) and clip them to
+   ``+-max_action``;
+2. roll all of them out in the world model from the current latents and state, all views in one
+   batched call per chunk of samples (:class:`duetwm.plan.costs.PlanningCost`);
+3. score the last predicted frame against the goal with the normalised per-view L1 cost;
+4. CEM: take the k best, weight them with ``softmax(-J / temperature)`` and refit mean and std;
+   MPPI: weight all samples with ``exp((min J - J) / temperature)`` and refit the mean only;
+5. repeat for ``iterations``; the plan is the final mean (clipped).
+
+Options beyond the paper: momentum on mean/std, a warm-start mean (the MPC controller passes the
+previous plan shifted by the executed actions), MPPI.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import torch
+
+from duetwm.errors import ConfigError
+from duetwm.plan.config import PlanConfig
+from duetwm.plan.costs import PlanningCost
+
+
+@dataclass
+class PlanResult:
+    """What one planning step returns.
+
+    Attributes:
+        actions: the plan ``[H, 7]`` (physical units, within the action bounds).
+        cost: normalised cost of ``actions`` (1.0 = as good as not moving).
+        info: diagnostics: ``view_costs`` (raw per-view costs of the plan), ``baseline`` (per-view
+            zero-action costs), ``best_sample_cost``, ``iteration_costs`` (mean elite cost per
+            iteration), ``std`` (final proposal std ``[H, 7]``), ``seconds``, ``rollouts``.
+    """
+
+    actions: torch.Tensor
+    cost: float
+    info: dict = field(default_factory=dict)
+
+
+def topk_weights(costs: torch.Tensor, k: int, temperature: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Indices ``[k]`` of the k lowest costs and their weights ``softmax(-J / temperature)`` (sum to 1)."""
+    elite_costs, idx = torch.topk(costs, k, largest=False, sorted=True)
+    weights = torch.softmax(-elite_costs.double() / temperature, dim=0)
+    return idx, weights
+
+
+def mppi_weights(costs: torch.Tensor, temperature: float) -> torch.Tensor:
+    """MPPI weights ``exp((min J - J) / temperature)``, normalised to sum to 1, over all samples."""
+    w = torch.exp((costs.min() - costs).double() / temperature)
+    return w / w.sum()
+
+
+class CEMPlanner:
+    """CEM / MPPI over action sequences of horizon H in a world model (see the module docstring).
+
+    ``planner.plan(model, z, state, goal, generator)`` plans one step; the planner holds no state
+    between calls (warm starts are passed in explicitly as ``init_mean``).
+    """
+
+    def __init__(self, cfg: PlanConfig | None = None):
+        self.cfg = cfg or PlanConfig()
+        self.max_action = torch.tensor(self.cfg.max_action, dtype=torch.float32)
+        self.init_std = torch.tensor(self.cfg.init_std, dtype=torch.float32)
+
+    def clip(self, actions: torch.Tensor) -> torch.Tensor:
+        """Clip ``[..., 7]`` actions to ``+-max_action``."""
+        return torch.maximum(torch.minimum(actions, self.max_action), -self.max_action)
+
+    def sample(self, mean: torch.Tensor, std: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        """``N`` clipped samples ``[N, H, 7]`` from ``N(mean, std^2)``; the noise depends only on the generator."""
+        noise = torch.randn((self.cfg.samples, *mean.shape), generator=generator, dtype=torch.float32)
+        return self.clip(mean + std * noise)
+
+    @torch.no_grad()
+    def plan(self, model, z: dict, state, goal: dict, generator: torch.Generator | None = None,
+             init_mean: torch.Tensor | None = None) -> PlanResult:
+        """Plan one step.
+
+        Args:
+            model: world model (``views``, ``rollout``, optional ``cost_normalization``).
+            z: current latents ``{view: [P, D]}`` (model space).
+            state: current state ``[7]``.
+            goal: goal latents ``{view: [P, D]}`` (model space).
+            generator: seeded ``torch.Generator`` (``None``: one seeded with ``cfg.seed``).
+            init_mean: warm-start mean ``[H, 7]`` (``None``: zeros).
+        """
+        cfg = self.cfg
+        t0 = time.perf_counter()
+        if generator is None:
+            generator = torch.Generator().manual_seed(cfg.seed)
+        H = cfg.horizon
+        cost = PlanningCost(model, z, torch.as_tensor(state, dtype=torch.float32), goal, H,
+                            chunk_size=cfg.chunk_size, dtype=cfg.dtype)
+        if init_mean is None:
+            mean = torch.zeros(H, 7)
+        else:
+            mean = torch.as_tensor(init_mean, dtype=torch.float32).clone()
+            if mean.shape != (H, 7):
+                raise ConfigError(f"init_mean has shape {tuple(mean.shape)}, expected ({H}, 7) for plan.horizon={H}")
+            mean = self.clip(mean)
+        std = self.init_std.expand(H, 7).clone()
+        best_cost, best_actions, iteration_costs = float("inf"), mean, []
+        for _ in range(cfg.iterations):
+            actions = self.sample(mean, std, generator)  # [N, H, 7]
+            costs, _ = cost(actions)  # [N]
+            i_best = int(torch.argmin(costs))
+            if float(costs[i_best]) < best_cost:
+                best_cost, best_actions = float(costs[i_best]), actions[i_best]
+            if cfg.optimizer == "cem":
+                idx, w = topk_weights(costs, cfg.topk, cfg.temperature)
+                elites = actions[idx].double()  # [k, H, 7]
+                iteration_costs.append(float(costs[idx].mean()))
+            else:
+                w = mppi_weights(costs, cfg.temperature)
+                elites = actions.double()
+                iteration_costs.append(float((w * costs.double()).sum()))
+            w = w[:, None, None]
+            new_mean = (w * elites).sum(0).float()  # [H, 7]
+            mean = cfg.momentum * mean + (1 - cfg.momentum) * new_mean
+            if cfg.optimizer == "cem":
+                new_std = (w * (elites - new_mean.double()) ** 2).sum(0).sqrt().float()
+                std = (cfg.momentum * std + (1 - cfg.momentum) * new_std).clamp_min(cfg.min_std)
+        plan = self.clip(mean)
+        final, raw = cost(plan.unsqueeze(0))
+        return PlanResult(
+            actions=plan,
+            cost=float(final[0]),
+            info={
+                "view_costs": {v: float(c[0]) for v, c in raw.items()},
+                "baseline": {v: float(c) for v, c in cost.baseline.items()},
+                "best_sample_cost": best_cost,
+                "best_sample_actions": best_actions.tolist(),
+                "iteration_costs": iteration_costs,
+                "std": std.tolist(),
+                "seconds": time.perf_counter() - t0,
+                "rollouts": cost.rollouts + 1,  # + the zero-action baseline
+            },
+        )
+
+
+class MPPIPlanner(CEMPlanner):
+    """MPPI: :class:`CEMPlanner` with ``optimizer="mppi"`` (all samples weighted, std kept fixed)."""
+
+    def __init__(self, cfg: PlanConfig | None = None):
+        cfg = cfg or PlanConfig(optimizer="mppi")
+        if cfg.optimizer != "mppi":
+            from dataclasses import replace
+
+            cfg = replace(cfg, optimizer="mppi")
+        super().__init__(cfg)
+
+
+def build_planner(cfg: PlanConfig) -> CEMPlanner:
+    """The planner ``cfg.optimizer`` names."""
+    return MPPIPlanner(cfg) if cfg.optimizer == "mppi" else CEMPlanner(cfg)
+
+
+def shift_plan(actions: torch.Tensor, executed: int) -> torch.Tensor:
+    """Warm start for the next step: drop the ``executed`` first actions of ``[H, 7]``, pad with zeros."""
+    H = actions.shape[0]
+    out = torch.zeros_like(actions)
+    if executed < H:
+        out[: H - executed] = actions[executed:]
+    return out

@@ -1,0 +1,164 @@
+"""``duet serve``: serve a trained world model + CEM planner to a robot (openpi websocket or VLAgents).
+
+Examples::
+
+    duet serve --checkpoint runs/duet --goal goals/reach_corner          # openpi protocol, 127.0.0.1:8000
+    duet serve --checkpoint runs/duet --goal side.png wrist.png --host 0.0.0.0 --api-key "$KEY"
+    duet serve --checkpoint runs/duet --goal goals/g1 --protocol vlagents --port 8080
+    duet serve --demo --goal goals/with_state                            # DEMO: analytic model, no checkpoint
+
+GOAL is a folder with ``side.png`` and ``wrist.png`` (``.jpg`` / ``.npy`` also work; the ``--demo``
+model reads ``state.json`` instead) or two image files, side first. Without ``--goal`` clients send
+the goal with their ``reset`` request.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+
+def _serve_config(path: str | None, action_space: str | None, no_safety: bool):
+    import yaml
+
+    from duetwm.config import from_dict
+    from duetwm.errors import ConfigError
+    from duetwm.serve.config import ServeConfig
+
+    data = {}
+    if path is not None:
+        try:
+            data = yaml.safe_load(Path(path).read_text()) or {}
+        except (OSError, yaml.YAMLError) as e:
+            raise ConfigError(f"serve config {path}: {e}") from None
+    cfg = from_dict(ServeConfig, data, "serve")
+    if action_space is not None:
+        cfg = replace(cfg, action_space=action_space)
+    if no_safety:
+        cfg = replace(cfg, safety=replace(cfg.safety, enabled=False))
+    return cfg
+
+
+def build_policy(checkpoint: str | None = None, goal: list[str] | None = None, *, demo: bool = False,
+                 serve_cfg=None, plan_overrides: dict | None = None, device: str = "cpu",
+                 log_path: str | None = None):
+    """The :class:`~duetwm.serve.policy.Policy` ``duet serve`` runs.
+
+    Args:
+        checkpoint: run or checkpoint directory (``duetwm.train.load_world_model``).
+        goal: goal folder or ``[side, wrist]`` image files (``None``: clients send goals with reset).
+        demo: use the analytic world model (privileged state, no images) instead of a checkpoint.
+            For testing clients and the protocol only; it cannot see the scene.
+        serve_cfg: :class:`~duetwm.serve.config.ServeConfig` (default: defaults).
+        plan_overrides: fields replaced in the planner config (``samples``, ``iterations``, ...).
+        device: torch device.
+        log_path: JSON-lines decision log.
+    """
+    from duetwm.errors import DuetError
+    from duetwm.plan.config import PlanConfig
+    from duetwm.serve.config import ServeConfig
+    from duetwm.serve.policy import Policy, load_goal
+    from duetwm.serve.safety import DecisionLog
+
+    serve_cfg = serve_cfg or ServeConfig()
+    if demo:
+        from duetwm.plan.analytic import AnalyticWorldModel
+
+        model, plan_cfg, name = AnalyticWorldModel(), PlanConfig(samples=128, topk=16, temperature=0.1), "DEMO analytic"
+    else:
+        if checkpoint is None:
+            raise DuetError("--checkpoint RUN is required (or --demo for the analytic test model)")
+        from duetwm.train import load_world_model
+
+        model, cfg = load_world_model(checkpoint, device=device, with_encoder=True)
+        plan_cfg, name = cfg.plan, f"{cfg.name} ({Path(checkpoint).name})"
+    if plan_overrides:
+        plan_cfg = replace(plan_cfg, **{k: v for k, v in plan_overrides.items() if v is not None})
+    goal_obj = load_goal(goal, tuple(model.views)) if goal else None
+    return Policy(model, plan_cfg, serve_cfg, goal=goal_obj, decision_log=DecisionLog(log_path),
+                  device=device, name=name)
+
+
+def run(args: argparse.Namespace) -> int:
+    import logging
+
+    from duetwm.errors import DuetError
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    if args.demo:
+        print("duet serve: DEMO MODE - analytic world model from the robot state, not a trained model; "
+              "never drive a real robot with it", file=sys.stderr)
+    serve_cfg = _serve_config(args.config, args.action_space, args.no_safety)
+    api_key = args.api_key or os.environ.get("DUET_API_KEY") or None
+    if args.host not in ("127.0.0.1", "localhost", "::1") and api_key is None and args.protocol == "openpi":
+        print(f"duet serve: warning: listening on {args.host} without an API key", file=sys.stderr)
+    overrides = {"samples": args.samples, "iterations": args.iterations, "horizon": args.horizon}
+    policy = build_policy(args.checkpoint, args.goal, demo=args.demo, serve_cfg=serve_cfg,
+                          plan_overrides=_fit_topk(overrides), device=args.device, log_path=args.log)
+    if args.protocol == "openpi":
+        from duetwm.serve.openpi_server import OpenPIServer
+
+        server = OpenPIServer(policy, host=args.host, port=args.port, api_key=api_key)
+        server.start(timeout=120)
+        print(f"duet serve: openpi protocol on ws://{args.host}:{server.port} "
+              f"(action space {serve_cfg.action_space}, safety {'on' if serve_cfg.safety.enabled else 'OFF'}, "
+              f"decisions -> {args.log})", flush=True)
+        try:
+            server.wait()
+        finally:
+            server.stop()
+        return 0
+    if api_key is not None:
+        raise DuetError("--api-key is only supported by --protocol openpi (VLAgents has no authentication)")
+    from duetwm.serve.vlagents_adapter import AGENT_NAME, DuetAgent, serve_vlagents
+
+    action_mode = "joints" if serve_cfg.action_space == "joint" else "xyzrpy"
+    agent = DuetAgent(policy=policy, action_mode=action_mode)
+    server = serve_vlagents(agent, host=args.host, port=args.port)
+    print(f"duet serve: VLAgents agent '{AGENT_NAME}' on {args.host}:{server.port} (rpyc; trusted networks only)",
+          flush=True)
+    try:
+        server.start()
+    finally:
+        server.close()
+    return 0
+
+
+def _fit_topk(overrides: dict) -> dict:
+    """Keep ``topk <= samples`` when ``--samples`` shrinks the sample count."""
+    out = {k: v for k, v in overrides.items() if v is not None}
+    if "samples" in out:
+        out["topk"] = max(1, min(out["samples"] // 8, 50))
+    if "horizon" in out:
+        out["execute"] = 1
+    return out
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "serve", help="serve the planner to a robot (openpi websocket protocol or VLAgents)",
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", metavar="RUN", help="training run directory or checkpoint directory")
+    p.add_argument("--goal", nargs="+", metavar="GOAL",
+                   help="goal folder (side.png + wrist.png) or two image files SIDE WRIST")
+    p.add_argument("--protocol", choices=("openpi", "vlagents"), default="openpi")
+    p.add_argument("--host", default="127.0.0.1", help="interface to bind (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8000, help="TCP port (0 = pick a free one)")
+    p.add_argument("--api-key", default=None, help="require 'Authorization: Api-Key KEY' (default: $DUET_API_KEY)")
+    p.add_argument("--action-space", choices=("joint", "eef"), default=None,
+                   help="joint = 7 joint positions + gripper (DROID/RoboArena); eef = end-effector deltas + gripper")
+    p.add_argument("--config", metavar="YAML", help="serve settings (ServeConfig fields, safety: section)")
+    p.add_argument("--samples", type=int, default=None, help="CEM samples per iteration (paper hardware: 500)")
+    p.add_argument("--iterations", type=int, default=None, help="CEM iterations (paper hardware: 1)")
+    p.add_argument("--horizon", type=int, default=None, help="planning horizon H")
+    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1)")
+    p.add_argument("--log", default="duet-serve-decisions.jsonl", metavar="JSONL",
+                   help="where every planning / safety decision is appended (JSON lines)")
+    p.add_argument("--no-safety", action="store_true",
+                   help="disable the safety filter (simulation only; IK is still checked for joint output)")
+    p.add_argument("--demo", action="store_true",
+                   help="DEMO ONLY: analytic world model from the robot state, no checkpoint; for testing clients")
+    p.set_defaults(func=run)

@@ -1,0 +1,448 @@
+"""The protocol-agnostic policy core: observations in, safe action chunks out.
+
+:class:`Policy` holds what every client shares: the world model, the planner settings, the default
+goal latents (encoded once) and the safety / decision-log settings. Each client connection gets its
+own :class:`PolicySession` (planner, seeded generator, robot model, safety filter, unsafe streak),
+so clients never see each other's state.
+
+One inference (:meth:`PolicySession.infer`):
+
+1. encode the current observation (the goal latents are cached);
+2. plan with CEM in the world model from the current state ``[x, y, z, roll, pitch, yaw, gripper]``;
+3. interpolate the first ``execute`` planned 0.25 s steps into ``substeps`` control steps each
+   (position linearly, rotation along the geodesic, gripper linearly) -> target poses ``[N, 7]``;
+4. run the safety filter on the targets (IK on the Franka model gives the joint targets); on a
+   rejection replan up to ``replan_attempts`` times, then hold; after ``max_consecutive_unsafe``
+   unsafe planning steps the episode stops (every later request gets the stop response until reset);
+5. return ``actions [N, 8]`` (joint positions + gripper) or ``[N, 7]`` (end-effector deltas + gripper).
+
+The protocol adapters (:mod:`duetwm.serve.openpi_server`, :mod:`duetwm.serve.vlagents_adapter`)
+only translate keys and validate types with :func:`image_from` / :func:`vector_from`.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from duetwm import geometry as G
+from duetwm.errors import DuetError
+from duetwm.serve.config import ServeConfig
+from duetwm.serve.safety import DecisionLog, SafetyFilter
+
+log = logging.getLogger("duetwm.serve")
+
+VIEWS = ("side", "wrist")
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".npy")
+
+
+class RequestError(DuetError, ValueError):
+    """A request is malformed: a key is missing, an array has the wrong shape / dtype or is not finite."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Validation of incoming values (shared by the protocol adapters)
+# ---------------------------------------------------------------------------------------------
+def image_from(key: str, value: Any, cfg: ServeConfig) -> np.ndarray:
+    """A camera image ``uint8 [H, W, 3]`` from a request value, or :class:`RequestError` naming ``key``."""
+    if not isinstance(value, np.ndarray):
+        raise RequestError(f"'{key}' must be a uint8 image array [H, W, 3], got {type(value).__name__}")
+    if value.dtype != np.uint8:
+        raise RequestError(f"'{key}' has dtype {value.dtype}, expected uint8 [H, W, 3] (convert images to uint8)")
+    if value.ndim != 3 or value.shape[2] != 3:
+        raise RequestError(f"'{key}' has shape {list(value.shape)}, expected [H, W, 3] (channel-last RGB)")
+    h, w = value.shape[:2]
+    if not (cfg.min_image_side <= h <= cfg.max_image_side and cfg.min_image_side <= w <= cfg.max_image_side):
+        raise RequestError(f"'{key}' is {h}x{w}; height and width must be in "
+                           f"[{cfg.min_image_side}, {cfg.max_image_side}] (requested: {list(cfg.image_resolution)})")
+    return value
+
+
+def vector_from(key: str, value: Any, size: int) -> np.ndarray:
+    """A finite float64 vector ``[size]`` from a request value (array, list or number)."""
+    if isinstance(value, (bool, str, bytes, dict)) or value is None:
+        raise RequestError(f"'{key}' must be {size} numbers, got {type(value).__name__}")
+    try:
+        arr = np.asarray(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise RequestError(f"'{key}' must be {size} numbers, got {type(value).__name__}") from None
+    if arr.shape != (size,):
+        raise RequestError(f"'{key}' has {arr.size} values, expected {size}")
+    if not np.all(np.isfinite(arr)):
+        raise RequestError(f"'{key}' contains NaN or infinite values: {arr.tolist()}")
+    return arr
+
+
+@dataclass
+class Observation:
+    """One robot observation, already validated.
+
+    Attributes:
+        images: ``{view: uint8 [H, W, 3]}`` for the views the model uses.
+        joints: joint positions ``[7]`` (radians) or ``None``.
+        gripper: gripper position in [0, 1], 0 = open.
+        pose: end-effector pose ``[6]`` (xyz metres, Euler "xyz" radians) in the robot base frame, or
+            ``None`` (then computed from ``joints`` with the robot model).
+    """
+
+    images: dict[str, np.ndarray]
+    joints: np.ndarray | None = None
+    gripper: float = 0.0
+    pose: np.ndarray | None = None
+
+
+@dataclass
+class Goal:
+    """A goal given as images per view (and, for privileged-state models only, a state ``[7]``)."""
+
+    images: dict[str, np.ndarray]
+    state: np.ndarray | None = None
+
+
+@dataclass
+class PolicyStep:
+    """What one inference returns.
+
+    Attributes:
+        actions: ``[N, 8]`` joint positions + gripper, or ``[N, 7]`` eef deltas + gripper.
+        status: ``ok`` (planned and safe), ``hold`` (unsafe; hold the current pose) or ``stopped``.
+        reason: ``ok`` or the safety reason.
+        targets: end-effector target poses ``[N, 7]`` (xyz, Euler "xyz", gripper) of the proposal.
+        plan: the executed planned actions ``[E, 7]`` (planning steps).
+        info: diagnostics (cost, timings, attempts, episode and step counters).
+    """
+
+    actions: np.ndarray
+    status: str
+    reason: str
+    targets: np.ndarray
+    plan: np.ndarray
+    info: dict = field(default_factory=dict)
+
+    def to_message(self) -> dict:
+        """The wire form used by the protocol adapters."""
+        return {
+            "actions": self.actions.astype(np.float64),
+            "status": self.status,
+            "stop": self.status == "stopped",
+            "reason": self.reason,
+            "targets": self.targets.astype(np.float64),
+            "plan": self.plan.astype(np.float64),
+            "info": self.info,
+        }
+
+
+# ---------------------------------------------------------------------------------------------
+# Goal files
+# ---------------------------------------------------------------------------------------------
+def read_image(path: str | Path) -> np.ndarray:
+    """An image file (PNG / JPEG, or ``.npy`` uint8 ``[H, W, 3]``) -> ``uint8 [H, W, 3]``."""
+    path = Path(path)
+    if not path.is_file():
+        raise DuetError(f"goal image {path} does not exist")
+    try:
+        if path.suffix.lower() == ".npy":
+            arr = np.load(path, allow_pickle=False)
+        else:
+            from PIL import Image
+
+            with Image.open(path) as im:
+                arr = np.asarray(im.convert("RGB"))
+    except (OSError, ValueError) as e:
+        raise DuetError(f"goal image {path} cannot be read: {e}") from None
+    if arr.dtype != np.uint8 or arr.ndim != 3 or arr.shape[2] != 3:
+        raise DuetError(f"goal image {path} has shape {list(arr.shape)} / dtype {arr.dtype}, expected uint8 [H, W, 3]")
+    return np.ascontiguousarray(arr)
+
+
+def _find_view_file(folder: Path, view: str) -> Path | None:
+    for suffix in IMAGE_SUFFIXES:
+        p = folder / f"{view}{suffix}"
+        if p.is_file():
+            return p
+    return None
+
+
+def load_goal(paths: list[str] | tuple[str, ...], views: tuple[str, ...] = VIEWS) -> Goal:
+    """Goal images from a folder (``side.png`` + ``wrist.png``, also .jpg / .npy; optional ``state.json``
+    with the goal state ``[7]`` for privileged-state models) or from two files ``SIDE WRIST``.
+
+    Only the views in ``views`` are required.
+    """
+    import json
+
+    paths = [Path(p) for p in paths]
+    if len(paths) == 1 and paths[0].is_dir():
+        folder = paths[0]
+        files = {v: _find_view_file(folder, v) for v in VIEWS}
+        missing = [v for v in views if files[v] is None]
+        if missing:
+            raise DuetError(f"goal folder {folder} lacks {', '.join(f'{v}.png' for v in missing)} "
+                            f"(expected side.png and wrist.png; .jpg / .npy also work)")
+        images = {v: read_image(files[v]) for v in VIEWS if files[v] is not None}
+        state = None
+        if (folder / "state.json").is_file():
+            try:
+                state = vector_from("state.json", json.loads((folder / "state.json").read_text()), 7)
+            except (RequestError, ValueError) as e:
+                raise DuetError(f"goal state {folder / 'state.json'}: {e}") from None
+        return Goal(images, state)
+    if len(paths) == 2:
+        return Goal({"side": read_image(paths[0]), "wrist": read_image(paths[1])})
+    raise DuetError(f"--goal takes a folder or two image files (side, wrist), got {[str(p) for p in paths]}")
+
+
+# ---------------------------------------------------------------------------------------------
+# Interpolation of planning steps into control steps
+# ---------------------------------------------------------------------------------------------
+def interpolate_plan(pose0: np.ndarray, actions: np.ndarray, substeps: int) -> np.ndarray:
+    """Control-step targets ``[E * substeps, 7]`` from the current state ``[7]`` and planned actions ``[E, 7]``.
+
+    Planning step ``k`` goes from ``s_k`` to ``s_{k+1} = apply_action(s_k, a_k)``; its ``j``-th control
+    target (``f = j / substeps``) moves ``f`` of the way: position and gripper linearly, rotation by
+    ``f`` of the relative rotation's axis-angle (constant angular velocity). The last target of each
+    planning step is exactly ``s_{k+1}``.
+    """
+    pose0 = np.asarray(pose0, dtype=np.float64)
+    actions = np.asarray(actions, dtype=np.float64)
+    out = []
+    s = pose0
+    for a in actions:
+        r0 = G.euler_to_matrix(s[3:6])
+        rotvec = G.matrix_to_axis_angle(G.euler_to_matrix(a[3:6]))
+        for j in range(1, substeps + 1):
+            f = j / substeps
+            r = G.axis_angle_to_matrix(f * rotvec) @ r0
+            out.append(np.concatenate([s[:3] + f * a[:3], G.matrix_to_euler(r), s[6:7] + f * a[6:7]]))
+        s = G.apply_action(s, a)
+    return np.stack(out) if out else np.zeros((0, 7))
+
+
+# ---------------------------------------------------------------------------------------------
+# The shared policy and the per-connection session
+# ---------------------------------------------------------------------------------------------
+class Policy:
+    """Model + planner settings + default goal, shared by all sessions.
+
+    Args:
+        model: world model with ``views`` and ``rollout`` and either ``encode(images)`` (learned
+            models) or ``encode_observation(obs)`` (privileged-state models such as the analytic one).
+        plan_cfg: planner settings (``duetwm.plan.config.PlanConfig``).
+        cfg: serving settings.
+        goal: default goal (``None``: clients must send one with ``reset``).
+        make_planner: planner factory (default: ``duetwm.plan.cem.build_planner(plan_cfg)``).
+        make_kinematics: robot-model factory, one per session (default: ``PandaKinematics``).
+        decision_log: where decisions go (default: in memory + logger).
+        device: torch device of the model.
+        name: model description for the metadata.
+    """
+
+    def __init__(self, model, plan_cfg, cfg: ServeConfig | None = None, goal: Goal | None = None,
+                 make_planner: Callable[[], Any] | None = None,
+                 make_kinematics: Callable[[], Any] | None = None,
+                 decision_log: DecisionLog | None = None, device: str = "cpu", name: str = "duetwm"):
+        self.model = model
+        self.plan_cfg = plan_cfg
+        self.cfg = cfg or ServeConfig()
+        self.views = tuple(model.views)
+        self.device = torch.device(device)
+        self.name = name
+        if make_planner is None:
+            from duetwm.plan.cem import build_planner
+
+            def make_planner():
+                return build_planner(plan_cfg)
+        if make_kinematics is None:
+            from duetwm.sim.kinematics import PandaKinematics
+
+            make_kinematics = PandaKinematics
+        self.make_planner = make_planner
+        self.make_kinematics = make_kinematics
+        self.log = decision_log or DecisionLog(None)
+        self.privileged = hasattr(model, "encode_observation") and not hasattr(model, "encode")
+        self._encode_lock = threading.Lock()
+        self._ids = itertools.count()
+        self.execute = min(self.cfg.execute or plan_cfg.execute, plan_cfg.horizon)
+        if not self.cfg.safety.enabled:
+            log.warning("safety filter DISABLED: actions go to the robot unchecked (simulation only)")
+        self.default_goal = None if goal is None else self.encode_goal(goal)
+
+    # -------------------------------------------------------------- encoding
+    @torch.no_grad()
+    def encode(self, images: dict[str, np.ndarray], state: np.ndarray | None) -> dict[str, torch.Tensor]:
+        """Observation -> latents ``{view: [P, D]}`` (model space)."""
+        if self.privileged:
+            if state is None:
+                raise RequestError("this (privileged-state) model needs the robot state to encode an observation")
+            z = self.model.encode_observation({"state": np.asarray(state, dtype=np.float32), **images})
+            return {v: torch.as_tensor(z[v]) for v in self.views}
+        missing = [v for v in self.views if v not in images]
+        if missing:
+            raise RequestError(f"missing camera image(s) for view(s) {missing}")
+        batch = {v: torch.from_numpy(np.ascontiguousarray(images[v])).permute(2, 0, 1)[None].to(self.device)
+                 for v in self.views}  # [1, 3, H, W] uint8
+        z = self.model.encode(batch)
+        return {v: z[v][0] for v in self.views}  # [P, D]
+
+    def encode_goal(self, goal: Goal) -> dict[str, torch.Tensor]:
+        """Goal -> latents (checked for the views the model needs)."""
+        if self.privileged and goal.state is None:
+            raise RequestError("this (privileged-state) model needs a goal state [7] (state.json / 'goal/state')")
+        return self.encode(goal.images, goal.state)
+
+    # -------------------------------------------------------------- sessions
+    def new_session(self, client: str = "") -> "PolicySession":
+        """A fresh per-connection session (own planner, generator, robot model and safety state)."""
+        n = next(self._ids)
+        return PolicySession(self, client or f"client-{n}", seed=self.cfg.seed + n)
+
+    def metadata(self) -> dict:
+        """What a client should send and what it gets back (sent on connect by the openpi server)."""
+        cfg = self.cfg
+        joint = cfg.action_space == "joint"
+        return {
+            "image_resolution": list(cfg.image_resolution),
+            "needs_wrist_camera": "wrist" in self.views,
+            "n_external_cameras": 1 if "side" in self.views else 0,
+            "needs_stereo_camera": False,
+            "needs_session_id": False,
+            "action_space": "joint_position" if joint else "eef_delta",
+            "action_dim": 8 if joint else 7,
+            "action_chunk": self.execute * cfg.substeps,
+            "control_hz": cfg.control_hz,
+            "plan_dt": cfg.plan_dt,
+            "side_image_key": cfg.side_key,
+            "wrist_image_key": cfg.wrist_key,
+            "goal_keys": ["goal/side_image", "goal/wrist_image"] + (["goal/state"] if self.privileged else []),
+            "has_goal": self.default_goal is not None,
+            "safety_filter": cfg.safety.enabled,
+            "model": self.name,
+            "views": list(self.views),
+            "server": "duetwm",
+        }
+
+
+class PolicySession:
+    """One client's planning state. Not thread-safe by design: one request at a time per session."""
+
+    def __init__(self, policy: Policy, client: str, seed: int):
+        self.policy = policy
+        self.cfg = policy.cfg
+        self.client = client
+        self.seed = seed
+        self.planner = policy.make_planner()
+        self.kin = policy.make_kinematics() if policy.make_kinematics is not None else None
+        self.filter = SafetyFilter(self.cfg.safety, self.kin)
+        self.generator = torch.Generator().manual_seed(seed)
+        self.goal = policy.default_goal
+        self.episode = 0
+        self.step = 0
+        self.stopped: str | None = None
+        self.prev_plan: torch.Tensor | None = None
+
+    def _log(self, decision: str, reason: str, **extra) -> None:
+        self.policy.log.write(client=self.client, episode=self.episode, step=self.step, decision=decision,
+                              reason=reason, **extra)
+
+    def reset(self, goal: Goal | None = None) -> dict:
+        """Start a new episode (optionally with a new goal); returns the reply message."""
+        if goal is not None:
+            self.goal = self.policy.encode_goal(goal)
+        self.episode += 1
+        self.step = 0
+        self.stopped = None
+        self.prev_plan = None
+        self.filter.reset()
+        self._log("reset", "new goal" if goal is not None else "same goal")
+        return {"status": "reset", "episode": self.episode, "has_goal": self.goal is not None}
+
+    # -------------------------------------------------------------- helpers
+    def _hold(self, q: np.ndarray | None, pose: np.ndarray, gripper: float) -> np.ndarray:
+        n = self.cfg.substeps
+        if self.cfg.action_space == "joint":
+            if q is None:
+                raise RequestError("joint action space needs 'joint_position' in the observation")
+            return np.tile(np.concatenate([q, [gripper]]), (n, 1))
+        return np.tile(np.concatenate([np.zeros(6), [gripper]]), (n, 1))
+
+    def _outputs(self, pose0: np.ndarray, targets: np.ndarray, joints: np.ndarray | None) -> np.ndarray:
+        grip = np.clip(targets[:, 6:7], 0.0, 1.0)
+        if self.cfg.action_space == "joint":
+            return np.concatenate([joints, grip], axis=1)  # [N, 8]
+        chain = np.concatenate([pose0[None], targets], axis=0)  # [N+1, 7]
+        deltas = G.actions_from_states(chain)  # [N, 7]
+        return np.concatenate([deltas[:, :6], grip], axis=1)  # [N, 7]
+
+    # -------------------------------------------------------------- inference
+    def infer(self, obs: Observation) -> PolicyStep:
+        """Plan, filter and return one action chunk for ``obs`` (see the module docstring)."""
+        cfg, sc = self.cfg, self.cfg.safety
+        t0 = time.perf_counter()
+        if self.goal is None:
+            raise RequestError("no goal: the server was started without --goal, send a 'reset' with goal images first")
+        if cfg.action_space == "joint" and obs.joints is None:
+            raise RequestError("joint action space needs 'joint_position' [7] in the observation")
+        if obs.pose is None and (obs.joints is None or self.kin is None):
+            raise RequestError("the observation needs 'cartesian_position' [6] (or joint positions and a robot model)")
+        gripper = float(np.clip(obs.gripper, 0.0, 1.0))
+        q = obs.joints
+        # Pose in the robot model's frame (IK targets) and the state the world model plans from.
+        kin_pose = self.kin.fk_state(q, gripper) if (self.kin is not None and q is not None) else None
+        state = np.concatenate([obs.pose, [gripper]]) if obs.pose is not None else kin_pose
+        pose0 = kin_pose if kin_pose is not None else state
+        info: dict[str, Any] = {"episode": self.episode, "step": self.step}
+
+        if self.stopped is not None:
+            hold = self._hold(q, pose0, gripper)
+            self._log("stop", "stopped", detail=self.stopped)
+            return PolicyStep(hold, "stopped", self.stopped, np.tile(pose0, (len(hold), 1)), np.zeros((0, 7)), info)
+
+        z = self.policy.encode(obs.images, state)
+        t_enc = time.perf_counter()
+        E, S = self.policy.execute, cfg.substeps
+        attempts = 1 + (sc.replan_attempts if sc.enabled else 0)
+        verdict = None
+        for attempt in range(attempts):
+            init_mean = None
+            if self.policy.plan_cfg.warm_start and self.prev_plan is not None and attempt == 0:
+                from duetwm.plan.cem import shift_plan
+
+                init_mean = shift_plan(self.prev_plan, E)
+            result = self.planner.plan(self.policy.model, z, torch.as_tensor(state, dtype=torch.float32),
+                                       self.goal, generator=self.generator, init_mean=init_mean)
+            plan = result.actions.detach().cpu().double().numpy()  # [H, 7]
+            executed = plan[:E]
+            targets = interpolate_plan(pose0, executed, S)  # [E*S, 7]
+            verdict = self.filter.check(pose0, targets, q, S, need_joints=cfg.action_space == "joint")
+            self._log("accept" if verdict.safe else "reject", verdict.reason, detail=verdict.detail, attempt=attempt,
+                      cost=result.cost, plan=executed.round(5).tolist())
+            if verdict.safe:
+                self.prev_plan = result.actions.detach().cpu()
+                break
+        info.update(cost=result.cost, attempts=attempt + 1, encode_ms=1000 * (t_enc - t0),
+                    plan_ms=1000 * (time.perf_counter() - t_enc))
+        try:
+            if verdict.safe:
+                self.filter.record(True)
+                return PolicyStep(self._outputs(pose0, targets, verdict.joints), "ok", "ok", targets, executed, info)
+            self.prev_plan = None
+            hold = self._hold(q, pose0, gripper)
+            hold_targets = np.tile(pose0, (len(hold), 1))
+            if self.filter.record(False):
+                self.stopped = (f"{sc.max_consecutive_unsafe} consecutive unsafe planning steps; last: "
+                                f"{verdict.reason}: {verdict.detail}")
+                self._log("stop", verdict.reason, detail=self.stopped)
+                return PolicyStep(hold, "stopped", self.stopped, hold_targets, np.zeros((0, 7)), info)
+            self._log("hold", verdict.reason, detail=verdict.detail,
+                      consecutive_unsafe=self.filter.consecutive_unsafe)
+            return PolicyStep(hold, "hold", f"{verdict.reason}: {verdict.detail}", hold_targets, np.zeros((0, 7)), info)
+        finally:
+            self.step += 1

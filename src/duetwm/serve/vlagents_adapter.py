@@ -1,0 +1,148 @@
+"""A VLAgents agent for the duetwm planner (optional extra: ``pip install duetwm[vlagents]``).
+
+VLAgents (PyPI ``vlagents``) serves an ``Agent`` over rpyc; its ``RemoteAgent`` client (and the
+Robot Control Stack evaluation loop) sends ``Obs`` with one arm's ``SingleObs`` (cameras
+``rgb_side`` / ``rgb_wrist``, ``xyzrpy`` pose, optional ``joints``, ``gripper``) and executes the
+returned chunk of ``SingleAct`` (``action`` + ``gripper``). :class:`DuetAgent` maps that onto the
+protocol-agnostic :class:`duetwm.serve.policy.PolicySession`, safety filter included.
+
+Conventions: VLAgents / RCS use ``gripper = 1`` for open and ``0`` for closed (the opposite of
+DROID and of duetwm, where 0 = open); the agent converts both ways. Actions (``action_mode``):
+``xyzrpy`` = absolute end-effector target pose per control step (RCS Cartesian control),
+``joints`` = joint position targets (needs ``joints`` in the observation).
+
+Security: VLAgents' transport is rpyc, and its client connects with ``allow_pickle=True``; rpyc
+exposes remote objects and pickle can run code. Use it on trusted networks only (loopback, a lab
+LAN, an SSH tunnel). :func:`serve_vlagents` at least binds to 127.0.0.1 by default and starts the
+rpyc server with pickling and public attributes off on the server side.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from typing import Any
+
+import numpy as np
+
+from duetwm.errors import DuetError
+
+try:
+    from vlagents import register_agent
+    from vlagents.policies.interface import Act, Agent, Obs
+except ImportError as e:  # pragma: no cover - exercised only without the extra
+    raise DuetError("the VLAgents adapter needs the optional extra: pip install 'duetwm[vlagents]' "
+                    f"(vlagents==0.3.0): {e}") from None
+
+from duetwm.serve.policy import Observation, Policy, RequestError, image_from, vector_from
+
+log = logging.getLogger("duetwm.serve")
+
+AGENT_NAME = "duetwm"
+
+
+class DuetAgent(Agent):
+    """VLAgents ``Agent`` running the duetwm planner + safety filter.
+
+    Args:
+        policy: a ready :class:`Policy` (programmatic use); or build one in :meth:`initialize` from
+            ``checkpoint`` + ``goal`` (what ``vlagents start-server duetwm --kwargs '{...}'`` passes).
+        checkpoint: run / checkpoint directory (used when ``policy`` is None).
+        goal: goal folder or ``[side, wrist]`` files (used when ``policy`` is None).
+        action_mode: ``xyzrpy`` (absolute eef targets) or ``joints``.
+        side_camera / wrist_camera: camera names in ``SingleObs.cameras``.
+        device: torch device when building from a checkpoint.
+    """
+
+    def __init__(self, policy: Policy | None = None, checkpoint: str | None = None,
+                 goal: str | list[str] | None = None, action_mode: str = "xyzrpy",
+                 side_camera: str = "rgb_side", wrist_camera: str = "rgb_wrist", device: str = "cpu",
+                 **kwargs: Any) -> None:
+        super().__init__(default_checkpoint_path=checkpoint or "", checkpoint_path=checkpoint,
+                         checkpoint_step=kwargs.pop("checkpoint_step", None))
+        if kwargs:
+            raise DuetError(f"DuetAgent got unknown argument(s) {sorted(kwargs)}")
+        if action_mode not in ("xyzrpy", "joints"):
+            raise DuetError(f"action_mode {action_mode!r}: must be 'xyzrpy' or 'joints'")
+        if policy is None and checkpoint is None:
+            raise DuetError("DuetAgent needs a policy or a checkpoint")
+        self.policy = policy
+        self._goal = goal
+        self._device = device
+        self.action_mode = action_mode
+        self.side_camera, self.wrist_camera = side_camera, wrist_camera
+        self.session = None
+        self._lock = threading.Lock()
+
+    def initialize(self) -> None:
+        """Heavy set-up (model, encoder, goal latents, robot model); VLAgents calls it in a thread."""
+        if self.policy is None:
+            from duetwm.serve.cli import build_policy
+
+            goal = [self._goal] if isinstance(self._goal, str) else self._goal
+            self.policy = build_policy(checkpoint=self.checkpoint_path, goal=goal, device=self._device)
+        want = "joint" if self.action_mode == "joints" else "eef"
+        if self.policy.cfg.action_space != want:
+            from dataclasses import replace
+
+            self.policy.cfg = replace(self.policy.cfg, action_space=want)
+        self.session = self.policy.new_session("vlagents")
+
+    def reset(self) -> None:
+        """New episode, same goal."""
+        with self._lock:
+            if self.session is None:
+                self.initialize()
+            self.session.reset()
+
+    def _observation(self, obs: Obs) -> tuple[str, Observation]:
+        robot, single = self._require_single_arm(obs)
+        cfg = self.policy.cfg
+        cams = {"side": self.side_camera, "wrist": self.wrist_camera}
+        images = {}
+        for v in self.policy.views:
+            if cams[v] not in single.cameras:
+                raise RequestError(f"observation lacks camera '{cams[v]}' ({v} view); has {sorted(single.cameras)}")
+            images[v] = image_from(cams[v], np.asarray(single.cameras[cams[v]]), cfg)
+        if single.xyzrpy is None and single.joints is None:
+            raise RequestError("observation needs 'xyzrpy' (end-effector pose) or 'joints'")
+        pose = None if single.xyzrpy is None else vector_from("xyzrpy", single.xyzrpy, 6)
+        joints = None if single.joints is None else vector_from("joints", single.joints, 7)
+        open_ = 1.0 if single.gripper is None else float(vector_from("gripper", single.gripper, 1)[0])
+        return robot, Observation(images, joints, 1.0 - open_, pose)  # VLAgents 1 = open -> duetwm 0 = open
+
+    def act(self, obs: Obs) -> Act:
+        """One planning step -> a chunk of ``N`` control-step actions."""
+        super().act(obs)  # step counter, instruction, image payload decoding (shared memory / JPEG)
+        with self._lock:
+            if self.session is None:
+                self.initialize()
+            robot, o = self._observation(obs)
+            step = self.session.infer(o)
+        grippers = 1.0 - np.clip(step.targets[:, 6], 0.0, 1.0)  # back to VLAgents' 1 = open
+        if self.action_mode == "joints":
+            actions = step.actions[:, :7]
+        else:
+            actions = step.targets[:, :6]  # absolute xyzrpy targets (hold = current pose)
+        info = {"status": step.status, "reason": step.reason}
+        infos = [dict(info) for _ in range(len(actions))]
+        return self._chunk_act(robot, actions, grippers=grippers, infos=infos, done=step.status == "stopped")
+
+
+register_agent(AGENT_NAME, DuetAgent)
+
+
+def serve_vlagents(agent: DuetAgent, host: str = "127.0.0.1", port: int = 8080):
+    """An rpyc server for ``agent`` the VLAgents ``RemoteAgent`` can talk to; call ``.start()`` (blocking).
+
+    Returns the ``rpyc.ThreadedServer`` (``.port`` is the bound port, ``.close()`` stops it).
+    The server side refuses pickled payloads and public attribute access; the VLAgents protocol
+    itself only passes JSON strings.
+    """
+    import rpyc
+    from vlagents.server import AgentService
+
+    service = AgentService(agent, AGENT_NAME)
+    return rpyc.ThreadedServer(service, hostname=host, port=port,
+                               protocol_config={"allow_pickle": False, "allow_public_attrs": False,
+                                                "allow_setattr": False, "allow_delattr": False})

@@ -1,0 +1,113 @@
+"""From datasets to model inputs: clip datasets for training / validation, cached features, collation.
+
+A training item is the data package's clip (``duetwm.data.ClipDataset``): images of both views, states,
+actions, the episode id and rows. With a feature cache the clip is built with ``load_images=False`` and
+its frames' encoder features are read from the cache instead (``CachedClips``), so the model sees the same
+raw features either way and ``model.latents`` maps both into model space.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset, default_collate
+
+from duetwm.errors import ConfigError
+
+
+def parse_source(spec):
+    """``"FORMAT:ROOT"`` (the CLI's ``--data``) or a ``SourceConfig`` -> ``SourceConfig``."""
+    from duetwm.data.config import FORMATS, SourceConfig
+
+    if isinstance(spec, SourceConfig):
+        return spec
+    if not isinstance(spec, str) or ":" not in spec:
+        raise ConfigError(f"--data {spec!r}: expected FORMAT:ROOT with FORMAT one of {list(FORMATS)}")
+    fmt, root = spec.split(":", 1)
+    if fmt not in FORMATS:
+        raise ConfigError(f"--data {spec!r}: unknown format {fmt!r} (known: {list(FORMATS)})")
+    if not root:
+        raise ConfigError(f"--data {spec!r}: empty dataset root")
+    return SourceConfig(format=fmt, root=root)
+
+
+def apply_sources(cfg, sources):
+    """A copy of ``cfg`` whose ``data.sources`` are ``sources`` (``FORMAT:ROOT`` strings or SourceConfigs)."""
+    parsed = [parse_source(s) for s in sources]
+    if not parsed:
+        raise ConfigError("no data sources given")
+    return dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, sources=parsed))
+
+
+class CachedClips(Dataset):
+    """A ``load_images=False`` clip dataset whose items get ``"feats": {view: [T, P, D]}`` from a cache."""
+
+    def __init__(self, clips: Dataset, cache, views=("side", "wrist")):
+        self.clips, self.cache, self.views = clips, cache, tuple(views)
+
+    def __len__(self) -> int:
+        return len(self.clips)
+
+    def __getitem__(self, i: int) -> dict:
+        item = dict(self.clips[i])
+        item["feats"] = self.cache.features(item["episode_id"], np.asarray(item["rows"]), self.views)
+        return item
+
+
+def collate_clips(items: list[dict]) -> dict:
+    """Stack clip items into a batch (``episode_id`` becomes a list of strings)."""
+    return default_collate(items)
+
+
+def clip_features(batch: dict, encoder, views, device: torch.device):
+    """``(feats {view: [B, T, P, D]} float32, states [B, T, 7], actions [B, T-1, 7])`` on ``device``.
+
+    Cached features are upcast from the cache dtype; otherwise ``encoder`` encodes the batch's images
+    ``[B, T, 3, S, S]`` of each view (under ``inference_mode``, frozen).
+    """
+    states = torch.as_tensor(batch["states"]).to(device, torch.float32, non_blocking=True)
+    actions = torch.as_tensor(batch["actions"]).to(device, torch.float32, non_blocking=True)
+    feats = {}
+    for v in views:
+        if "feats" in batch:
+            feats[v] = batch["feats"][v].to(device, non_blocking=True).float()
+        else:
+            if encoder is None:
+                raise ConfigError("clips carry no images and no cached features: build the dataset with "
+                                  "load_images=True or pass a feature cache")
+            images = torch.as_tensor(batch[v])  # [B, T, 3, S, S] uint8
+            B, T = images.shape[:2]
+            z = encoder.encode(images.flatten(0, 1))  # [B*T, P, D]
+            feats[v] = z.view(B, T, *z.shape[1:]).clone()  # clone: leave inference mode for autograd
+    return feats, states, actions
+
+
+def val_indices(val_ds, n: int, seed: int) -> list[int]:
+    """A fixed, seeded choice of ``n`` held-out clips (the same at every validation and on every rank)."""
+    if val_ds is None or len(val_ds) == 0 or n == 0:
+        return []
+    order = np.random.default_rng([seed, 7]).permutation(len(val_ds))
+    return sorted(order[:n].tolist())
+
+
+def build_clip_datasets(cfg, image_size: int, load_images: bool = True):
+    """``(train_ds, val_ds, weights)``: clips of the training episodes and of the held-out ones.
+
+    ``weights`` are per-clip sampling weights of the source mixture (``None``: uniform).
+    """
+    from duetwm.data import ClipDataset
+
+    full = ClipDataset(cfg.data.sources, frames=cfg.data.frames, fps=cfg.data.fps, image_size=image_size,
+                       resize=cfg.data.resize, seed=cfg.data.seed, load_images=load_images)
+    train, val = full.split(cfg.data.val_fraction)
+    return train, val, getattr(train, "weights", None)
+
+
+def build_frame_reader(cfg, image_size: int):
+    """Frames for the feature cache: ``usable_frames()`` and ``frames(episode_index, rows)``."""
+    from duetwm.data import ClipDataset
+
+    return ClipDataset(cfg.data.sources, frames=cfg.data.frames, fps=cfg.data.fps, image_size=image_size,
+                       resize=cfg.data.resize, seed=cfg.data.seed, load_images=True)

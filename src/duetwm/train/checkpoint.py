@@ -1,0 +1,209 @@
+"""Checkpoints: atomic, resumable, loadable for planning with one call.
+
+Layout of a run directory::
+
+    RUN_DIR/config.yaml, metrics.jsonl, summary.json, tb/        (logs, written by rank 0)
+    RUN_DIR/checkpoints/step_00005000/
+        model.safetensors   trainable world-model weights (the frozen encoder is not stored)
+        state.pt            optimiser, LR scheduler, RNG states of every rank, data-sampler state, counters
+        config.yaml         the full experiment config: the checkpoint rebuilds its model on its own
+        meta.json           step, encoder fingerprint / dim / patch grid; written last
+
+A checkpoint is written into ``.step_XXXXXXXX.tmp/`` and renamed into place with ``os.replace``, so a
+kill during a save leaves the previous checkpoints untouched and the half-written one invisible.
+Only directories named ``step_*`` that contain ``meta.json`` count as checkpoints.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import re
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import yaml
+
+from duetwm.errors import CheckpointError, DuetError
+
+CKPT_SUBDIR = "checkpoints"
+_STEP_RE = re.compile(r"^step_(\d{8})$")
+
+
+def _fsync_file(path: Path) -> None:
+    with open(path, "rb") as f:
+        os.fsync(f.fileno())
+
+
+def _torch_save(obj: Any, path: Path) -> None:
+    """``torch.save`` (a module-level seam so tests can simulate a crash in the middle of a save)."""
+    torch.save(obj, path)
+
+
+def write_json_atomic(path: Path, obj: Any) -> None:
+    """Write ``obj`` as JSON to ``path`` through ``path.tmp`` + ``os.replace``."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n")
+    os.replace(tmp, path)
+
+
+# ---------------------------------------------------------------------------------------------- RNG
+def capture_rng() -> dict:
+    """Python, numpy (global) and torch (CPU and every CUDA device) generator states."""
+    name, keys, pos, has_gauss, gauss = np.random.get_state()
+    state = {
+        "python": random.getstate(),
+        "numpy": (name, torch.from_numpy(keys.astype(np.int64)), int(pos), int(has_gauss), float(gauss)),
+        "torch": torch.get_rng_state(),
+    }
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def restore_rng(state: dict) -> None:
+    """Inverse of :func:`capture_rng`."""
+    random.setstate(state["python"])
+    name, keys, pos, has_gauss, gauss = state["numpy"]
+    np.random.set_state((name, keys.numpy().astype(np.uint32), pos, has_gauss, gauss))
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+# -------------------------------------------------------------------------------------- save / find
+def trainable_state_dict(model: torch.nn.Module) -> dict[str, torch.Tensor]:
+    """The world model's weights without any frozen encoder attached to it (``encoder.*``)."""
+    return {k: v.detach().to("cpu").clone().contiguous() for k, v in model.state_dict().items()
+            if not k.startswith("encoder.")}
+
+
+def save_checkpoint(run_dir: str | Path, step: int, *, model_state: dict[str, torch.Tensor], state: dict,
+                    config_yaml: str, meta: dict, keep_last: int = 3) -> Path:
+    """Write checkpoint ``step`` atomically, then delete all but the newest ``keep_last``."""
+    from safetensors.torch import save_file
+
+    ckpt_root = Path(run_dir) / CKPT_SUBDIR
+    ckpt_root.mkdir(parents=True, exist_ok=True)
+    name = f"step_{step:08d}"
+    final, tmp = ckpt_root / name, ckpt_root / f".{name}.tmp"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    save_file(model_state, str(tmp / "model.safetensors"), metadata={"step": str(step)})
+    _torch_save(state, tmp / "state.pt")
+    (tmp / "config.yaml").write_text(config_yaml)
+    (tmp / "meta.json").write_text(json.dumps({"step": step, **meta}, indent=2) + "\n")
+    for f in ("model.safetensors", "state.pt", "config.yaml", "meta.json"):
+        _fsync_file(tmp / f)
+    if final.exists():  # re-saving a step (e.g. after a resume): swap, then drop the old one
+        old = ckpt_root / f".{name}.old"
+        if old.exists():
+            shutil.rmtree(old)
+        os.replace(final, old)
+        os.replace(tmp, final)
+        shutil.rmtree(old)
+    else:
+        os.replace(tmp, final)
+    for stale in list_checkpoints(run_dir)[:-keep_last]:
+        shutil.rmtree(stale, ignore_errors=True)
+    return final
+
+
+def list_checkpoints(run_dir: str | Path) -> list[Path]:
+    """Complete checkpoints of a run, oldest first."""
+    root = Path(run_dir) / CKPT_SUBDIR
+    if not root.is_dir():
+        return []
+    found = [p for p in root.iterdir() if p.is_dir() and _STEP_RE.match(p.name) and (p / "meta.json").is_file()]
+    return sorted(found, key=lambda p: int(_STEP_RE.match(p.name).group(1)))
+
+
+def latest_checkpoint(run_dir: str | Path) -> Path | None:
+    ckpts = list_checkpoints(run_dir)
+    return ckpts[-1] if ckpts else None
+
+
+def resolve_checkpoint(path: str | Path) -> Path:
+    """A checkpoint directory, given itself or a run directory (its newest checkpoint)."""
+    p = Path(path)
+    if (p / "meta.json").is_file() and (p / "model.safetensors").is_file():
+        return p
+    if p.is_dir():
+        latest = latest_checkpoint(p)
+        if latest is not None:
+            return latest
+        raise CheckpointError(f"{p}: no complete checkpoint (expected {p / CKPT_SUBDIR}/step_*/meta.json)")
+    raise CheckpointError(f"{p}: no such run directory or checkpoint")
+
+
+def read_checkpoint(path: str | Path, *, with_state: bool = True, device: str | torch.device = "cpu") -> dict:
+    """Load a checkpoint's parts: ``{"dir", "meta", "config" (Config), "model" (tensors), "state"}``."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    from duetwm.config import load_config
+
+    ckpt = resolve_checkpoint(path)
+    try:
+        meta = json.loads((ckpt / "meta.json").read_text())
+        cfg_dict = yaml.safe_load((ckpt / "config.yaml").read_text())
+    except (OSError, ValueError, yaml.YAMLError) as e:
+        raise CheckpointError(f"{ckpt}: unreadable meta.json/config.yaml: {e}") from None
+    try:
+        cfg = load_config(cfg_dict)
+    except DuetError as e:
+        raise CheckpointError(f"{ckpt}/config.yaml does not load with this version of duetwm: {e}") from None
+    try:
+        weights = load_file(str(ckpt / "model.safetensors"), device=str(device))
+    except (SafetensorError, OSError, RuntimeError) as e:
+        raise CheckpointError(f"{ckpt}/model.safetensors is corrupt or unreadable: {e}") from None
+    out = {"dir": ckpt, "meta": meta, "config": cfg, "model": weights, "state": None}
+    if with_state:
+        try:
+            out["state"] = torch.load(ckpt / "state.pt", map_location="cpu", weights_only=True)
+        except Exception as e:  # torch raises many types for truncated/corrupt pickles
+            raise CheckpointError(f"{ckpt}/state.pt is corrupt or unreadable: {e}") from None
+    return out
+
+
+def load_model_weights(model: torch.nn.Module, weights: dict[str, torch.Tensor], where: str | Path) -> None:
+    """``load_state_dict`` that allows only a frozen encoder's keys to be absent, naming any other mismatch."""
+    missing, unexpected = model.load_state_dict(weights, strict=False)
+    missing = [k for k in missing if not k.startswith("encoder.")]
+    if missing or unexpected:
+        raise CheckpointError(f"{where}: weights do not match the model built from its config "
+                              f"(missing {missing[:5]}, unexpected {list(unexpected)[:5]})")
+
+
+# --------------------------------------------------------------------------------------- planning
+def load_world_model(run_dir_or_checkpoint: str | Path, device: str | torch.device = "cpu",
+                     with_encoder: bool = True):
+    """Rebuild a trained world model from its run directory (newest checkpoint) or a checkpoint directory.
+
+    Returns ``(model, cfg)``: the model in ``eval()`` mode on ``device`` and the experiment config that
+    travelled inside the checkpoint. With ``with_encoder`` the frozen encoder named by the config is
+    built too (``model.encode(images)`` then works) and must have the fingerprint the model was trained
+    with, else :class:`CheckpointError`.
+    """
+    from duetwm.encoders import build_encoder
+    from duetwm.models import build_world_model
+
+    ck = read_checkpoint(run_dir_or_checkpoint, with_state=False, device="cpu")
+    cfg, meta = ck["config"], ck["meta"]
+    encoder = None
+    if with_encoder:
+        encoder = build_encoder(cfg.encoder, device=device)
+        if encoder.fingerprint() != meta["encoder_fingerprint"]:
+            raise CheckpointError(f"{ck['dir']}: the encoder built from its config has fingerprint "
+                                  f"{encoder.fingerprint()!r}, the model was trained on {meta['encoder_fingerprint']!r}")
+    model = build_world_model(cfg.model, enc_dim=int(meta["enc_dim"]), patch_grid=tuple(meta["patch_grid"]),
+                              encoder=encoder)
+    load_model_weights(model, ck["model"], ck["dir"] / "model.safetensors")
+    model.to(device).eval()
+    return model, cfg

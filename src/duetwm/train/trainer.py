@@ -1,0 +1,399 @@
+"""Training loop of the world models, readable top to bottom.
+
+``train(cfg, out_dir)`` runs on one CPU, one GPU, or N processes under ``torchrun`` (DDP):
+
+1. distributed setup, seeds, datasets (train / held-out episodes), frozen encoder or feature cache;
+2. world model, AdamW with the model's parameter groups (no decay on norms and biases), LR schedule;
+3. optional resume from the newest checkpoint of ``out_dir``;
+4. the loop: ``grad_accum`` micro-batches per step (bf16 autocast on CUDA), gradient clipping, a skipped
+   update on a non-finite loss, logging (tqdm, TensorBoard, ``metrics.jsonl``), validation, checkpoints;
+5. ``summary.json`` with losses, validation metrics, throughput and FLOPs.
+
+Only rank 0 writes files. Every rank follows the same deterministic sequence of collectives.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import random
+import resource
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from torch.utils.data import DataLoader
+from tqdm.auto import tqdm
+
+from duetwm.errors import CheckpointError, DuetError
+from duetwm.train import dist
+from duetwm.train.batches import CachedClips, build_clip_datasets, clip_features, collate_clips, val_indices
+from duetwm.train.checkpoint import (capture_rng, latest_checkpoint, load_model_weights, read_checkpoint,
+                                     restore_rng, save_checkpoint, trainable_state_dict, write_json_atomic)
+from duetwm.train.sampler import StepBatchSampler
+from duetwm.train.schedule import Schedule
+
+PAPER_TRAIN_FLOPS = 5e20  # DUET-DINO, 120k steps at batch 256 (paper, Sec. "Implementation and Training Details")
+
+
+class NonFiniteLossError(DuetError):
+    """Too many consecutive non-finite losses; the run stopped, its last good checkpoint is kept."""
+
+
+class LossModule(nn.Module):
+    """``forward(feats, states, actions) -> (total, terms)``: what DDP wraps, so gradients sync on backward."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, feats: dict[str, torch.Tensor], states: torch.Tensor, actions: torch.Tensor):
+        z = self.model.latents(feats)  # {view: [B, T, P, D]} in model space
+        return self.model.loss(z, states, actions)
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def autocast_context(amp: str, device: torch.device):
+    """bf16 autocast for ``amp='bf16'``, or ``'auto'`` on CUDA; otherwise a no-op."""
+    if amp == "bf16" or (amp == "auto" and device.type == "cuda"):
+        return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
+    return contextlib.nullcontext()
+
+
+def peak_memory_gb(device: torch.device) -> dict[str, float]:
+    """Peak GPU memory allocated by torch (CUDA) and the process's peak resident set size."""
+    out = {"mem/peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20}
+    if device.type == "cuda":
+        out["mem/peak_gpu_gb"] = torch.cuda.max_memory_allocated(device) / 2**30
+    return out
+
+
+def model_flops_per_clip(model: nn.Module, frames: int) -> int:
+    """Forward FLOPs of the training loss on one clip (teacher forcing over the clip + K AR steps)."""
+    return int(model.flops_per_clip(frames))
+
+
+def encoder_flops_per_image(encoder) -> int:
+    """Forward FLOPs of one image through the frozen encoder, counted by ``FlopCounterMode``."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    img = torch.zeros(1, 3, encoder.image_size, encoder.image_size, dtype=torch.uint8)
+    with FlopCounterMode(display=False) as counter:
+        encoder.encode(img)
+    return int(counter.get_total_flops())
+
+
+class RunLogger:
+    """Rank-0 logging: TensorBoard scalars plus the same values as JSON lines in ``metrics.jsonl``."""
+
+    def __init__(self, run_dir: Path, enabled: bool):
+        self.enabled = enabled
+        self.tb = None
+        if enabled:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.tb = SummaryWriter(log_dir=str(run_dir / "tb"))
+            self.jsonl = open(run_dir / "metrics.jsonl", "a")
+
+    def log(self, kind: str, step: int, values: dict[str, float]) -> None:
+        if not self.enabled:
+            return
+        for k, v in values.items():
+            self.tb.add_scalar(f"{kind}/{k}", v, step)
+        self.jsonl.write(json.dumps({"kind": kind, "step": step, **values}) + "\n")
+        self.jsonl.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            self.tb.close()
+            self.jsonl.close()
+
+
+@torch.no_grad()
+def validate(model: nn.Module, val_ds, indices: list[int], *, encoder, env: dist.DistEnv, micro_batch: int,
+             rollout_steps: int, amp: str) -> dict[str, float]:
+    """Loss terms and per-view L1 of ``rollout_steps``-step open-loop rollouts on held-out clips.
+
+    ``indices`` are split over ranks (``indices[rank::world]``); sums are all-reduced so every rank returns
+    the same means over all of them.
+    """
+    model.eval()
+    mine = indices[env.rank::env.world_size]
+    keys = [f"{v}/{t}" for v in model.views for t in ("tf", "ar")] + [f"{v}/rollout_l1" for v in model.views]
+    sums = torch.zeros(len(keys) + 2, dtype=torch.float64)  # terms..., total, count
+    for start in range(0, len(mine), micro_batch):
+        batch = collate_clips([val_ds[i] for i in mine[start:start + micro_batch]])
+        feats, states, actions = clip_features(batch, encoder, model.views, env.device)
+        B = states.shape[0]
+        with autocast_context(amp, env.device):
+            z = model.latents(feats)  # {view: [B, T, P, D]}
+            total, terms = model.loss(z, states, actions)
+            z0 = {v: z[v][:, 0] for v in model.views}  # [B, P, D]
+            pred = model.rollout(z0, states[:, 0], actions[:, :rollout_steps])  # {view: [B, K, P, D]}
+        vals = [float(terms[k]) for k in keys[:2 * len(model.views)]]
+        vals += [float((pred[v].float() - z[v][:, 1:rollout_steps + 1].float()).abs().mean()) for v in model.views]
+        sums += torch.tensor([x * B for x in vals] + [float(total) * B, B], dtype=torch.float64)
+    dist.all_reduce_sum(sums, env)
+    model.train()
+    count = max(float(sums[-1]), 1.0)
+    out = {k: float(s) / count for k, s in zip(keys, sums[:-2])}
+    out["loss"] = float(sums[-2]) / count
+    out["clips"] = int(sums[-1])
+    return out
+
+
+def train(cfg, out_dir: str | Path, *, sources=None, cache_dir: str | Path | None = None,
+          max_steps: int | None = None, resume: bool = False, device: str | None = None,
+          progress: bool = True) -> dict:
+    """Train ``cfg``'s world model; write checkpoints and logs to ``out_dir``; return the summary dict.
+
+    Args:
+        cfg: the experiment :class:`duetwm.config.Config`.
+        out_dir: run directory (config, ``metrics.jsonl``, ``tb/``, ``checkpoints/``, ``summary.json``).
+        sources: optional list of ``duetwm.data.config.SourceConfig`` (or ``"FORMAT:ROOT"`` strings)
+            replacing ``cfg.data.sources``.
+        cache_dir: a feature cache written by ``duet encode`` for this encoder; frames are then read
+            from it instead of being encoded on the fly (the encoder is only built to check it).
+        max_steps: stop after this many optimiser steps (in total, counting resumed ones); the LR
+            schedule still follows ``cfg.train.steps``.
+        resume: continue from the newest checkpoint in ``out_dir`` (exactly: same data, RNG, optimiser).
+        device: ``None``/``auto`` (CUDA if available), ``cpu``, ``cuda``, ``cuda:1``...
+        progress: show a tqdm progress bar on rank 0.
+    """
+    from duetwm.config import Config
+    from duetwm.train.batches import apply_sources
+
+    if not isinstance(cfg, Config):
+        raise TypeError(f"train() needs a duetwm.config.Config, got {type(cfg).__name__}")
+    if sources is not None:
+        cfg = apply_sources(cfg, sources)
+    env = dist.setup(device)
+    try:
+        return _train(cfg, Path(out_dir), env, cache_dir=cache_dir, max_steps=max_steps, resume=resume,
+                      progress=progress)
+    finally:
+        dist.teardown(env)
+
+
+def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resume, progress) -> dict:
+    from duetwm.encoders import build_encoder
+    from duetwm.models import build_world_model
+    from duetwm.train.cache import FeatureCache
+
+    tcfg = cfg.train
+    last_step = tcfg.steps if max_steps is None else min(max_steps, tcfg.steps)
+    world, accum = env.world_size, tcfg.grad_accum
+    if tcfg.batch_size % (accum * world) != 0:
+        raise DuetError(f"config field 'train.batch_size' = {tcfg.batch_size}: must be divisible by "
+                        f"train.grad_accum ({accum}) x number of processes ({world})")
+    micro_batch = tcfg.batch_size // (accum * world)
+    if env.is_main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    seed_everything(tcfg.seed)
+
+    # --- frozen encoder (or the cache of its features) ---------------------------------------------
+    encoder = build_encoder(cfg.encoder, device=env.device)
+    enc_info = {"encoder_fingerprint": encoder.fingerprint(), "enc_dim": int(encoder.dim),
+                "patch_grid": list(encoder.patch_grid), "image_size": int(encoder.image_size)}
+    enc_flops_per_image = encoder_flops_per_image(encoder)
+    cache = None
+    if cache_dir is not None:
+        cache = FeatureCache(cache_dir)
+        cache.check_matches(encoder, cfg.data.resize)
+        del encoder  # features come from the cache; free the backbone's memory
+        encoder = None
+        if env.device.type == "cuda":
+            torch.cuda.empty_cache()
+
+    # --- data: clips of the training episodes and of the held-out ones -----------------------------
+    train_ds, val_ds, weights = build_clip_datasets(cfg, image_size=enc_info["image_size"],
+                                                    load_images=cache is None)
+    if cache is not None:
+        train_ds = CachedClips(train_ds, cache, cfg.model.views)
+        val_ds = CachedClips(val_ds, cache, cfg.model.views) if val_ds is not None else None
+    val_idx = val_indices(val_ds, tcfg.val_clips, tcfg.seed)
+    K_val = min(tcfg.val_rollout_steps or cfg.data.frames - 1, cfg.data.frames - 1)
+
+    # --- model, optimiser, schedule --------------------------------------------------------------------
+    torch.manual_seed(tcfg.seed)
+    model = build_world_model(cfg.model, enc_dim=enc_info["enc_dim"], patch_grid=tuple(enc_info["patch_grid"]))
+    model.to(env.device).train()
+    optimizer = model.configure_optimizer(weight_decay=tcfg.weight_decay, lr=tcfg.lr, betas=tuple(tcfg.betas))
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, Schedule.from_config(tcfg))
+    params = [p for p in model.parameters() if p.requires_grad]
+    n_params = sum(p.numel() for p in params)
+
+    # FLOPs: forward + backward of the world model ~ 3x its forward; the encoder runs forward only,
+    # and only when features are not cached.
+    model_flops_step = 3 * model_flops_per_clip(model, cfg.data.frames) * tcfg.batch_size
+    enc_flops_step = 0 if cache is not None else enc_flops_per_image * len(model.views) * cfg.data.frames * tcfg.batch_size
+    flops_step = model_flops_step + enc_flops_step
+
+    # --- resume ------------------------------------------------------------------------------------------
+    start_step, flops_done, nonfinite_total, resumed_from = 0, 0.0, 0, None
+    sampler = StepBatchSampler(len(train_ds), tcfg.batch_size, accum, rank=env.rank, world_size=world,
+                               seed=cfg.data.seed, weights=weights)
+    if resume:
+        ckpt = latest_checkpoint(run_dir)
+        if ckpt is not None:
+            ck = read_checkpoint(ckpt, with_state=True, device="cpu")
+            if ck["meta"].get("encoder_fingerprint") != enc_info["encoder_fingerprint"]:
+                raise CheckpointError(f"cannot resume from {ckpt}: trained with encoder "
+                                      f"{ck['meta'].get('encoder_fingerprint')!r}, the config gives "
+                                      f"{enc_info['encoder_fingerprint']!r}")
+            load_model_weights(model, ck["model"], ckpt / "model.safetensors")
+            state = ck["state"]
+            optimizer.load_state_dict(state["optimizer"])
+            scheduler.load_state_dict(state["scheduler"])
+            sampler.check_state(state["sampler"])
+            rngs = state["rng"]
+            restore_rng(rngs[env.rank] if len(rngs) == world else rngs[0])
+            start_step, flops_done = int(state["step"]), float(state["flops_done"])
+            nonfinite_total, resumed_from = int(state["nonfinite_total"]), str(ckpt)
+    sampler.start_step = start_step
+
+    ddp_model: nn.Module = LossModule(model)
+    if env.distributed:
+        from torch.nn.parallel import DistributedDataParallel as DDP
+
+        ddp_model = DDP(ddp_model, device_ids=[env.device.index] if env.device.type == "cuda" else None)
+    loader = DataLoader(train_ds, batch_sampler=sampler, num_workers=cfg.data.num_workers,
+                        collate_fn=collate_clips, pin_memory=env.device.type == "cuda",
+                        persistent_workers=cfg.data.num_workers > 0)
+
+    # --- logging --------------------------------------------------------------------------------------
+    logger = RunLogger(run_dir, enabled=env.is_main)
+    if env.is_main:
+        (run_dir / "config.yaml").write_text(cfg.to_yaml())
+        if env.device.type == "cuda":
+            torch.cuda.reset_peak_memory_stats(env.device)
+    describe = (f"{n_params / 1e6:.2f}M trainable parameters, {world} process(es), global batch "
+                f"{tcfg.batch_size} = {world} x {accum} x {micro_batch}, {flops_step:.3g} FLOPs/step "
+                f"({'cached features' if cache is not None else 'encoding on the fly'})")
+    if env.is_main and progress:
+        tqdm.write(f"duet train: {describe}")
+
+    def save(step: int) -> Path | None:
+        rngs = dist.all_gather_objects(capture_rng(), env)  # collective: every rank calls it
+        path = None
+        if env.is_main:
+            state = {"step": step, "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+                     "rng": rngs, "sampler": sampler.state_dict(step), "flops_done": flops_done,
+                     "nonfinite_total": nonfinite_total}
+            path = save_checkpoint(run_dir, step, model_state=trainable_state_dict(model), state=state,
+                                   config_yaml=cfg.to_yaml(), meta={**enc_info, "world_size": world},
+                                   keep_last=tcfg.keep_last)
+        dist.barrier(env)
+        return path
+
+    # --- the loop -----------------------------------------------------------------------------------
+    term_keys = [f"{v}/{t}" for v in model.views for t in ("tf", "ar")]
+    window = torch.zeros(len(term_keys) + 2, dtype=torch.float64)  # terms..., total, grad_norm
+    window_steps, window_all, window_t0 = 0, 0, time.perf_counter()
+    consecutive_nonfinite, last_train, last_val = 0, {}, {}
+    t_start = time.perf_counter()
+    data_iter = iter(loader)
+    bar = tqdm(total=last_step, initial=start_step, desc="train", unit="step", dynamic_ncols=True,
+               disable=not (env.is_main and progress))
+    step = start_step
+    try:
+        while step < last_step:
+            # forward/backward over grad_accum micro-batches; DDP syncs gradients on the last one
+            micro_terms = torch.zeros(len(term_keys) + 1, dtype=torch.float64)
+            for micro in range(accum):
+                batch = next(data_iter)
+                feats, states, actions = clip_features(batch, encoder, model.views, env.device)
+                sync = micro == accum - 1 or not env.distributed
+                with (contextlib.nullcontext() if sync else ddp_model.no_sync()):
+                    with autocast_context(tcfg.amp, env.device):
+                        total, terms = ddp_model(feats, states, actions)
+                    (total / accum).backward()
+                micro_terms += torch.tensor([float(terms[k]) for k in term_keys] + [float(total.detach())],
+                                            dtype=torch.float64) / accum
+            max_norm = tcfg.grad_clip if tcfg.grad_clip > 0 else float("inf")
+            grad_norm = float(torch.nn.utils.clip_grad_norm_(params, max_norm))
+            # every rank takes the same decision: skip if any rank saw a non-finite loss or gradient
+            bad = torch.tensor([0.0 if math.isfinite(float(micro_terms[-1])) and math.isfinite(grad_norm) else 1.0])
+            dist.all_reduce_sum(bad, env)
+            lr = scheduler.get_last_lr()[0]
+            if bad.item() > 0:
+                optimizer.zero_grad(set_to_none=True)
+                consecutive_nonfinite += 1
+                nonfinite_total += 1
+                logger.log("nonfinite", step + 1, {"loss": float(micro_terms[-1]), "grad_norm": grad_norm,
+                                                   "consecutive": consecutive_nonfinite})
+                if env.is_main:
+                    tqdm.write(f"duet train: step {step + 1}: non-finite loss/gradient "
+                               f"(loss {float(micro_terms[-1])}, grad norm {grad_norm}); update skipped "
+                               f"({consecutive_nonfinite}/{tcfg.max_nonfinite} in a row)")
+                if consecutive_nonfinite >= tcfg.max_nonfinite:
+                    good = latest_checkpoint(run_dir)
+                    raise NonFiniteLossError(
+                        f"{consecutive_nonfinite} consecutive non-finite losses (train.max_nonfinite="
+                        f"{tcfg.max_nonfinite}) at step {step + 1}; stopped. Last good checkpoint: "
+                        f"{good if good is not None else 'none yet'} (lower train.lr, check the data, "
+                        f"or resume with --resume)")
+            else:
+                optimizer.step()
+                optimizer.zero_grad(set_to_none=True)
+                consecutive_nonfinite = 0
+                window += torch.cat([micro_terms, torch.tensor([grad_norm], dtype=torch.float64)])
+                window_steps += 1
+            scheduler.step()
+            step += 1
+            window_all += 1
+            flops_done += flops_step
+            bar.update(1)
+
+            if step % tcfg.log_every == 0 or step == last_step:
+                dist.all_reduce_sum(window, env)  # window is per-rank; average over ranks and steps
+                n = max(window_steps * world, 1)
+                elapsed = time.perf_counter() - window_t0
+                last_train = {f"loss/{k}": float(window[i]) / n for i, k in enumerate(term_keys)}
+                last_train.update({"loss/total": float(window[-2]) / n, "grad_norm": float(window[-1]) / n,
+                                   "lr": lr, "clips_per_s": window_all * tcfg.batch_size / max(elapsed, 1e-9),
+                                   "flops/step": flops_step, "flops/total": flops_done,
+                                   "nonfinite_total": nonfinite_total, **peak_memory_gb(env.device)})
+                if window_steps == 0:
+                    for k in [k for k in last_train if k.startswith("loss/")] + ["grad_norm"]:
+                        last_train[k] = float("nan")
+                logger.log("train", step, last_train)
+                bar.set_postfix(loss=f"{last_train['loss/total']:.4f}", lr=f"{lr:.2e}")
+                window.zero_()
+                window_steps, window_all, window_t0 = 0, 0, time.perf_counter()
+            if val_idx and (step % tcfg.val_every == 0 or step == last_step):
+                last_val = validate(model, val_ds, val_idx, encoder=encoder, env=env, micro_batch=micro_batch,
+                                    rollout_steps=K_val, amp=tcfg.amp)
+                logger.log("val", step, last_val)
+            if step % tcfg.ckpt_every == 0 or step == last_step:
+                save(step)
+    finally:
+        bar.close()
+        logger.close()
+
+    wall = time.perf_counter() - t_start
+    summary = {
+        "name": cfg.name, "run_dir": str(run_dir), "variant": cfg.model.variant, "views": list(model.views),
+        "steps": step, "start_step": start_step, "total_steps": tcfg.steps, "resumed_from": resumed_from,
+        "world_size": world, "global_batch": tcfg.batch_size, "grad_accum": accum, "micro_batch": micro_batch,
+        "device": str(env.device), "cache": str(cache_dir) if cache_dir is not None else None,
+        "params_trainable": n_params, "train_clips": len(train_ds), "val_clips": len(val_idx),
+        "model_flops_per_step": model_flops_step, "encoder_flops_per_step": enc_flops_step,
+        "flops_per_step": flops_step, "total_flops": flops_done,
+        "paper_config_flops": PAPER_TRAIN_FLOPS,
+        "wall_s": wall, "clips_per_s": (step - start_step) * tcfg.batch_size / max(wall, 1e-9),
+        "nonfinite_total": nonfinite_total, "train": last_train, "val": last_val,
+        "checkpoint": str(latest_checkpoint(run_dir)) if env.is_main else None,
+        **peak_memory_gb(env.device), "encoder": enc_info,
+    }
+    if env.is_main:
+        write_json_atomic(run_dir / "summary.json", summary)
+    return summary

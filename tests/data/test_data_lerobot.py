@@ -1,0 +1,135 @@
+"""LeRobot v3 writer: valid layout, identical read-back, resume, durability, bad input."""
+
+import json
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from duetwm import geometry
+from duetwm.data import testing as T
+from duetwm.data.lerobot import LeRobotDataset, LeRobotWriter
+from duetwm.data.readers import read_episode
+from duetwm.errors import DataError
+
+H, W = 32, 48
+
+
+def test_writer_layout_is_v3(tmp_path):
+    T.write_lerobot(tmp_path, lengths=(10, 12))
+    info = json.loads((tmp_path / "meta/info.json").read_text())
+    assert info["codebase_version"] == "v3.0" and info["fps"] == 15.0
+    assert info["total_episodes"] == 2 and info["total_frames"] == 22 and info["total_tasks"] == 2
+    assert info["data_path"] == "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+    assert info["video_path"] == "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+    feats = info["features"]
+    assert feats["observation.images.side"]["dtype"] == "video" and feats["observation.images.side"]["shape"] == [H, W, 3]
+    assert feats["observation.state"]["shape"] == [7] and feats["observation.state"]["names"][5] == "yaw"
+    for key in ("timestamp", "frame_index", "episode_index", "index", "task_index"):
+        assert key in feats
+    eps = pq.read_table(tmp_path / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
+    assert [e["length"] for e in eps] == [10, 12]
+    assert [(e["dataset_from_index"], e["dataset_to_index"]) for e in eps] == [(0, 10), (10, 22)]
+    assert eps[1]["videos/observation.images.wrist/file_index"] == 1
+    assert eps[1]["videos/observation.images.wrist/to_timestamp"] == pytest.approx(12 / 15)
+    assert eps[0]["tasks"] == ["task 0"]
+    tasks = pq.read_table(tmp_path / "meta/tasks.parquet").to_pydict()
+    assert dict(zip(tasks["task"], tasks["task_index"])) == {"task 0": 0, "task 1": 1}
+    frames = pq.read_table(tmp_path / "data/chunk-000/file-001.parquet").to_pydict()
+    assert frames["index"] == list(range(10, 22)) and frames["frame_index"] == list(range(12))
+    assert frames["episode_index"] == [1] * 12 and frames["task_index"] == [1] * 12
+    np.testing.assert_allclose(frames["timestamp"], np.arange(12) / 15, atol=1e-6)
+    stats = json.loads((tmp_path / "meta/stats.json").read_text())
+    all_states = np.concatenate([T.known_states(10, seed=0), T.known_states(12, seed=1)]).astype(np.float32)
+    np.testing.assert_allclose(stats["observation.state"]["mean"], all_states.mean(0), atol=1e-6)
+    np.testing.assert_allclose(stats["observation.state"]["std"], all_states.std(0), atol=1e-6)
+    assert stats["observation.state"]["count"] == [22]
+    assert np.asarray(stats["observation.images.side"]["mean"]).shape == (3, 1, 1)
+
+
+@pytest.mark.parametrize("pix_fmt,crf,tol", [("yuv444p", 0, 2), ("yuv420p", 18, 7)])
+def test_read_back_identical(tmp_path, pix_fmt, crf, tol):
+    n = 17
+    states = T.known_states(n, seed=3)
+    side, wrist = T.row_frames(n, 1, H, W), T.row_frames(n, 3, H, W)
+    with LeRobotWriter(tmp_path, fps=15, image_size=(H, W), pix_fmt=pix_fmt, crf=crf, state_dtype="float64") as w:
+        assert w.add_episode(side, wrist, states, task="reach", extra={"seed": 5}) == 0
+    ep = read_episode(tmp_path, "lerobot", episode=0)
+    np.testing.assert_array_equal(ep.states, states)  # float64 storage: exact
+    rows = np.arange(n)
+    got = ep.side_frames(rows)
+    assert np.abs(got.astype(int) - side).max() <= tol
+    assert [T.decode_row(f) for f in got] == [(i, 1) for i in rows]
+    assert [T.decode_row(f) for f in ep.wrist_frames(rows[::-1])] == [(i, 3) for i in rows[::-1]]
+    assert ep.meta["extra"] == {"seed": 5} and ep.meta["task"] == "reach" and ep.rate == 15.0
+    # default actions: actions_from_states with a zero last row
+    act = np.asarray(pq.read_table(tmp_path / "data/chunk-000/file-000.parquet").column("action").to_pylist())
+    np.testing.assert_allclose(act[:-1], geometry.actions_from_states(states), atol=1e-12)
+    np.testing.assert_array_equal(act[-1], np.zeros(7))
+
+
+def test_float32_states_and_explicit_actions(tmp_path):
+    n = 8
+    states = T.known_states(n)
+    actions = np.random.default_rng(0).normal(size=(n, 7))
+    with LeRobotWriter(tmp_path, fps=10, image_size=(H, W)) as w:
+        w.add_episode(T.row_frames(n, 1), T.row_frames(n, 3), states, actions=actions)
+    ep = read_episode(tmp_path, "lerobot")
+    np.testing.assert_array_equal(ep.states, states.astype(np.float32).astype(np.float64))
+    act = np.asarray(pq.read_table(tmp_path / "data/chunk-000/file-000.parquet").column("action").to_pylist())
+    np.testing.assert_array_equal(act, actions.astype(np.float32))
+    assert ep.rate == 10.0
+
+
+def test_resume_appends_and_exposes_extras(tmp_path):
+    with LeRobotWriter(tmp_path, fps=15, image_size=(H, W)) as w:
+        for seed in (11, 12):
+            w.add_episode(T.row_frames(6, 1), T.row_frames(6, 3), T.known_states(6, seed=seed), extra={"seed": seed})
+    w = LeRobotWriter(tmp_path, fps=15, image_size=(H, W))
+    assert w.num_episodes == 2 and [e["seed"] for e in w.episode_extras()] == [11, 12]
+    assert w.add_episode(T.row_frames(7, 1), T.row_frames(7, 3), T.known_states(7, seed=13), extra={"seed": 13}) == 2
+    w.close()
+    ds = LeRobotDataset(tmp_path)
+    assert len(ds) == 3 and ds.episodes[2]["dataset_from_index"] == 12
+    np.testing.assert_array_equal(ds.episode(2).states, T.known_states(7, seed=13).astype(np.float32))
+    with pytest.raises(DataError, match="fps"):
+        LeRobotWriter(tmp_path, fps=30, image_size=(H, W))
+    with pytest.raises(DataError, match="camera"):
+        LeRobotWriter(tmp_path, fps=15, image_size=(64, 64))
+
+
+def test_kill_during_episode_loses_only_that_episode(tmp_path, monkeypatch):
+    w = LeRobotWriter(tmp_path, fps=15, image_size=(H, W))
+    w.add_episode(T.row_frames(6, 1), T.row_frames(6, 3), T.known_states(6), extra={"seed": 0})
+
+    def crash(*a, **k):
+        raise KeyboardInterrupt  # killed after the episode's files, before its metadata
+
+    monkeypatch.setattr(LeRobotWriter, "_write_meta", crash)
+    with pytest.raises(KeyboardInterrupt):
+        w.add_episode(T.row_frames(9, 1), T.row_frames(9, 3), T.known_states(9), extra={"seed": 1})
+    monkeypatch.undo()
+    assert not list(tmp_path.rglob("*.tmp"))
+    w2 = LeRobotWriter(tmp_path, fps=15, image_size=(H, W))
+    assert w2.num_episodes == 1 and w2.episode_extras() == [{"seed": 0}]
+    assert w2.add_episode(T.row_frames(5, 1), T.row_frames(5, 3), T.known_states(5), extra={"seed": 1}) == 1
+    ep = read_episode(tmp_path, "lerobot", episode=1)
+    assert ep.length == 5 and [T.decode_row(f)[0] for f in ep.side_frames(range(5))] == list(range(5))
+
+
+def test_writer_rejects_bad_input(tmp_path):
+    w = LeRobotWriter(tmp_path, fps=15, image_size=(H, W))
+    s = T.known_states(4)
+    with pytest.raises(DataError, match="side frames"):
+        w.add_episode(T.row_frames(4, 1, 16, 16), T.row_frames(4, 3), s)
+    with pytest.raises(DataError, match="wrist frames"):
+        w.add_episode(T.row_frames(4, 1), T.row_frames(3, 3), s)
+    bad = s.copy()
+    bad[1, 2] = np.nan
+    with pytest.raises(DataError, match="NaN"):
+        w.add_episode(T.row_frames(4, 1), T.row_frames(4, 3), bad)
+    with pytest.raises(DataError, match="states"):
+        w.add_episode(T.row_frames(4, 1), T.row_frames(4, 3), s[:, :6])
+    with pytest.raises(DataError, match="JSON"):
+        w.add_episode(T.row_frames(4, 1), T.row_frames(4, 3), s, extra={"x": object()})
+    assert w.num_episodes == 0

@@ -1,0 +1,109 @@
+"""``duet eval`` job bookkeeping: shared seeds, sharding, resumability, result files."""
+
+import json
+
+import numpy as np
+import pytest
+
+from duetwm import geometry
+from duetwm.errors import ConfigError, DataError
+from duetwm.eval import runner
+from duetwm.eval.runner import Entry, build_jobs, evaluate, parse_shard, run_path
+from duetwm.plan.config import PlanConfig
+
+
+class PointEnv:
+    """A tiny stand-in environment with the simulator's interface: the state integrates the actions."""
+
+    max_steps = 6
+    action_limits = np.array([0.05] * 3 + [0.5] * 3 + [1.0])
+    resets: list = []
+
+    def __init__(self, task):
+        self.task = task
+
+    def reset(self, seed):
+        PointEnv.resets.append((self.task, seed))
+        rng = np.random.default_rng(seed)
+        self.state = np.array([0.5, 0.0, 0.3, np.pi, 0.0, 0.0, 0.0]) + np.r_[rng.uniform(-0.1, 0.1, 3), 0, 0, 0, 0]
+        self.goal = np.array([0.5, 0.0, 0.3, np.pi, 0.0, 0.0, 0.0])
+        return self._obs(self.state)
+
+    def _obs(self, s):
+        img = np.zeros((8, 8, 3), np.uint8)
+        return {"side": img, "wrist": img, "state": s.copy()}
+
+    def goal_observation(self):
+        return self._obs(self.goal)
+
+    def step(self, action):
+        self.state = geometry.apply_action(self.state, np.clip(action, -self.action_limits, self.action_limits))
+        err = geometry.position_error(self.state[:3], self.goal[:3])
+        return self._obs(self.state), {"success": bool(err <= 0.05)}
+
+
+@pytest.fixture
+def point_env(monkeypatch):
+    runner._ENVS.clear()
+    PointEnv.resets = []
+    monkeypatch.setattr(runner, "get_env", lambda case, image_size: PointEnv(case["task"]))
+    monkeypatch.setattr(runner, "oracle_fn", lambda env: (lambda obs, goal: np.r_[
+        np.clip(goal["state"][:3] - obs["state"][:3], -0.05, 0.05), np.zeros(4)]))
+    return PointEnv
+
+
+def _entries():
+    return [Entry("zero", "zero"), Entry("random", "random", plan=PlanConfig()), Entry("oracle", "oracle")]
+
+
+def test_parse_shard_and_bad_values():
+    assert parse_shard(None) == (0, 1) and parse_shard("2/4") == (2, 4)
+    for bad in ("4/4", "x/2", "1", "-1/3"):
+        with pytest.raises(ConfigError, match="--shard"):
+            parse_shard(bad)
+
+
+def test_jobs_share_seeds_across_entries_and_shards_partition():
+    jobs = build_jobs(_entries(), ["t0", "t1"], runs=3, seed=10)
+    seeds = {(j["task"], j["run"]): set() for j in jobs}
+    for j in jobs:
+        seeds[(j["task"], j["run"])].add(j["seed"])
+    assert all(len(s) == 1 for s in seeds.values())  # same seed for every entry
+    assert len({next(iter(s)) for s in seeds.values()}) == 6  # different runs, different seeds
+    shards = [build_jobs(_entries(), ["t0", "t1"], 3, 10, (i, 4)) for i in range(4)]
+    keys = sorted((j["entry"], j["task"], j["run"]) for s in shards for j in s)
+    assert keys == sorted((j["entry"], j["task"], j["run"]) for j in jobs)
+
+
+def test_evaluate_resumes_and_aggregates(point_env, tmp_path):
+    res = evaluate(_entries(), ["t0", "t1"], runs=2, seed=0, out=tmp_path, progress=False)
+    assert res["complete"] and len(point_env.resets) == 12
+    assert (tmp_path / "results.md").read_text().count("| zero |") == 1
+    assert (tmp_path / "results.png").is_file()
+    ent = res["entries"]
+    assert ent["oracle"]["overall"]["sr"] == 100.0 and ent["zero"]["overall"]["sr"] < 100.0
+    assert ent["oracle"]["overall"]["fpe_mean"] < ent["zero"]["overall"]["fpe_mean"]
+    rec = json.loads(run_path(tmp_path, "zero", "t1", 1).read_text())
+    assert rec["seed"] == runner.run_seed(0, 1, 1) and len(rec["log"]) == PointEnv.max_steps
+    # resumable: nothing is re-run; a deleted run is redone alone
+    point_env.resets.clear()
+    evaluate(_entries(), ["t0", "t1"], runs=2, seed=0, out=tmp_path, progress=False)
+    assert point_env.resets == []
+    run_path(tmp_path, "random", "t0", 1).unlink()
+    evaluate(_entries(), ["t0", "t1"], runs=2, seed=0, out=tmp_path, progress=False)
+    assert point_env.resets == [("t0", runner.run_seed(0, 0, 1))]
+
+
+def test_sharded_runs_fill_one_results_dir(point_env, tmp_path):
+    r0 = evaluate(_entries(), ["t0"], runs=3, seed=5, out=tmp_path, shard=(0, 2), progress=False)
+    assert not r0["complete"] and "Incomplete" in (tmp_path / "results.md").read_text()
+    r1 = evaluate(_entries(), ["t0"], runs=3, seed=5, out=tmp_path, shard=(1, 2), progress=False)
+    assert r1["complete"] and all(e["overall"]["runs"] == 3 for e in r1["entries"].values())
+
+
+def test_corrupt_run_file_is_named(point_env, tmp_path):
+    evaluate([Entry("zero", "zero")], ["t0"], runs=1, seed=0, out=tmp_path, progress=False)
+    p = run_path(tmp_path, "zero", "t0", 0)
+    p.write_text("{not json")
+    with pytest.raises(DataError, match="run0000.json"):
+        evaluate([Entry("zero", "zero")], ["t0"], runs=1, seed=0, out=tmp_path, progress=False)

@@ -1,0 +1,71 @@
+"""The planner's KV-cached batched rollouts agree with the naive reference on the real world models."""
+
+import pytest
+import torch
+
+from duetwm.models.config import ModelConfig
+from duetwm.models.world_model import IndependentDualView, build_world_model
+from duetwm.plan.cem import CEMPlanner
+from duetwm.plan.config import PlanConfig
+
+
+def _duet(variant="duet", views=("side", "wrist"), seed=0):
+    torch.manual_seed(seed)
+    cfg = ModelConfig(variant=variant, views=views, depth=2, width=32, heads=2, xattn_depth=1, xattn_heads=2,
+                      max_frames=8)
+    return build_world_model(cfg, enc_dim=16, patch_grid=(2, 3)).eval()
+
+
+class Naive:
+    def __init__(self, m):
+        self.m, self.views, self.cost_normalization = m, m.views, m.cost_normalization
+
+    def rollout(self, z0, s0, a):
+        return self.m.rollout_naive(z0, s0, a)
+
+
+@pytest.mark.parametrize("kind", ["duet", "noxattn", "independent"])
+def test_cached_rollout_matches_naive_and_plans_agree(kind):
+    if kind == "independent":
+        model = IndependentDualView({"side": _duet("single", ("side",), 1), "wrist": _duet("single", ("wrist",), 2)})
+    else:
+        model = _duet(kind)
+    g = torch.Generator().manual_seed(0)
+    B, H = 5, 3
+    z = {v: torch.randn(B, 6, 16, generator=g) for v in model.views}
+    s = torch.randn(B, 7, generator=g) * 0.1
+    a = torch.randn(B, H, 7, generator=g) * 0.05
+    with torch.no_grad():
+        fast, slow = model.rollout(z, s, a), model.rollout_naive(z, s, a)
+    for v in model.views:
+        assert fast[v].shape == (B, H, 6, 16)
+        assert torch.allclose(fast[v], slow[v], atol=1e-5), (fast[v] - slow[v]).abs().max()
+    # same seed -> the same plan through both rollouts
+    z1 = {v: z[v][0] for v in model.views}
+    goal = {v: z[v][1] for v in model.views}
+    cfg = PlanConfig(samples=32, topk=4, horizon=2, chunk_size=10)
+    p1 = CEMPlanner(cfg).plan(model, z1, s[0], goal, torch.Generator().manual_seed(7))
+    p2 = CEMPlanner(cfg).plan(Naive(model), z1, s[0], goal, torch.Generator().manual_seed(7))
+    assert torch.allclose(p1.actions, p2.actions, atol=1e-5)
+    assert p1.cost == pytest.approx(p2.cost, abs=1e-5)
+
+
+def test_same_seed_same_noise_for_every_model():
+    """Two different models planned with the same seed draw identical samples (seeded per run, not per model)."""
+    seen = []
+
+    class Recorder:
+        def __init__(self, m):
+            self.m, self.views, self.cost_normalization = m, m.views, m.cost_normalization
+
+        def rollout(self, z0, s0, a):
+            seen.append(a.clone())
+            return self.m.rollout(z0, s0, a)
+
+    cfg = PlanConfig(samples=16, topk=4, iterations=1, horizon=1)
+    for seed in (0, 1):
+        m = _duet(seed=seed)
+        z = {v: torch.randn(6, 16) for v in m.views}
+        CEMPlanner(cfg).plan(Recorder(m), z, torch.zeros(7), z, torch.Generator().manual_seed(3))
+    # calls per plan: zero baseline, samples, final plan -> compare the sample batches
+    assert torch.equal(seen[1], seen[4])
