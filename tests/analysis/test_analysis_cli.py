@@ -104,8 +104,9 @@ def test_patches_end_to_end(workdir):
     assert (out / "patches.png").stat().st_size > 1000 and (out / "patches.pdf").stat().st_size > 1000
 
 
-def test_patches_pixel_and_data_module_episode(workdir):
-    """A LeRobot episode read through the data module, sampled at 4 FPS on its 15 Hz clock."""
+def test_data_module_episodes_and_clip_files(workdir):
+    """A LeRobot dataset read through the data module (sampled at 4 FPS on its 15 Hz clock) and a clip
+    of it written by `duet data clip` give the same frames and curves."""
     from duetwm.data.testing import write_lerobot
 
     root = workdir["dir"] / "lerobot"
@@ -117,6 +118,35 @@ def test_patches_pixel_and_data_module_episode(workdir):
     s = json.loads((out / "patches.json").read_text())
     assert s["frames"] == 4 and s["fps"] == pytest.approx(15 / 4)  # rows 0, 4, 8, 12
     assert s["sources"][0]["patch"] == [0, 3]
+    clip = workdir["dir"] / "lr_clip.npz"
+    assert main(["data", "clip", str(root), "--episode", "1", "--start", "0", "--frames", "4",
+                 "--out", str(clip)]) == 0
+    lat_ep, lat_clip = workdir["dir"] / "lat_ep", workdir["dir"] / "lat_clip"
+    base = ["analyze", "latents", "--encoder", "efficientnet-lite0@64", "--out"]
+    assert main(base + [str(lat_ep), "--episode", f"{root}#1"]) == 0
+    assert main(base + [str(lat_clip), "--episode", str(clip)]) == 0
+    a, b = (json.loads((d / "latents.json").read_text()) for d in (lat_ep, lat_clip))
+    assert a["episodes"][0]["rows"] == b["episodes"][0]["rows"] == [0, 4, 8, 12]
+    assert b["episodes"][0]["fps"] == pytest.approx(15 / 4)
+    # the same episode through a `duet data index` file (usable episodes only: the 9-row one is too short)
+    from duetwm.data.config import IndexConfig
+    from duetwm.data.index import build_index
+
+    index = workdir["dir"] / "index.parquet"
+    build_index(root, "lerobot", out=index, cfg=IndexConfig(frames=4, check_decode=False, filters=("length",)),
+                progress=False)
+    lat_ix = workdir["dir"] / "lat_ix"
+    assert main(base + [str(lat_ix), "--episode", f"{index}#0"]) == 0
+    c = json.loads((lat_ix / "latents.json").read_text())
+    assert c["episodes"][0]["rows"] == [0, 4, 8, 12]
+    for v in ("side", "wrist"):
+        np.testing.assert_allclose(c["encoders"]["efficientnet-lite0@64"]["curves"][v]["mean"],
+                                   a["encoders"]["efficientnet-lite0@64"]["curves"][v]["mean"], rtol=1e-5)
+    for v in ("side", "wrist"):
+        ca = a["encoders"]["efficientnet-lite0@64"]["curves"][v]["mean"]
+        cb = b["encoders"]["efficientnet-lite0@64"]["curves"][v]["mean"]
+        np.testing.assert_allclose(ca, cb, rtol=1e-5)
+        assert min(ca) > 0  # the row-coded frames change every step
 
 
 @pytest.mark.parametrize("argv, message", [

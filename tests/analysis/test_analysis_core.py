@@ -137,3 +137,23 @@ def test_bad_view_and_time():
     with pytest.raises(DataError, match="0..1"):
         check_time(-1, ep)
     assert check_time(1, ep) == 1
+
+
+def test_unique_encoder_labels():
+    from duetwm.analysis.sources import FeatureSource, unique_encoder_labels
+
+    class Enc:
+        name, image_size = "dinov3", 224
+
+        def __init__(self, fp):
+            self.fp = fp
+
+        def fingerprint(self):
+            return self.fp
+
+    a, b = Enc("dinov3-224px-aaaaaa111111"), Enc("dinov3-224px-bbbbbb222222")
+    encs = [FeatureSource("x", a), FeatureSource("y", b)]
+    preds = [FeatureSource("run1", b, model=object())]
+    unique_encoder_labels(encs, preds)
+    assert [e.label for e in encs] == ["dinov3@224", "dinov3@224-222222"]
+    assert preds[0].encoder_label == "dinov3@224-222222" and preds[0].label == "run1"

@@ -1,6 +1,5 @@
 """Frozen encoders: real loading paths (tiny random transformers checkpoints, real EfficientNet weights)."""
 
-import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F

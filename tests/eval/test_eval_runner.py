@@ -15,7 +15,7 @@ from duetwm.plan.config import PlanConfig
 class PointEnv:
     """A tiny stand-in environment with the simulator's interface: the state integrates the actions."""
 
-    max_steps = 6
+    episode_steps = 6
     action_limits = np.array([0.05] * 3 + [0.5] * 3 + [1.0])
     resets: list = []
 
@@ -46,7 +46,7 @@ class PointEnv:
 def point_env(monkeypatch):
     runner._ENVS.clear()
     PointEnv.resets = []
-    monkeypatch.setattr(runner, "get_env", lambda case, image_size: PointEnv(case["task"]))
+    monkeypatch.setattr(runner, "get_env", lambda case, image_size, render=True: PointEnv(case["task"]))
     monkeypatch.setattr(runner, "oracle_fn", lambda env: (lambda obs, goal: np.r_[
         np.clip(goal["state"][:3] - obs["state"][:3], -0.05, 0.05), np.zeros(4)]))
     return PointEnv
@@ -84,7 +84,7 @@ def test_evaluate_resumes_and_aggregates(point_env, tmp_path):
     assert ent["oracle"]["overall"]["sr"] == 100.0 and ent["zero"]["overall"]["sr"] < 100.0
     assert ent["oracle"]["overall"]["fpe_mean"] < ent["zero"]["overall"]["fpe_mean"]
     rec = json.loads(run_path(tmp_path, "zero", "t1", 1).read_text())
-    assert rec["seed"] == runner.run_seed(0, 1, 1) and len(rec["log"]) == PointEnv.max_steps
+    assert rec["seed"] == runner.run_seed(0, 1, 1) and len(rec["log"]) == PointEnv.episode_steps
     # resumable: nothing is re-run; a deleted run is redone alone
     point_env.resets.clear()
     evaluate(_entries(), ["t0", "t1"], runs=2, seed=0, out=tmp_path, progress=False)

@@ -8,6 +8,7 @@ import threading
 import time
 from pathlib import Path
 
+import msgpack
 import numpy as np
 import pytest
 import websockets.sync.client as ws_client
@@ -147,7 +148,10 @@ def _bad_requests():
         ("unknown endpoint", codec.packb({"endpoint": "load_checkpoint", "path": "/etc/passwd"}), "unknown endpoint"),
         ("goal as a path", codec.packb({"endpoint": "reset", "goal/side_image": "/tmp/x.png",
                                         "goal/wrist_image": "/tmp/y.png"}), "must be a uint8 image"),
-        ("object dtype", codec.packb({"x": 1})[:-1] + b"\x81", "not a valid msgpack"),
+        ("truncated msgpack", codec.packb(req)[:-7], "not a valid msgpack"),
+        ("object dtype", msgpack.packb({"observation/joint_position": {b"__ndarray__": True, b"data": b"\0" * 8,
+                                                                       b"dtype": "|O", b"shape": [1]}}),
+         "is not allowed"),
     ]
 
 

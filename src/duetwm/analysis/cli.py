@@ -70,17 +70,17 @@ def _pair(text: str, flag: str, cast) -> tuple:
 
 
 def _sources(args):
-    from duetwm.analysis.sources import checkpoint_sources, encoder_sources
+    from duetwm.analysis.sources import FeatureSource, checkpoint_sources, encoder_sources, unique_encoder_labels
 
     predictors = checkpoint_sources(args.checkpoint, device=args.device)
     specs = list(args.encoder) or ([] if predictors else ["efficientnet-lite0"])
     encoders = encoder_sources(specs, device=args.device)
     seen = {s.encoder.fingerprint() for s in encoders}
-    from duetwm.analysis.sources import FeatureSource
     for p in predictors:  # the checkpoints' encoders join the frozen-encoder column
         if p.encoder.fingerprint() not in seen:
             seen.add(p.encoder.fingerprint())
             encoders.append(FeatureSource(label=p.encoder_label, encoder=p.encoder))
+    unique_encoder_labels(encoders, predictors)
     return encoders, predictors
 
 

@@ -26,6 +26,7 @@ class FeatureSource:
     Attributes:
         label: name in plots and tables.
         encoder: the frozen encoder producing the features.
+        encoder_label: name of the encoder in plots (``NAME@SIZE``, made unique by :func:`unique_encoder_labels`).
         model: a world model (``views``, ``latents``, ``forward_clip``) or ``None`` for an encoder alone.
         checkpoint: where the model came from (for the JSON record).
     """
@@ -34,14 +35,14 @@ class FeatureSource:
     encoder: FrozenEncoder
     model: object | None = None
     checkpoint: str | None = None
+    encoder_label: str = ""
+
+    def __post_init__(self):
+        self.encoder_label = self.encoder_label or f"{self.encoder.name}@{self.encoder.image_size}"
 
     @property
     def views(self) -> tuple[str, ...]:
         return tuple(self.model.views) if self.model is not None else ("side", "wrist")
-
-    @property
-    def encoder_label(self) -> str:
-        return f"{self.encoder.name}@{self.encoder.image_size}"
 
 
 def parse_encoder_spec(spec: str, batch_size: int = 32) -> EncoderConfig:
@@ -63,6 +64,21 @@ def encoder_sources(specs: list[str], device: str = "cpu") -> list[FeatureSource
         seen.add(enc.fingerprint())
         out.append(FeatureSource(label=f"{enc.name}@{enc.image_size}", encoder=enc))
     return out
+
+
+def unique_encoder_labels(encoders: list[FeatureSource], predictors: list[FeatureSource]) -> None:
+    """Give encoders of equal ``NAME@SIZE`` but different weights distinct labels, and predictors the label
+    of their encoder's entry (matched by fingerprint)."""
+    by_fp, used = {}, set()
+    for src in encoders:
+        fp = src.encoder.fingerprint()
+        label = src.encoder_label
+        if label in used:
+            label = f"{label}-{fp[-6:]}"
+        used.add(label)
+        src.label = src.encoder_label = by_fp[fp] = label
+    for src in predictors:
+        src.encoder_label = by_fp.get(src.encoder.fingerprint(), src.encoder_label)
 
 
 def model_encoder(model) -> FrozenEncoder | None:

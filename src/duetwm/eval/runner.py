@@ -149,16 +149,20 @@ def load_entry_model(entry: Entry):
     return model
 
 
-def get_env(case: dict, image_size: int | None):
-    """The case's environment (cached per process and image size; episodes differ by reset seed)."""
-    key = (tuple(sorted(case.items())), image_size)
+def get_env(case: dict, image_size: int | None, render: bool = True):
+    """The case's environment (cached per process; episodes differ by reset seed).
+
+    Model-free baselines run with ``render=False`` (they never look at images, and rendering is most
+    of a step's time on a CPU).
+    """
+    key = (tuple(sorted(case.items())), image_size, render)
     if key not in _ENVS:
-        from duetwm.sim import make_env
+        from duetwm.sim.env import make_env
 
         kwargs = {k: v for k, v in case.items() if k != "task" and v is not None}
         if image_size:
             kwargs["image_size"] = image_size
-        _ENVS[key] = make_env(case["task"], **kwargs)
+        _ENVS[key] = make_env(case["task"], render=render, **kwargs)
     return _ENVS[key]
 
 
@@ -176,11 +180,10 @@ def make_policy(entry: Entry, seed: int, env):
 
 
 def oracle_fn(env):
-    """``(obs, goal_obs) -> action``: the simulator's scripted controller toward the goal pose."""
-    from duetwm.sim import oracle_action
+    """``(obs, goal_obs) -> action``: the simulator's scripted controller (it reads the true goal from ``env``)."""
+    from duetwm.sim.oracle import oracle_action
 
-    limits = getattr(env, "action_limits", None)
-    return lambda obs, goal: oracle_action(obs["state"], goal["state"], limits)
+    return lambda obs, goal: oracle_action(env)
 
 
 def run_job(entry: Entry, job: dict, out: Path, video: bool = False, max_steps: int | None = None,
@@ -191,7 +194,7 @@ def run_job(entry: Entry, job: dict, out: Path, video: bool = False, max_steps: 
     from duetwm.plan.mpc import run_episode
 
     torch.set_num_threads(max(1, torch.get_num_threads()))
-    env = get_env(job["case"], entry.image_size)
+    env = get_env(job["case"], entry.image_size, render=entry.planner == "cem" or video)
     policy = make_policy(entry, job["seed"], env)
     path = run_path(out, entry.name, job["task"], job["run"])
     vid = path.with_suffix(".mp4") if video and job["run"] == 0 else None

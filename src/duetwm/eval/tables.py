@@ -71,7 +71,7 @@ def _sr(v: float) -> str:
 def markdown_tables(results: dict, title: str = "") -> str:
     """The aggregate table (paper layout) followed by one per-task breakdown table per entry."""
     entries = results["entries"]
-    stage_names = sorted({s for e in entries.values() for s in e["overall"]["stage_sr"]})
+    stage_names = list(dict.fromkeys(s for e in entries.values() for s in e["overall"]["stage_sr"]))  # task order
     lines = []
     if title:
         lines += [f"## {title}", ""]

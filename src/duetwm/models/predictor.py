@@ -175,7 +175,8 @@ class ActionConditionedPredictor(nn.Module):
     def _rope(self, first_frame: int, frames: int, dtype: torch.dtype):
         """``cos, sin [frames * N, hd/2]`` for frames ``first_frame .. first_frame + frames - 1``."""
         t = torch.arange(first_frame, first_frame + frames, device=self.rope_time.device, dtype=torch.float32)
-        ang = self.rope_spatial[None] + t[:, None, None] * self.rope_time[None]  # [F, N, hd/2]
+        # angles in fp32 even if the module was cast to bf16 (positions up to max_frames need the precision)
+        ang = self.rope_spatial.float()[None] + t[:, None, None] * self.rope_time.float()[None]  # [F, N, hd/2]
         ang = ang.reshape(frames * self.tokens_per_frame, -1)
         return ang.cos().to(dtype), ang.sin().to(dtype)
 

@@ -129,8 +129,9 @@ class WorldModel(nn.Module):
         zc = self.condition({v: z[v][:, :-1] for v in self.views})  # {v: [B, T-1, P, D]}
         return {v: self.predictors[v](zc[v], actions, states[:, :-1]) for v in self.views}
 
-    def forward(self, z, states, actions):
-        return self.forward_clip(z, states, actions)
+    def forward(self, z, states, actions, detach_terms: bool = True):
+        """The training loss, ``(total, terms)``: wrappers such as DDP see the whole step as one forward."""
+        return self.loss(z, states, actions, detach_terms=detach_terms)
 
     def rollout_teacher_states(self, z0: dict[str, torch.Tensor], states: torch.Tensor, actions: torch.Tensor):
         """KV-cached autoregressive rollout with given input states (the loss uses the clip's states).
@@ -300,6 +301,12 @@ class IndependentDualView(nn.Module):
 
     def flops_per_rollout(self, horizon: int) -> int:
         return sum(self.models[v].flops_per_rollout(horizon) for v in self.views)
+
+    def flops_per_clip(self, frames: int) -> int:
+        return sum(self.models[v].flops_per_clip(frames) for v in self.views)
+
+    def param_counts(self) -> dict[str, int]:
+        return {k: n for v in self.views for k, n in self.models[v].param_counts().items()}
 
 
 def build_world_model(cfg: ModelConfig, enc_dim: int, patch_grid: tuple[int, int], encoder=None) -> WorldModel:

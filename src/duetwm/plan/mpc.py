@@ -15,8 +15,9 @@ the same loop and are measured the same way:
 - :class:`ZeroPolicy` (never moves), :class:`RandomPolicy` (samples the planner's initial proposal),
   :class:`CallablePolicy` (wraps a function ``(obs, goal_state) -> action``, e.g. a scripted oracle).
 
-Multi-stage tasks: when ``info["stage"]`` changes (e.g. reach -> grasp -> lift) the controller asks
-the environment for the new ``goal_observation()`` and resets the policy's goal.
+Multi-stage tasks: when ``env.stage`` changes (e.g. reach -> grasp -> lift) the controller asks the
+environment for the new ``goal_observation()`` and resets the policy's goal (and discards the rest of
+the executed chunk).
 """
 
 from __future__ import annotations
@@ -193,33 +194,41 @@ def write_json(path: str | Path, data) -> None:
     os.replace(tmp, path)
 
 
+def _stage_name(env):
+    stage = getattr(env, "stage", None)
+    return getattr(stage, "name", stage)
+
+
 def run_episode(env, policy: Policy, seed: int, max_steps: int | None = None, video: str | Path | None = None,
                 log_path: str | Path | None = None, stop_on_success: bool = False, progress: bool = False) -> dict:
     """Run one closed-loop episode; returns (and optionally writes) its JSON-able record.
 
     Args:
-        env: simulator environment (see the module docstring).
+        env: simulator environment (see the module docstring); its step ``info`` may carry ``success``
+            (this step within tolerance), ``episode_success`` (every stage succeeded at some step) and
+            ``stage``; ``env.stage`` / ``env.episode_summary()`` are used when present.
         policy: what chooses the actions.
         seed: episode seed passed to ``env.reset``.
-        max_steps: step budget (``None``: ``env.max_steps``).
+        max_steps: step budget (``None``: ``env.episode_steps``, the task's budget).
         video: MP4 path for ``side | wrist | goal`` frames (``None``: no video).
         log_path: where to write the record as JSON (``None``: not written).
-        stop_on_success: end the episode at the first step the task reports success (default: run the
-            whole budget, so the final errors include what happens after success, as in the paper).
+        stop_on_success: end the episode at the first success (default: run the whole budget, so the
+            final errors include what happens after success, as in the paper).
 
     Returns:
         ``{"success", "steps", "final_position_error" (m), "final_orientation_error" (deg), "stages",
-        "seconds", "log": [per-step dicts]}``; ``stages`` holds a multi-stage task's per-stage success.
+        "seconds", "log": [per-step dicts]}``; ``stages`` maps each stage of the task to its success.
     """
     t0 = time.perf_counter()
-    budget = int(max_steps if max_steps is not None else env.max_steps)
+    budget = int(max_steps if max_steps is not None else getattr(env, "episode_steps", None) or env.max_steps)
     obs = env.reset(seed)
     goal = env.goal_observation()
+    goal_stage = _stage_name(env)
     policy.set_goal(goal)
     writer = VideoWriter(video) if video else None
     if writer:
         writer.add(obs, goal)
-    log, info, stage, steps, success = [], {}, None, 0, False
+    log, steps, success = [], 0, False
     bar = None
     if progress:
         from tqdm import tqdm
@@ -236,31 +245,33 @@ def run_episode(env, policy: Policy, seed: int, max_steps: int | None = None, vi
                 if bar:
                     bar.update(1)
                 pos, ang = pose_errors(obs["state"], goal["state"])
-                success = bool(info.get("success", False))
+                success = bool(info.get("episode_success", success or info.get("success", False)))
                 entry = {"step": steps, "action": [float(a) for a in action], "position_error": pos,
                          "orientation_error": ang, "success": success}
-                entry.update({k: v for k, v in pinfo.items()})
+                entry.update(pinfo)
                 if "stage" in info:
                     entry["stage"] = info["stage"]
                 log.append(entry)
                 if writer:
                     writer.add(obs, goal)
-                if info.get("stage", stage) != stage and stage is not None:
-                    goal = env.goal_observation()  # the next sub-goal of a multi-stage task
-                    policy.set_goal(goal)
-                    stage = info["stage"]
-                    break
-                stage = info.get("stage", stage)
                 if stop_on_success and success:
+                    break
+                stage = _stage_name(env)
+                if stage != goal_stage:  # a multi-stage task moved on: plan towards its next goal
+                    goal, goal_stage = env.goal_observation(), stage
+                    policy.set_goal(goal)
                     break
     finally:
         if writer:
             writer.close()
         if bar:
             bar.close()
-    state = obs["state"]
-    final_goal = goal["state"]
-    pos, ang = pose_errors(state, final_goal)
+    pos, ang = pose_errors(obs["state"], goal["state"])
+    stages = {}
+    if hasattr(env, "episode_summary"):
+        summary = env.episode_summary()
+        stages = {s["stage"]: bool(s["success"]) for s in summary["stages"]}
+        success = bool(summary["success"])
     record = {
         "policy": policy.name,
         "seed": int(seed),
@@ -268,7 +279,7 @@ def run_episode(env, policy: Policy, seed: int, max_steps: int | None = None, vi
         "steps": steps,
         "final_position_error": pos,
         "final_orientation_error": ang,
-        "stages": info.get("stages", {}),
+        "stages": stages if len(stages) > 1 else {},
         "seconds": time.perf_counter() - t0,
         "log": log,
     }

@@ -115,7 +115,8 @@ def run(args: argparse.Namespace) -> int:
         raise DuetError("--api-key is only supported by --protocol openpi (VLAgents has no authentication)")
     from duetwm.serve.vlagents_adapter import AGENT_NAME, DuetAgent, serve_vlagents
 
-    action_mode = "joints" if serve_cfg.action_space == "joint" else "xyzrpy"
+    # VLAgents / RCS default to Cartesian targets; joint targets only when asked for explicitly.
+    action_mode = "joints" if args.action_space == "joint" else "xyzrpy"
     agent = DuetAgent(policy=policy, action_mode=action_mode)
     server = serve_vlagents(agent, host=args.host, port=args.port)
     print(f"duet serve: VLAgents agent '{AGENT_NAME}' on {args.host}:{server.port} (rpyc; trusted networks only)",

@@ -271,8 +271,15 @@ class Policy:
         self._encode_lock = threading.Lock()
         self._ids = itertools.count()
         self.execute = min(self.cfg.execute or plan_cfg.execute, plan_cfg.horizon)
-        if not self.cfg.safety.enabled:
+        sc = self.cfg.safety
+        if not sc.enabled:
             log.warning("safety filter DISABLED: actions go to the robot unchecked (simulation only)")
+        else:
+            ma = np.asarray(plan_cfg.max_action, dtype=np.float64)
+            if np.linalg.norm(ma[:3]) > sc.max_translation_per_step or np.linalg.norm(ma[3:6]) > sc.max_rotation_per_step:
+                log.warning("planner bounds plan.max_action=%s allow moves beyond the safety per-step limits "
+                            "(%.3f m, %.3f rad): such plans will be rejected; lower plan.max_action or raise the limits",
+                            list(plan_cfg.max_action), sc.max_translation_per_step, sc.max_rotation_per_step)
         self.default_goal = None if goal is None else self.encode_goal(goal)
 
     # -------------------------------------------------------------- encoding
@@ -287,7 +294,8 @@ class Policy:
         missing = [v for v in self.views if v not in images]
         if missing:
             raise RequestError(f"missing camera image(s) for view(s) {missing}")
-        batch = {v: torch.from_numpy(np.ascontiguousarray(images[v])).permute(2, 0, 1)[None].to(self.device)
+        # Request arrays are read-only views of the message; torch wants its own (writable) copy.
+        batch = {v: torch.from_numpy(np.array(images[v], dtype=np.uint8)).permute(2, 0, 1)[None].to(self.device)
                  for v in self.views}  # [1, 3, H, W] uint8
         z = self.model.encode(batch)
         return {v: z[v][0] for v in self.views}  # [P, D]

@@ -37,8 +37,8 @@ from duetwm.sim.shifts import get_background, perturb_camera
 
 VIEWS = ("side", "wrist")
 CAMERAS = {"side": "side", "wrist": "robot0_eye_in_hand"}
-PHYSICS_HZ = 600
-CONTROL_EVERY = 5  # physics steps per OSC torque update (120 Hz torque loop)
+PHYSICS_HZ = 300
+CONTROL_EVERY = 5  # physics steps per OSC torque update (60 Hz torque loop, zero-order hold)
 CONTROL_HZ = 60
 RECORD_HZ = 15
 STEP_SECONDS = 0.25
@@ -47,7 +47,8 @@ RAMP_TICKS = 12
 TICKS_PER_RECORD = CONTROL_HZ // RECORD_HZ  # 4
 # Per-step action limits (|a_i| <= limit): 6 cm, 0.3 rad (17 deg) per axis, full gripper range.
 ACTION_LIMITS = np.array([0.06, 0.06, 0.06, 0.3, 0.3, 0.3, 1.0])
-GRIPPER_CLOSED_QPOS = 0.8  # finger_joint range [0, 0.8]
+GRIPPER_CLOSED_QPOS = 0.8  # finger_joint range [0, 0.8]: the actuator command for "closed"
+FINGER_CLOSED_MEASURED = 0.5  # finger_joint where the empty hand stops closing (fingers touch): state 1.0
 OBJECT_JITTER = 0.02  # +- metres of seeded object placement noise
 OBJECT_YAW_JITTER = math.radians(5.0)
 HOLD_LIFT = 0.03  # an object counts as lifted this far above its resting height
@@ -177,7 +178,8 @@ class DuetEnv:
 
     def gripper_opening(self) -> float:
         """Measured gripper closure in [0, 1] (0 open)."""
-        return float(np.clip(self.data.qpos[self._finger_qadr["finger_joint"]] / GRIPPER_CLOSED_QPOS, 0.0, 1.0))
+        q = self.data.qpos[self._finger_qadr["finger_joint"]]
+        return float(np.clip(q / FINGER_CLOSED_MEASURED, 0.0, 1.0))
 
     def state(self) -> np.ndarray:
         """``[x, y, z, roll, pitch, yaw, gripper]`` float64 (base frame, Euler "xyz")."""
@@ -339,6 +341,19 @@ class DuetEnv:
         self._started = True
         return self._observation()
 
+    def set_task(self, task_name: str) -> None:
+        """Switch to another task with the same objects (e.g. the ten reach tasks) without rebuilding.
+
+        Takes effect at the next ``reset``.
+        """
+        task = T.get_task(task_name)
+        objects = T.with_layout(task, self.layout)
+        if objects != self.objects:
+            raise ConfigError(f"task {task_name!r} needs other objects than this environment's ({self.task.name!r})")
+        self.task = task
+        self.episode_steps = task.episode_steps
+        self._started = False
+
     def clip_action(self, action) -> np.ndarray:
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (7,) or not np.all(np.isfinite(a)):
@@ -380,8 +395,8 @@ class DuetEnv:
         holding = self.is_holding() if stage.name == "lift_to_home" else grasped
         ok = tracker.update(pe, oe, holding)
         last_stage = idx == len(self._trackers) - 1
-        if not last_stage and (ok or tracker.done):
-            self._stage_idx += 1  # move on at success or when the stage's budget is used up
+        if not last_stage and tracker.done:
+            self._stage_idx += 1  # stages have fixed budgets (60 / 10 / 60 steps for lift)
         done = last_stage and tracker.done
         tpe, toe = pose_errors(s, tgt)
         return {

@@ -104,11 +104,12 @@ def look_at_quat_wxyz(eye: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -
     return np.array([q[3], q[0], q[1], q[2]])
 
 
-# DROID's right exterior camera: beside and slightly behind the robot on its right (-y) side, about
-# 60 cm above the table, looking over the arm's shoulder at the workspace in front of the base.
-SIDE_CAMERA_EYE = np.array([-0.45, -0.62, 1.42])
-SIDE_CAMERA_TARGET = np.array([0.02, 0.0, 0.86])
-SIDE_CAMERA = CameraPose(SIDE_CAMERA_EYE, look_at_quat_wxyz(SIDE_CAMERA_EYE, SIDE_CAMERA_TARGET), fovy=62.0)
+# Like DROID's right exterior camera: on a stand at the robot's right (-y) side of the table, 55 cm
+# above the table top, looking diagonally across the workspace towards the arm, so the whole arm, the
+# gripper and the objects are in view (a camera that barely sees the arm is useless for planning).
+SIDE_CAMERA_EYE = np.array([0.30, -0.90, 1.35])
+SIDE_CAMERA_TARGET = np.array([-0.20, 0.0, 1.0])
+SIDE_CAMERA = CameraPose(SIDE_CAMERA_EYE, look_at_quat_wxyz(SIDE_CAMERA_EYE, SIDE_CAMERA_TARGET), fovy=60.0)
 
 
 def _texture_file(name: str) -> str:

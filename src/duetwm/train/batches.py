@@ -50,6 +50,10 @@ class CachedClips(Dataset):
     def __len__(self) -> int:
         return len(self.clips)
 
+    def set_epoch(self, epoch: int) -> None:
+        if hasattr(self.clips, "set_epoch"):
+            self.clips.set_epoch(epoch)
+
     def __getitem__(self, i: int) -> dict:
         item = dict(self.clips[i])
         item["feats"] = self.cache.features(item["episode_id"], np.asarray(item["rows"]), self.views)
@@ -95,19 +99,59 @@ def val_indices(val_ds, n: int, seed: int) -> list[int]:
 def build_clip_datasets(cfg, image_size: int, load_images: bool = True):
     """``(train_ds, val_ds, weights)``: clips of the training episodes and of the held-out ones.
 
-    ``weights`` are per-clip sampling weights of the source mixture (``None``: uniform).
+    Episodes go to validation by a hash of their id (``data.val_fraction``, ``duetwm.data.split_of``);
+    ``val_ds`` is ``None`` when no held-out episode has a clip. A mixture's weights are applied inside
+    the dataset (each item is a weighted draw), so ``weights`` is ``None`` here.
     """
     from duetwm.data import ClipDataset
+    from duetwm.errors import DataError
 
-    full = ClipDataset(cfg.data.sources, frames=cfg.data.frames, fps=cfg.data.fps, image_size=image_size,
-                       resize=cfg.data.resize, seed=cfg.data.seed, load_images=load_images)
-    train, val = full.split(cfg.data.val_fraction)
-    return train, val, getattr(train, "weights", None)
+    train = ClipDataset.from_config(cfg.data, image_size=image_size, split="train", load_images=load_images)
+    val = None
+    if cfg.data.val_fraction > 0 and cfg.train.val_clips > 0:
+        try:
+            val = ClipDataset.from_config(cfg.data, image_size=image_size, split="val", load_images=load_images)
+        except DataError as e:
+            if "no clips" not in str(e):
+                raise
+    return train, val, None
 
 
 def build_frame_reader(cfg, image_size: int):
-    """Frames for the feature cache: ``usable_frames()`` and ``frames(episode_index, rows)``."""
+    """Frames for the feature cache: every episode of every source (training and held out).
+
+    The returned dataset has ``usable_rows() -> {episode_id: rows}`` and
+    ``frames(episode_id, rows) -> {view: uint8 [n, 3, S, S]}``, resized exactly as the clips are.
+    """
     from duetwm.data import ClipDataset
 
-    return ClipDataset(cfg.data.sources, frames=cfg.data.frames, fps=cfg.data.fps, image_size=image_size,
-                       resize=cfg.data.resize, seed=cfg.data.seed, load_images=True)
+    return ClipDataset.from_config(cfg.data, image_size=image_size, split="all", load_images=True)
+
+
+def read_frames(reader, episode_id: str, rows) -> dict[str, torch.Tensor]:
+    """``reader.frames(episode_id, rows)`` called through the class: ``ClipDataset`` instances also carry an
+    int attribute ``frames`` (T) that hides the method on the instance."""
+    method = getattr(type(reader), "frames", None)
+    if callable(method):
+        return method(reader, episode_id, rows)
+    return reader.frames(episode_id, rows)
+
+
+class EpochItems(Dataset):
+    """Decodes the sampler's stream ids ``epoch * len(ds) + i`` into ``ds[i]`` at that epoch.
+
+    A mixture ``ClipDataset`` draws which clip item ``i`` is from ``(seed, epoch, i)``; setting the epoch
+    per item (instead of per epoch in the main process) keeps DataLoader workers in step.
+    """
+
+    def __init__(self, ds: Dataset):
+        self.ds = ds
+
+    def __len__(self) -> int:
+        return len(self.ds)
+
+    def __getitem__(self, j: int) -> dict:
+        epoch, i = divmod(int(j), len(self.ds))
+        if hasattr(self.ds, "set_epoch"):
+            self.ds.set_epoch(epoch)
+        return self.ds[i]

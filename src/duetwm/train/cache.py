@@ -181,7 +181,7 @@ def encode_dataset(cfg, out_dir: str | Path, *, sources=None, device: str | None
     from tqdm.auto import tqdm
 
     from duetwm.encoders import build_encoder
-    from duetwm.train.batches import apply_sources, build_frame_reader
+    from duetwm.train.batches import apply_sources, build_frame_reader, read_frames
 
     if sources is not None:
         cfg = apply_sources(cfg, sources)
@@ -190,7 +190,7 @@ def encode_dataset(cfg, out_dir: str | Path, *, sources=None, device: str | None
         out = Path(out_dir)
         encoder = build_encoder(cfg.encoder, device=env.device)
         reader = build_frame_reader(cfg, image_size=encoder.image_size)
-        index = frame_index(reader.usable_frames())
+        index = frame_index(sorted(reader.usable_rows().items()))
         n_frames = int(index["ep_offsets"][-1])
         if n_frames == 0:
             raise DataError("the data sources have no frames the clip sampler can use (check data.sources, "
@@ -236,7 +236,7 @@ def encode_dataset(cfg, out_dir: str | Path, *, sources=None, device: str | None
             parts = {v: [] for v in VIEWS}
             for e in np.unique(ep_of[lo:hi]).tolist():
                 sel = np.arange(lo, hi)[ep_of[lo:hi] == e]
-                images = reader.frames(e, index["rows"][sel])  # {view: uint8 [n, 3, S, S]}
+                images = read_frames(reader, str(index["episode_ids"][e]), index["rows"][sel])  # {v: u8 [n, 3, S, S]}
                 for v in VIEWS:
                     parts[v].append(encoder.encode(images[v]).to("cpu", dtype))  # [n, P, D]
                 bar.update(len(sel))

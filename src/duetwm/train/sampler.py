@@ -8,6 +8,9 @@ into ``world_size`` equal, contiguous slices, one per rank (DistributedSampler s
 
 * 1 process with batch B and K processes with B / K each see the same global batch at every step,
 * resuming at step k only needs k (no iterator has to be replayed).
+
+Yielded values are *stream ids* ``epoch * num_items + item`` (``item = id % num_items``); the trainer's
+``EpochItems`` wrapper decodes them, so a mixture dataset can draw fresh clips every epoch.
 """
 
 from __future__ import annotations
@@ -61,12 +64,12 @@ class StepBatchSampler:
         return self._epoch_cache[1]
 
     def global_batch(self, step: int) -> np.ndarray:
-        """All ``batch_size`` indices of optimiser step ``step`` (every rank's share, in order)."""
+        """Stream ids of all ``batch_size`` items of step ``step`` (every rank's share, in order)."""
         pos = np.arange(step * self.batch_size, (step + 1) * self.batch_size)
         out = np.empty(self.batch_size, dtype=np.int64)
         for epoch in np.unique(pos // self.num_items):
             sel = (pos // self.num_items) == epoch
-            out[sel] = self._epoch(int(epoch))[pos[sel] % self.num_items]
+            out[sel] = epoch * self.num_items + self._epoch(int(epoch))[pos[sel] % self.num_items]
         return out
 
     def micro_batches(self, step: int) -> list[list[int]]:

@@ -30,7 +30,7 @@ from tqdm.auto import tqdm
 
 from duetwm.errors import CheckpointError, DuetError
 from duetwm.train import dist
-from duetwm.train.batches import CachedClips, build_clip_datasets, clip_features, collate_clips, val_indices
+from duetwm.train.batches import CachedClips, EpochItems, build_clip_datasets, clip_features, collate_clips, val_indices
 from duetwm.train.checkpoint import (capture_rng, latest_checkpoint, load_model_weights, read_checkpoint,
                                      restore_rng, save_checkpoint, trainable_state_dict, write_json_atomic)
 from duetwm.train.sampler import StepBatchSampler
@@ -82,13 +82,26 @@ def model_flops_per_clip(model: nn.Module, frames: int) -> int:
 
 
 def encoder_flops_per_image(encoder) -> int:
-    """Forward FLOPs of one image through the frozen encoder, counted by ``FlopCounterMode``."""
-    from torch.utils.flop_counter import FlopCounterMode
+    """Forward FLOPs of one image through the frozen encoder: its convolutions and linear maps.
 
-    img = torch.zeros(1, 3, encoder.image_size, encoder.image_size, dtype=torch.uint8)
-    with FlopCounterMode(display=False) as counter:
-        encoder.encode(img)
-    return int(counter.get_total_flops())
+    Counted with forward hooks on one image (2 FLOPs per multiply-add). Attention score products of ViT
+    encoders are not included (about 2% of DINOv3 ViT-H+/16 at 224 px).
+    """
+    total = [0]
+
+    def hook(mod, inputs, out):
+        if isinstance(mod, nn.Conv2d):
+            total[0] += 2 * out.numel() * (mod.in_channels // mod.groups) * mod.kernel_size[0] * mod.kernel_size[1]
+        elif isinstance(mod, nn.Linear):
+            total[0] += 2 * out.numel() * mod.in_features
+
+    handles = [m.register_forward_hook(hook) for m in encoder.modules() if isinstance(m, (nn.Conv2d, nn.Linear))]
+    try:
+        encoder.encode(torch.zeros(1, 3, encoder.image_size, encoder.image_size, dtype=torch.uint8))
+    finally:
+        for h in handles:
+            h.remove()
+    return int(total[0])
 
 
 class RunLogger:
@@ -265,7 +278,7 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
         from torch.nn.parallel import DistributedDataParallel as DDP
 
         ddp_model = DDP(ddp_model, device_ids=[env.device.index] if env.device.type == "cuda" else None)
-    loader = DataLoader(train_ds, batch_sampler=sampler, num_workers=cfg.data.num_workers,
+    loader = DataLoader(EpochItems(train_ds), batch_sampler=sampler, num_workers=cfg.data.num_workers,
                         collate_fn=collate_clips, pin_memory=env.device.type == "cuda",
                         persistent_workers=cfg.data.num_workers > 0)
 

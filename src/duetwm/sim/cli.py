@@ -1,0 +1,40 @@
+"""``duet collect``: scripted data collection in the simulator into a LeRobot v3 dataset."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "collect",
+        help="collect scripted simulator episodes (15 Hz) into a LeRobot v3 dataset",
+        description="Run scripted motions (random poses, yaw/pitch/roll changes, gripper open/close, "
+        "approaches, grasps and lifts) in randomised simulator scenes and write a LeRobot v3 dataset. "
+        "Re-running with the same --out resumes: finished episodes are kept and skipped.",
+    )
+    p.add_argument("--scene", choices=("reach", "lift", "mixed"), default="mixed",
+                   help="fixed objects only (reach), a graspable object (lift), or alternating (mixed)")
+    p.add_argument("--episodes", type=int, required=True, help="number of episodes")
+    p.add_argument("--out", required=True, help="dataset folder (created, or resumed)")
+    p.add_argument("--workers", type=int, default=1, help="worker processes generating episodes")
+    p.add_argument("--image-size", type=int, default=224, help="square image side in pixels")
+    p.add_argument("--steps", type=int, default=60, help="4 FPS steps per episode (0.25 s each)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first episode (episode i: seed + i)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    import os
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from duetwm.sim.collect import CollectConfig, collect
+
+    cfg = CollectConfig(scene=args.scene, episodes=args.episodes, steps=args.steps, image_size=args.image_size,
+                        seed=args.seed, workers=args.workers)
+    summary = collect(cfg, args.out, progress=not args.no_progress)
+    short = {k: v for k, v in summary.items() if k != "episodes"}
+    print(json.dumps(short, indent=2))
+    return 0

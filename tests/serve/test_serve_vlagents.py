@@ -1,0 +1,70 @@
+"""The VLAgents adapter, served by vlagents' own AgentService over rpyc on loopback, driven by RemoteAgent."""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+from serve_helpers import analytic_policy, home_state
+
+from duetwm.sim.kinematics import HOME_Q
+
+vlagents = pytest.importorskip("vlagents")
+from vlagents.client import RemoteAgent  # noqa: E402
+from vlagents.policies.interface import Obs, SingleObs  # noqa: E402
+
+from duetwm.serve.vlagents_adapter import AGENT_NAME, DuetAgent, serve_vlagents  # noqa: E402
+
+
+def _serve(agent):
+    server = serve_vlagents(agent, host="127.0.0.1", port=0)
+    thread = threading.Thread(target=server.start, daemon=True)
+    thread.start()
+    return server, thread
+
+
+def _remote(port):
+    remote = RemoteAgent("127.0.0.1", port, AGENT_NAME)
+    deadline = time.time() + 60
+    while not remote.is_initialized():
+        assert time.time() < deadline, "agent did not initialise"
+        time.sleep(0.05)
+    return remote
+
+
+@pytest.mark.parametrize("mode", ["xyzrpy", "joints"])
+def test_remote_agent_act(mode):
+    s0 = home_state()
+    goal = s0 + np.array([0.05, 0.05, -0.05, 0, 0, 0, 0])
+    agent = DuetAgent(policy=analytic_policy(goal, samples=48), action_mode=mode)
+    server, thread = _serve(agent)
+    try:
+        remote = _remote(server.port)
+        img = np.zeros((96, 96, 3), np.uint8)
+        obs = Obs(obs={"right": SingleObs(cameras={"rgb_side": img, "rgb_wrist": img}, xyzrpy=s0[:6].astype(np.float32),
+                                          joints=HOME_Q.astype(np.float32), gripper=1.0)},
+                  language_instruction="reach")
+        act = remote.act(obs)
+        assert len(act.acts) == 4  # one 0.25 s planning step at 15 Hz
+        last = act.acts[-1]["right"]
+        assert last.info["status"] == "ok" and last.done is False
+        assert all(0.0 <= a["right"].gripper <= 1.0 for a in act.acts)
+        if mode == "xyzrpy":
+            assert last.action.shape == (6,)
+            pos = np.asarray(last.action[:3], dtype=np.float64)
+        else:
+            assert last.action.shape == (7,)
+            from duetwm.sim.kinematics import PandaKinematics
+
+            pos = PandaKinematics().fk(np.asarray(last.action, dtype=np.float64))[0]
+        # The chunk moves the hand towards the goal.
+        assert np.linalg.norm(pos - goal[:3]) < 0.6 * np.linalg.norm(s0[:3] - goal[:3])
+        # A missing camera is a clear error on the client side, and the agent keeps serving.
+        with pytest.raises(Exception, match="rgb_wrist"):
+            remote.act(Obs(obs={"right": SingleObs(cameras={"rgb_side": img}, xyzrpy=s0[:6], joints=HOME_Q,
+                                                   gripper=1.0)}))
+        assert len(remote.act(obs).acts) == 4
+        remote.close()
+    finally:
+        server.close()
+        thread.join(10)
