@@ -122,12 +122,15 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=64, help="CEM samples per iteration")
     ap.add_argument("--threads", type=int, default=2, help="server planning threads")
     ap.add_argument("--image", type=int, default=224, help="image side sent by the clients")
+    ap.add_argument("--warmup", type=int, default=5, help="unmeasured requests before the first level")
     ap.add_argument("--json", default=None, help="write the results here (JSON)")
     args = ap.parse_args()
     logging.getLogger("duetwm.serve").setLevel(logging.ERROR)  # the per-decision log lines
     with tempfile.TemporaryDirectory() as tmp:
         policy = build_policy(args.model, args.samples, args.threads, args.image, Path(tmp))
         with OpenPIServer(policy, host="127.0.0.1", port=0) as server:
+            if args.warmup:  # first-call costs (allocations, lazy imports) stay out of the numbers
+                run_level(server.port, 1, args.warmup, args.max_seconds, args.image)
             rows = [run_level(server.port, c, args.requests, args.max_seconds, args.image) for c in args.clients]
     base = rows[0]["requests_per_s"] or float("nan")
     print(f"serve load ({args.model} model, {args.samples} samples x 2 iterations, {args.threads} planning threads, "

@@ -40,8 +40,8 @@ def data(tmp_path_factory):
 def test_clip_rows_frames_and_wrap_safe_actions(data):
     ep = read_episode(data / "droid" / "a", "droid-raw")
     assert ep.length == 29
-    clip = sample_clip(ep, start=2, frames=8, fps=4.0)  # 15 Hz / 4 FPS -> every 4th row
-    np.testing.assert_array_equal(clip["rows"], 2 + 4 * np.arange(8))
+    clip = sample_clip(ep, start=0, frames=8, fps=4.0)  # 15 Hz / 4 FPS -> every 4th row
+    np.testing.assert_array_equal(clip["rows"], 4 * np.arange(8))
     assert [T.decode_row(f) for f in clip["side"]] == [(int(r), 2) for r in clip["rows"]]
     assert [T.decode_row(f) for f in clip["wrist"]] == [(int(r), 3) for r in clip["rows"]]
     s = wrap_states(30)[clip["rows"]]
@@ -55,7 +55,7 @@ def test_clip_rows_frames_and_wrap_safe_actions(data):
     assert np.abs(clip["actions"][:, 5]).max() < 0.4  # the yaw wrap is a small step, not ~2 pi
     assert np.abs(np.diff(s[:, 5])).max() > 6  # ... although the absolute yaw jumps
     with pytest.raises(DataError, match="clip start"):
-        sample_clip(ep, start=3, frames=8, fps=4.0)  # would need row 31
+        sample_clip(ep, start=1, frames=8, fps=4.0)  # would need row 29
 
 
 def test_resize_squash_and_crop():
@@ -86,7 +86,7 @@ def test_dataset_items_match_index_and_grid(data):
     rows = ds.usable_rows()
     assert set(rows) == {"TEST+a", "TEST+b"}
     np.testing.assert_array_equal(rows["TEST+a"], np.arange(0, 29, 4))  # every 4th row, nothing else
-    fr = ds.frames("TEST+b", [0, 8])
+    fr = ds.read_frames("TEST+b", [0, 8])
     assert [T.decode_row(f.permute(1, 2, 0).numpy()) for f in fr["side"]] == [(0, 1), (8, 1)]
     nofr = ClipDataset(data / "droid.parquet", frames=4, fps=4.0, load_images=False)
     it = nofr[3]

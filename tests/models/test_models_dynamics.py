@@ -148,3 +148,27 @@ def test_bad_shapes_raise_clear_errors():
         model.forward_clip(z, s, a[:, :-1])
     with pytest.raises(DataError, match=r"latents\['wrist'\]"):
         model.rollout({"side": z["side"][:, 0], "wrist": z["wrist"][:, 0, :, :3]}, s[:, 0], a)
+
+
+def test_rollout_from_an_expanded_batch_equals_the_repeated_batch():
+    """The planner expands one observation to N samples; the shortcut for expanded inputs is exact."""
+    model = tiny_model("duet").eval()
+    z, s, a = tiny_clip(B=1, T=4)
+    N = 3
+    acts = torch.randn(N, 3, 7, generator=torch.Generator().manual_seed(5)) * 0.05
+    s0 = s[:, 0].expand(N, 7)
+    with torch.no_grad():
+        fast = model.rollout({v: z[v][:, 0].expand(N, -1, -1) for v in model.views}, s0, acts)
+        ref = model.rollout_naive({v: z[v][:, 0].repeat(N, 1, 1) for v in model.views}, s0.clone(), acts)
+    for v in model.views:
+        torch.testing.assert_close(fast[v], ref[v], rtol=1e-4, atol=1e-5)
+        assert (fast[v][0] - fast[v][1]).abs().max() > 0  # different actions, different predictions
+
+
+def test_module_call_is_the_training_loss():
+    model = tiny_model("duet")
+    z, s, a = tiny_clip()
+    total, terms = model(z, s, a)
+    total2, _ = model.loss(z, s, a)
+    torch.testing.assert_close(total, total2)
+    assert set(terms) == {"side/tf", "side/ar", "wrist/tf", "wrist/ar"}

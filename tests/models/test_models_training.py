@@ -78,15 +78,17 @@ class StandInEncoder(nn.Module):
         super().__init__()
         self.conv = nn.Conv2d(3, ENC_DIM, kernel_size=4, stride=4)  # requires_grad stays True on purpose
 
+    @torch.inference_mode()  # as the real encoders do
     def encode(self, images):
         return self.conv(images.float() / 255.0).flatten(2).transpose(1, 2)  # [B, P, D]
 
 
-def test_optimizer_step_leaves_encoder_untouched_and_updates_crossview():
+@pytest.mark.parametrize("normalize", [True, False])
+def test_optimizer_step_leaves_encoder_untouched_and_updates_crossview(normalize):
     torch.manual_seed(0)
     enc = StandInEncoder()
-    model = build_world_model(ModelConfig(depth=1, width=24, heads=2, xattn_depth=1, xattn_heads=2),
-                              ENC_DIM, GRID, encoder=enc)
+    model = build_world_model(ModelConfig(depth=1, width=24, heads=2, xattn_depth=1, xattn_heads=2,
+                                          normalize_targets=normalize), ENC_DIM, GRID, encoder=enc)
     assert model.encoder is enc
     assert not any(k.startswith("_encoder") or "conv" in k for k in model.state_dict())
     enc_ids = {id(p) for p in enc.parameters()}

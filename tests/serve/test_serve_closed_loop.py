@@ -62,6 +62,7 @@ def test_sim_franka_reaches_goal_through_the_server():
                 if info["success"]:
                     break
             client._ws.close()
+        print(f"closed loop: {len(errors)} steps, position errors {np.round(errors, 3).tolist()}, {statuses}")
         assert info["success"], f"no success; position errors {np.round(errors, 3).tolist()}, statuses {statuses}"
         assert errors[-1] < start_error / 3
         assert statuses.count("ok") >= len(statuses) // 2

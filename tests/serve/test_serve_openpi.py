@@ -47,7 +47,7 @@ def test_openpi_client_against_duet_serve(tmp_path):
     run = write_tiny_checkpoint(tmp_path / "run")
     goal = write_goal_dir(tmp_path / "goal")
     log = tmp_path / "decisions.jsonl"
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "DUET_API_KEY": "k3y"}
     cmd = [sys.executable, "-m", "duetwm.cli", "serve", "--checkpoint", str(run), "--goal", str(goal),
            "--port", "0", "--samples", "16", "--iterations", "1", "--log", str(log)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=tmp_path)
@@ -63,7 +63,9 @@ def test_openpi_client_against_duet_serve(tmp_path):
         assert port is not None, "server did not start:\n" + "".join(lines[-30:])
         threading.Thread(target=proc.stdout.read, daemon=True).start()  # keep draining its output
 
-        client = WebsocketClientPolicy("127.0.0.1", port)
+        with pytest.raises(ConnectionClosed):  # the key from $DUET_API_KEY is enforced
+            WebsocketClientPolicy("127.0.0.1", port)
+        client = WebsocketClientPolicy("127.0.0.1", port, api_key="k3y")
         meta = client.get_server_metadata()
         assert meta["image_resolution"] == [224, 224] and meta["needs_wrist_camera"] is True
         assert meta["n_external_cameras"] == 1 and meta["action_space"] == "joint_position"
@@ -96,8 +98,8 @@ def test_metadata_infer_reset_in_process(server):
     client = WebsocketClientPolicy("127.0.0.1", server.port)
     meta = client.get_server_metadata()
     assert meta["action_dim"] == 8 and meta["action_chunk"] == 4 and meta["control_hz"] == 15.0
-    out = _ok(client)
-    assert out["status"] == "ok" and out["stop"] is False
+    out = client.infer({**droid_request(HOME_Q), "endpoint": "infer"})  # RoboArena's client names the endpoint
+    assert out["status"] == "ok" and out["stop"] is False and out["actions"].shape == (4, 8)
     assert out["info"]["step"] == 0 and _ok(client)["info"]["step"] == 1
     goal = home_state() + np.array([-0.04, 0.04, 0.0, 0, 0, 0, 0])
     reply = client.infer({"endpoint": "reset", "goal/state": goal})

@@ -20,6 +20,10 @@ def _serve(agent):
     server = serve_vlagents(agent, host="127.0.0.1", port=0)
     thread = threading.Thread(target=server.start, daemon=True)
     thread.start()
+    deadline = time.time() + 30
+    while not server.active:  # start() binds at construction but listens in its thread
+        assert time.time() < deadline, "rpyc server did not start listening"
+        time.sleep(0.01)
     return server, thread
 
 
@@ -68,3 +72,26 @@ def test_remote_agent_act(mode):
     finally:
         server.close()
         thread.join(10)
+
+
+def test_agent_reports_stop_as_done_and_converts_the_gripper():
+    s0 = home_state()
+    goal = s0 + np.array([0.0, 0.0, -0.3, 0, 0, 0, 0])  # through the table: every plan is unsafe
+    policy = analytic_policy(goal, samples=32, safety={"table_height": 0.0, "max_joint_step": 1.0})
+    agent = DuetAgent(policy=policy, action_mode="xyzrpy")
+    agent.initialize()
+    img = np.zeros((64, 64, 3), np.uint8)
+
+    def obs(open_gripper):
+        return Obs(obs={"arm": SingleObs(cameras={"rgb_side": img, "rgb_wrist": img}, xyzrpy=s0[:6], joints=HOME_Q,
+                                         gripper=open_gripper)})
+
+    acts = [agent.act(obs(1.0)) for _ in range(3)]
+    assert [a.acts[-1]["arm"].info["status"] for a in acts] == ["hold", "hold", "stopped"]
+    assert [a.acts[-1]["arm"].done for a in acts] == [False, False, True]
+    for a in acts:  # hold: the current pose, gripper still open (VLAgents 1 = open)
+        np.testing.assert_allclose(a.acts[0]["arm"].action, s0[:6], atol=1e-5)
+        assert a.acts[0]["arm"].gripper == pytest.approx(1.0)
+    # A closed gripper (VLAgents 0) reaches the planner as duetwm's 1 = closed.
+    agent.reset()
+    assert agent.act(obs(0.0)).acts[0]["arm"].gripper == pytest.approx(0.0)

@@ -1,26 +1,25 @@
-"""DDP on 2 CPU processes (gloo): ranks stay identical and match one process with the same global batch."""
+"""DDP on 2 CPU processes (gloo): ranks stay identical and match one process with the same global batch.
+
+The workers run the real entry point (``python -m duetwm.train`` = ``duetwm.train.__main__.main``) with
+the environment ``torchrun`` sets (RANK, WORLD_SIZE, LOCAL_RANK, MASTER_ADDR, MASTER_PORT).
+"""
 
 import os
 import socket
-import sys
 from pathlib import Path
 
 import pytest
 import torch
 import torch.multiprocessing as tmp_mp
-
-sys.path.insert(0, str(Path(__file__).parent))
-import _train_fakes as F  # noqa: E402
-
-from duetwm.config import load_config  # noqa: E402
-from duetwm.train.trainer import train  # noqa: E402
+from _train_helpers import tiny_config
 
 STEPS = 4
 
 
-def _train_capturing(cfg, out, monkeypatch):
-    """Run train() and return the trained model's parameters (rank 1 writes no checkpoint)."""
+def _run_capturing(argv, monkeypatch):
+    """Run the training entry point and return the parameters of the model it trained."""
     import duetwm.models.world_model as wm
+    from duetwm.train.__main__ import main
 
     built = []
     real = wm.build_world_model
@@ -30,18 +29,17 @@ def _train_capturing(cfg, out, monkeypatch):
         return built[-1]
 
     monkeypatch.setattr(wm, "build_world_model", capture)
-    summary = train(cfg, out, device="cpu", progress=False)
-    return {k: v.detach().clone() for k, v in built[0].state_dict().items()}, summary
+    assert main(argv) == 0
+    return {k: v.detach().clone() for k, v in built[0].state_dict().items()}
 
 
-def _worker(rank, world, port, out, cfg_dict):
+def _worker(rank, world, port, argv, out):
     os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
                       MASTER_PORT=str(port))
     torch.set_num_threads(1)
     with pytest.MonkeyPatch.context() as mp:
-        F.install(mp)
-        params, summary = _train_capturing(load_config(cfg_dict), out, mp)
-    torch.save({"params": params, "summary": summary}, Path(out) / f"rank{rank}.pt")
+        params = _run_capturing(argv, mp)
+    torch.save(params, Path(out) / f"rank{rank}.pt")
 
 
 def _free_port():
@@ -51,24 +49,34 @@ def _free_port():
 
 
 @pytest.mark.slow
-def test_ddp_two_processes_match_single_process(tmp_path, monkeypatch):
-    cfg = F.tiny_config(steps=STEPS, batch_size=4, warmup_steps=1, anneal_steps=1, log_every=2,
-                        val_every=STEPS, ckpt_every=STEPS)
-    out = tmp_path / "ddp"
-    out.mkdir()
-    tmp_mp.spawn(_worker, args=(2, _free_port(), str(out), cfg.to_dict()), nprocs=2, join=True)
-    r0, r1 = (torch.load(out / f"rank{r}.pt", weights_only=False) for r in (0, 1))
-    assert r0["summary"]["world_size"] == 2 and r0["summary"]["micro_batch"] == 2
-    assert r0["summary"]["checkpoint"] is not None and r1["summary"]["checkpoint"] is None  # rank 0 writes
-    assert not (out / "checkpoints" / "rank1").exists()
-    for k in r0["params"]:
-        assert torch.equal(r0["params"][k], r1["params"][k]), k
+def test_ddp_two_processes_match_single_process(tiny_data, tiny_cache, tmp_path, monkeypatch):
+    import json
 
-    F.install(monkeypatch)
-    single, s = _train_capturing(cfg, tmp_path / "single", monkeypatch)
-    assert s["world_size"] == 1 and s["micro_batch"] == 4
+    cfg = tiny_config(tiny_data, steps=STEPS, batch_size=4, warmup_steps=1, anneal_steps=1, log_every=2,
+                      val_every=STEPS, ckpt_every=STEPS)
+    (tmp_path / "cfg.yaml").write_text(cfg.to_yaml())
+    common = ["--config", str(tmp_path / "cfg.yaml"), "--cache", str(tiny_cache), "--device", "cpu", "--no-progress"]
+    ddp_out = tmp_path / "ddp"
+    ddp_out.mkdir()
+    tmp_mp.spawn(_worker, args=(2, _free_port(), common + ["--out", str(ddp_out)], str(ddp_out)), nprocs=2, join=True)
+    r0, r1 = (torch.load(ddp_out / f"rank{r}.pt") for r in (0, 1))
+    for k in r0:
+        assert torch.equal(r0[k], r1[k]), k
+    ddp = json.loads((ddp_out / "summary.json").read_text())
+    assert ddp["world_size"] == 2 and ddp["micro_batch"] == 2 and ddp["steps"] == STEPS
+
+    single_out = tmp_path / "single"
+    single = _run_capturing(common + ["--out", str(single_out)], monkeypatch)
+    one = json.loads((single_out / "summary.json").read_text())
+    assert one["world_size"] == 1 and one["micro_batch"] == 4
     for k in single:
-        torch.testing.assert_close(r0["params"][k], single[k], rtol=1e-4, atol=1e-5)
-    # the same losses were logged (every rank's window averaged into rank 0's metrics)
-    assert r0["summary"]["train"]["loss/total"] == pytest.approx(s["train"]["loss/total"], rel=1e-4)
-    assert r0["summary"]["val"]["loss"] == pytest.approx(s["val"]["loss"], rel=1e-4)
+        torch.testing.assert_close(r0[k], single[k], rtol=1e-4, atol=1e-5)
+    assert ddp["train"]["loss/total"] == pytest.approx(one["train"]["loss/total"], rel=1e-4)
+    assert ddp["val"]["loss"] == pytest.approx(one["val"]["loss"], rel=1e-4)
+    # only rank 0 wrote: one metrics file, checkpoints of the rank-0 model
+    ck = torch.load(ddp_out / "rank0.pt")
+    from safetensors.torch import load_file
+
+    saved = load_file(str(ddp_out / "checkpoints" / f"step_{STEPS:08d}" / "model.safetensors"))
+    for k in saved:
+        assert torch.equal(saved[k], ck[k])

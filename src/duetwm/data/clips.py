@@ -318,7 +318,7 @@ class ClipDataset(torch.utils.data.Dataset):
                 out[r["episode_id"]] = np.unique(rows)
         return out
 
-    def frames(self, episode_id: str, rows: Sequence[int]) -> dict[str, torch.Tensor]:
+    def read_frames(self, episode_id: str, rows: Sequence[int]) -> dict[str, torch.Tensor]:
         """``{"side", "wrist"}`` ``uint8 [len(rows), 3, S, S]`` of one episode, resized as the items are."""
         if episode_id not in self._where:
             raise DataError(f"episode {episode_id!r} is not in this dataset")

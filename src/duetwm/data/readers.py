@@ -38,9 +38,8 @@ def _lerobot_cached(root, side_key, wrist_key, state_key, gripper_key, stamp) ->
 
 def _lerobot(root: str, side_key: str, wrist_key: str, state_key: str, gripper_key: str | None) -> LeRobotDataset:
     """Metadata of a LeRobot dataset, read once per process and again when its episodes table changes."""
-    stamp = tuple(
-        (str(p), p.stat().st_mtime_ns) for p in sorted(Path(root, "meta", "episodes").glob("chunk-*/file-*.parquet"))
-    )
+    files = [Path(root, "meta", "info.json"), *sorted(Path(root, "meta", "episodes").glob("chunk-*/file-*.parquet"))]
+    stamp = tuple((str(p), p.stat().st_mtime_ns, p.stat().st_size) for p in files if p.exists())
     return _lerobot_cached(root, side_key, wrist_key, state_key, gripper_key, stamp)
 
 

@@ -62,6 +62,8 @@ def encode_video(
         stream.codec_context.time_base = 1 / rate
         for i in range(n):
             frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(frames[i]), format="rgb24")
+            if pix_fmt != "rgb24":  # convert here, single-threaded (swscale's thread pool is not fork-safe)
+                frame = frame.reformat(format=pix_fmt, threads=1)
             frame.pts = i
             for packet in stream.encode(frame):
                 out.mux(packet)
@@ -98,6 +100,9 @@ class VideoReader:
                 container.close()
                 raise DataError(f"{self.path}: no video stream in the file")
             stream = container.streams.video[0]
+            # One decoding thread: FFmpeg's worker threads (decoder and swscale pools) do not survive a
+            # fork, and DataLoader workers fork; parallelism comes from the workers instead.
+            stream.codec_context.thread_count = 1
             pts, keys = [], []
             for packet in container.demux(stream):
                 if packet.pts is None or packet.size == 0:
@@ -172,7 +177,8 @@ class VideoReader:
                     pos = int(np.searchsorted(self._pts, frame.pts)) if frame.pts is not None else self._next
                     self._next = pos + 1
                     if pos == idx:
-                        got[idx] = frame.to_ndarray(format="rgb24")
+                        # threads=1: swscale's automatic thread pool deadlocks in forked DataLoader workers
+                        got[idx] = frame.to_ndarray(format="rgb24", threads=1)
                         break
                     if pos > idx:
                         raise DataError(f"{self.path}: could not decode frame {idx} (decoder skipped to {pos})")

@@ -103,7 +103,11 @@ class WorldModel(nn.Module):
         if missing:
             raise DataError(f"encode: images lack view(s) {missing} (have {sorted(images)})")
         p = next(self.parameters())
-        feats = {v: enc.encode(images[v]).to(device=p.device, dtype=torch.float32) for v in self.views}
+        feats = {}
+        for v in self.views:
+            f = enc.encode(images[v]).to(device=p.device, dtype=torch.float32)  # [B, P, D]
+            # encoders run under inference_mode; a clone makes a normal tensor that autograd may save
+            feats[v] = f.clone() if f.is_inference() else f
         return self.latents(feats)
 
     # ----------------------------------------------------------------------------- the dynamics
@@ -112,6 +116,10 @@ class WorldModel(nn.Module):
         """Cross-view conditioning ``{view: [..., P, D]}`` -> ``{view: [..., P, D]}`` (identity without blocks)."""
         if self.crossview is None:
             return {v: z[v] for v in self.views}
+        if all(z[v].dim() >= 3 and z[v].shape[0] > 1 and z[v].stride(0) == 0 for v in self.views):
+            # a batch expanded from one sample (the planner's z0 for all samples): compute it once
+            one = self.crossview({v: z[v][:1] for v in self.views})
+            return {v: one[v].expand_as(z[v]) for v in self.views}
         return self.crossview(z)
 
     def forward_clip(self, z: dict[str, torch.Tensor], states: torch.Tensor, actions: torch.Tensor):

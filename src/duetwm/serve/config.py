@@ -65,7 +65,8 @@ class SafetyConfig:
                      "ik_tolerance_rot"):
             check(math.isfinite(getattr(self, name)), f"safety.{name}", getattr(self, name), "must be finite")
         check(self.table_margin >= 0, "safety.table_margin", self.table_margin, "must be >= 0")
-        check(self.max_translation_per_step > 0, "safety.max_translation_per_step", self.max_translation_per_step, "must be > 0")
+        check(self.max_translation_per_step > 0, "safety.max_translation_per_step", self.max_translation_per_step,
+              "must be > 0")
         check(self.max_rotation_per_step > 0, "safety.max_rotation_per_step", self.max_rotation_per_step, "must be > 0")
         check(self.max_joint_step > 0, "safety.max_joint_step", self.max_joint_step, "must be > 0")
         check(self.joint_limit_margin >= 0, "safety.joint_limit_margin", self.joint_limit_margin, "must be >= 0")
@@ -73,7 +74,8 @@ class SafetyConfig:
         check(self.ik_tolerance_pos > 0, "safety.ik_tolerance_pos", self.ik_tolerance_pos, "must be > 0")
         check(self.ik_tolerance_rot > 0, "safety.ik_tolerance_rot", self.ik_tolerance_rot, "must be > 0")
         check(self.replan_attempts >= 0, "safety.replan_attempts", self.replan_attempts, "must be >= 0")
-        check(self.max_consecutive_unsafe >= 1, "safety.max_consecutive_unsafe", self.max_consecutive_unsafe, "must be >= 1")
+        check(self.max_consecutive_unsafe >= 1, "safety.max_consecutive_unsafe", self.max_consecutive_unsafe,
+              "must be >= 1")
 
 
 @dataclass
@@ -117,7 +119,8 @@ class ServeConfig:
     safety: SafetyConfig = field(default_factory=SafetyConfig)
 
     def __post_init__(self):
-        check(self.control_hz > 0 and math.isfinite(self.control_hz), "serve.control_hz", self.control_hz, "must be > 0")
+        check(self.control_hz > 0 and math.isfinite(self.control_hz), "serve.control_hz", self.control_hz,
+              "must be > 0")
         check(self.plan_dt > 0 and math.isfinite(self.plan_dt), "serve.plan_dt", self.plan_dt, "must be > 0")
         check(self.execute is None or self.execute >= 1, "serve.execute", self.execute, "must be >= 1 or null")
         check(bool(self.side_key), "serve.side_key", self.side_key, "must be a non-empty string")

@@ -155,7 +155,8 @@ class OpenPIServer:
                 self.stats["connections"] += 1
         if busy:
             self._count("busy")
-            await self._fail(ws, f"server busy: {self.cfg.max_connections} clients connected", CloseCode.TRY_AGAIN_LATER)
+            await self._fail(ws, f"server busy: {self.cfg.max_connections} clients connected",
+                             CloseCode.TRY_AGAIN_LATER)
             return
         loop = asyncio.get_running_loop()
         client = f"{ws.remote_address[0]}:{ws.remote_address[1]}" if ws.remote_address else "client"

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import itertools
 import logging
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -268,7 +267,6 @@ class Policy:
         self.make_kinematics = make_kinematics
         self.log = decision_log or DecisionLog(None)
         self.privileged = hasattr(model, "encode_observation") and not hasattr(model, "encode")
-        self._encode_lock = threading.Lock()
         self._ids = itertools.count()
         self.execute = min(self.cfg.execute or plan_cfg.execute, plan_cfg.horizon)
         sc = self.cfg.safety
@@ -276,9 +274,11 @@ class Policy:
             log.warning("safety filter DISABLED: actions go to the robot unchecked (simulation only)")
         else:
             ma = np.asarray(plan_cfg.max_action, dtype=np.float64)
-            if np.linalg.norm(ma[:3]) > sc.max_translation_per_step or np.linalg.norm(ma[3:6]) > sc.max_rotation_per_step:
+            if (np.linalg.norm(ma[:3]) > sc.max_translation_per_step
+                    or np.linalg.norm(ma[3:6]) > sc.max_rotation_per_step):
                 log.warning("planner bounds plan.max_action=%s allow moves beyond the safety per-step limits "
-                            "(%.3f m, %.3f rad): such plans will be rejected; lower plan.max_action or raise the limits",
+                            "(%.3f m, %.3f rad): such plans will be rejected; lower plan.max_action or raise "
+                            "the limits",
                             list(plan_cfg.max_action), sc.max_translation_per_step, sc.max_rotation_per_step)
         self.default_goal = None if goal is None else self.encode_goal(goal)
 

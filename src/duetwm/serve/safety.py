@@ -115,7 +115,8 @@ class SafetyFilter:
         if np.any(out):
             axis = "xyz"[int(np.argmax(out))]
             return "workspace", (f"control step {step}: target position {np.round(target[:3], 3).tolist()} leaves "
-                                 f"the workspace box on {axis} (min {list(c.workspace_min)}, max {list(c.workspace_max)})")
+                                 f"the workspace box on {axis} (min {list(c.workspace_min)}, "
+                                 f"max {list(c.workspace_max)})")
         if boundary:
             d = float(np.linalg.norm(target[:3] - prev[:3]))
             if d > c.max_translation_per_step:
@@ -151,7 +152,8 @@ class SafetyFilter:
         if np.any(bad):
             j = int(np.argmax(bad))
             return "joint_limits", (f"control step {step}: joint {j + 1} = {q[j]:.3f} rad is within "
-                                    f"{c.joint_limit_margin:.3f} rad of its limits [{lim[j, 0]:.3f}, {lim[j, 1]:.3f}]"), q
+                                    f"{c.joint_limit_margin:.3f} rad of its limits "
+                                    f"[{lim[j, 0]:.3f}, {lim[j, 1]:.3f}]"), q
         dq = np.abs(q - q_prev)
         if float(dq.max()) > c.max_joint_step:
             j = int(np.argmax(dq))

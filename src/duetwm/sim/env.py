@@ -43,7 +43,10 @@ CONTROL_HZ = 60
 RECORD_HZ = 15
 STEP_SECONDS = 0.25
 TICKS_PER_STEP = int(round(STEP_SECONDS * CONTROL_HZ))  # 15
-RAMP_TICKS = 12
+RAMP_SECONDS = 0.2  # the commanded motion takes 0.2 s; the last 0.05 s of a step settle
+VELOCITY_FEEDFORWARD = 1.0  # weight of the (kd/kp) x' lead
+ACCEL_FEEDFORWARD = 1.0  # weight of the x''/kp lead
+OSC_KP = 150.0
 TICKS_PER_RECORD = CONTROL_HZ // RECORD_HZ  # 4
 # Per-step action limits (|a_i| <= limit): 6 cm, 0.3 rad (17 deg) per axis, full gripper range.
 ACTION_LIMITS = np.array([0.06, 0.06, 0.06, 0.3, 0.3, 0.3, 1.0])
@@ -105,7 +108,9 @@ class DuetEnv:
 
         cfg = load_composite_controller_config(controller="BASIC", robot="Panda")
         arm = cfg["body_parts"]["right"]
-        arm.update(input_type="absolute", input_ref_frame="base")
+        arm.update(input_type="absolute", input_ref_frame="base", kp=OSC_KP, damping_ratio=1.0)
+        self._kp = OSC_KP
+        self._kd_over_kp = 2.0 / math.sqrt(OSC_KP)  # critically damped: kd = 2 sqrt(kp)
         scene_cls = build_scene_class()
         self._scene = scene_cls(
             objects=list(self.objects), background=get_background(background), side_camera=self.side_camera,
@@ -176,6 +181,13 @@ class DuetEnv:
         r = self.data.site_xmat[self._site].reshape(3, 3)
         return br.T @ (p - bp), br.T @ r
 
+    def eef_velocity(self) -> tuple[np.ndarray, np.ndarray]:
+        """Linear ``[3]`` (m/s) and angular ``[3]`` (rad/s) velocity of the controlled frame, base frame."""
+        res = np.zeros(6)
+        mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_SITE, self._site, res, 0)
+        _, br = self._base_pose()
+        return br.T @ res[3:], br.T @ res[:3]
+
     def gripper_opening(self) -> float:
         """Measured gripper closure in [0, 1] (0 open)."""
         q = self.data.qpos[self._finger_qadr["finger_joint"]]
@@ -244,6 +256,7 @@ class DuetEnv:
         p, r = self.eef_pose()
         for _ in range(20):  # let free objects settle and the controller take hold (1/3 s)
             self._tick(p, r)
+        mujoco.mj_forward(m, d)
         self._ticks = 0
         self._rest_z = {n: float(self.object_position(n)[2]) for n in self._obj_joint}
 
@@ -377,11 +390,30 @@ class DuetEnv:
         r1 = G.euler_to_matrix(tgt[3:6])
         rel = G.matrix_to_axis_angle(r1 @ r0.T)
         self._grip_cmd = float(tgt[6])
+        v0, w0 = self.eef_velocity()
+        T_ = RAMP_SECONDS
+        dt = 1.0 / CONTROL_HZ
         for k in range(1, TICKS_PER_STEP + 1):
-            f = min(1.0, k / RAMP_TICKS)
-            self._tick(p0 + f * (tgt[:3] - p0), G.axis_angle_to_matrix(f * rel) @ r0)
-            if self._ticks % TICKS_PER_RECORD == 0:
+            # Reference: a cubic Hermite curve from the measured pose and velocity to the target at
+            # rest over RAMP_SECONDS. The goal sent to the OSC leads it by the feed-forward terms
+            # (kd/kp) x' + x''/kp of the controller's spring-damper dynamics, so the hand follows the
+            # curve instead of lagging behind it.
+            tau = min(1.0, k * dt / T_)
+            if tau < 1.0:
+                h = np.array([2 * tau**3 - 3 * tau**2 + 1, tau**3 - 2 * tau**2 + tau, -2 * tau**3 + 3 * tau**2])
+                dh = np.array([6 * tau**2 - 6 * tau, 3 * tau**2 - 4 * tau + 1, -6 * tau**2 + 6 * tau]) / T_
+                ddh = np.array([12 * tau - 6, 6 * tau - 4, -12 * tau + 6]) / T_**2
+            else:
+                h, dh, ddh = np.array([0.0, 0.0, 1.0]), np.zeros(3), np.zeros(3)
+            lead = VELOCITY_FEEDFORWARD * self._kd_over_kp * dh + ACCEL_FEEDFORWARD * ddh / self._kp
+            c = h + lead  # weights of (start, start velocity * T, end)
+            pos = c[0] * p0 + c[1] * T_ * v0 + c[2] * tgt[:3]
+            theta = c[1] * T_ * w0 + c[2] * rel  # axis-angle from r0 (small-angle blend)
+            self._tick(pos, G.axis_angle_to_matrix(theta) @ r0)
+            if self._ticks % TICKS_PER_RECORD == 0 and self.record:
+                mujoco.mj_forward(self.model, self.data)  # positions / contacts of the integrated state
                 self._record_frame()
+        mujoco.mj_forward(self.model, self.data)
         self._steps += 1
         info = self._evaluate(tgt)
         return self._observation(), info

@@ -1,0 +1,49 @@
+# Single-view wrist baseline for `duet demo` (same sizes as demo-duet, one head).
+# Sized so that the whole demo (collect, encode, train two models, evaluate) fits about 20 minutes on
+# 2 CPU cores: EfficientNet-Lite0 block 10 at 128 px (8x8 patches x 112), depth-3 width-96 heads,
+# 4-frame clips of 4 FPS data, a few hundred steps; planning 64 samples x 2 iterations, horizon 1.
+# `duet demo` sets data.sources to the dataset it collects and may shorten train.steps (--quick).
+name: demo-single-wrist
+encoder:
+  name: efficientnet-lite0
+  image_size: 128
+  block: 10
+model:
+  variant: single
+  views: [wrist]
+  depth: 3
+  width: 96
+  heads: 4
+  mlp_ratio: 4.0
+  xattn_depth: 1
+  xattn_heads: 4
+  xattn_mlp_ratio: 2.0
+  max_frames: 8
+data:
+  sources:
+    - {format: lerobot, root: runs/demo/data}   # what `duet demo` collects
+  frames: 4
+  fps: 4.0
+  val_fraction: 0.05
+  num_workers: 0
+train:
+  steps: 400
+  batch_size: 16
+  lr: 1.0e-3
+  warmup_start_lr: 1.0e-4
+  warmup_steps: 20
+  anneal_steps: 100
+  val_every: 100
+  log_every: 20
+  ckpt_every: 100
+  keep_last: 1
+plan:
+  samples: 64
+  topk: 8
+  iterations: 2
+  horizon: 1
+  temperature: 0.1
+  # full 7-DoF sampling; small rotation steps (the reach goals keep the home orientation), gripper fixed
+  init_std: [0.03, 0.03, 0.03, 0.05, 0.05, 0.05, 0.0]
+  max_action: [0.06, 0.06, 0.06, 0.3, 0.3, 0.3, 1.0]   # the simulator's per-step limits
+  chunk_size: 256

@@ -1,0 +1,97 @@
+"""The protocol-agnostic policy core: outputs match the planned targets, goals are encoded once."""
+
+import numpy as np
+import pytest
+from serve_helpers import IMAGE, analytic_policy, home_state, write_tiny_checkpoint
+
+from duetwm import geometry as G
+from duetwm.plan.config import PlanConfig
+from duetwm.serve.config import SafetyConfig, ServeConfig
+from duetwm.serve.policy import Goal, Observation, Policy, RequestError
+from duetwm.sim.kinematics import HOME_Q, PandaKinematics
+
+
+def _goal():
+    return home_state() + np.array([0.06, -0.04, 0.05, 0, 0, 0.2, 0])
+
+
+def test_joint_targets_reach_the_interpolated_poses():
+    session = analytic_policy(_goal(), samples=48).new_session()
+    step = session.infer(Observation({}, HOME_Q.copy(), 0.0, None))
+    assert step.status == "ok" and step.actions.shape == (4, 8) and step.targets.shape == (4, 7)
+    kin = PandaKinematics()
+    for row, target in zip(step.actions, step.targets):
+        assert np.linalg.norm(kin.fk_state(row[:7])[:3] - target[:3]) < 1e-3
+        assert row[7] == pytest.approx(np.clip(target[6], 0, 1))
+    # The chunk ends on the planned state and moves towards the goal.
+    end = G.apply_action(kin.fk_state(HOME_Q), step.plan[0])
+    np.testing.assert_allclose(step.targets[-1], end, atol=1e-9)
+    assert np.linalg.norm(end[:3] - _goal()[:3]) < np.linalg.norm(home_state()[:3] - _goal()[:3])
+
+
+def test_eef_deltas_chain_to_the_targets():
+    policy = analytic_policy(_goal(), samples=48, action_space="eef")
+    assert policy.metadata()["action_space"] == "eef_delta" and policy.metadata()["action_dim"] == 7
+    s0 = home_state()
+    step = policy.new_session().infer(Observation({}, None, 0.0, s0[:6].copy()))  # pose only, no joints
+    assert step.status == "ok" and step.actions.shape == (4, 7)
+    chained = G.rollout_states(np.concatenate([s0[:6], [0.0]]), np.concatenate([step.actions[:, :6],
+                                                                                np.zeros((4, 1))], 1))
+    np.testing.assert_allclose(chained[:, :6], step.targets[:, :6], atol=1e-9)
+
+
+def test_learned_model_encodes_the_goal_once(tmp_path):
+    from duetwm.train import load_world_model
+
+    model, cfg = load_world_model(write_tiny_checkpoint(tmp_path / "run"))
+    calls = []
+    encode = model.encode
+
+    def counting_encode(images):
+        calls.append({v: tuple(x.shape) for v, x in images.items()})
+        return encode(images)
+
+    model.encode = counting_encode
+    rng = np.random.default_rng(0)
+    img = lambda: rng.integers(0, 255, (IMAGE, IMAGE, 3), dtype=np.uint8)  # noqa: E731
+    policy = Policy(model, cfg.plan, ServeConfig(safety=SafetyConfig(enabled=False)),
+                    goal=Goal({"side": img(), "wrist": img()}))
+    assert len(calls) == 1  # the goal, at start
+    session = policy.new_session()
+    for _ in range(3):
+        step = session.infer(Observation({"side": img(), "wrist": img()}, HOME_Q.copy(), 0.0, None))
+        assert step.actions.shape == (4, 8)
+    assert len(calls) == 4  # one per inference: only the current observation
+    assert calls[1] == {"side": (1, 3, IMAGE, IMAGE), "wrist": (1, 3, IMAGE, IMAGE)}
+    with pytest.raises(RequestError, match="wrist"):
+        session.infer(Observation({"side": img()}, HOME_Q.copy(), 0.0, None))
+
+
+def test_requests_the_session_cannot_serve():
+    policy = analytic_policy(None, samples=16)
+    session = policy.new_session()
+    with pytest.raises(RequestError, match="no goal"):
+        session.infer(Observation({}, HOME_Q.copy(), 0.0, None))
+    session.reset(Goal({}, _goal()))
+    with pytest.raises(RequestError, match="joint_position"):
+        session.infer(Observation({}, None, 0.0, home_state()[:6]))  # joint actions need joints
+    assert session.infer(Observation({}, HOME_Q.copy(), 0.0, None)).status == "ok"
+
+
+def test_warm_start_and_seeded_sessions_are_reproducible():
+    plan = PlanConfig(samples=32, topk=4, iterations=2, temperature=0.1, horizon=3, execute=1, warm_start=True,
+                      max_action=(0.06, 0.06, 0.06, 0.3, 0.3, 0.3, 1.0))
+    from duetwm.plan.analytic import AnalyticWorldModel
+
+    cfg = ServeConfig(safety=SafetyConfig(workspace_min=(0.2, -0.5, -0.15), table_height=-0.15))
+    runs = []
+    for _ in range(2):
+        policy = Policy(AnalyticWorldModel(), plan, cfg, goal=Goal({}, _goal()))
+        session = policy.new_session()
+        q, out = HOME_Q.copy(), []
+        for _ in range(3):
+            step = session.infer(Observation({}, q, 0.0, None))
+            q = step.actions[-1, :7]
+            out.append(step.actions)
+        runs.append(np.stack(out))
+    np.testing.assert_array_equal(runs[0], runs[1])

@@ -1,0 +1,190 @@
+"""The environment: determinism, cameras, image orientation, goal images, control tracking, limits."""
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from duetwm import geometry as G
+from duetwm.errors import ConfigError
+from duetwm.sim import shifts
+from duetwm.sim.env import ACTION_LIMITS, CAMERAS, make_env
+from duetwm.sim.scene import SIDE_CAMERA
+
+
+def _move(dx=0.0, dy=0.0, dz=0.0, dyaw=0.0, dg=0.0):
+    return np.array([dx, dy, dz, 0.0, 0.0, dyaw, dg])
+
+
+def test_observation_format(render_env):
+    obs = render_env.reset(0)
+    assert set(obs) == {"side", "wrist", "state"}
+    for v in ("side", "wrist"):
+        assert obs[v].dtype == np.uint8 and obs[v].shape == (64, 64, 3)
+    assert obs["state"].dtype == np.float64 and obs["state"].shape == (7,)
+    lo, hi = render_env.action_limits
+    assert np.array_equal(hi, ACTION_LIMITS) and np.array_equal(lo, -ACTION_LIMITS)
+    assert render_env.episode_steps == 100
+
+
+def test_same_seed_same_scene_and_images(render_env):
+    env = render_env
+    a = env.reset(5)
+    a1, _ = env.step(_move(dx=0.04, dyaw=0.2))
+    b = env.reset(5)
+    b1, _ = env.step(_move(dx=0.04, dyaw=0.2))
+    for k in ("side", "wrist", "state"):
+        assert np.array_equal(a[k], b[k]) and np.array_equal(a1[k], b1[k])
+    pos5 = env.object_position("cube")
+    env.reset(6)
+    assert np.linalg.norm(env.object_position("cube") - pos5) > 1e-3  # another seed, another placement
+
+
+def test_frames_change_when_the_robot_moves(render_env):
+    env = render_env
+    prev = env.reset(1)
+    for a in (_move(dx=0.05), _move(dy=0.05), _move(dz=-0.05)):
+        obs, _ = env.step(a)
+        for v in ("side", "wrist"):
+            diff = np.abs(obs[v].astype(int) - prev[v].astype(int)).mean()
+            assert diff > 0.5, f"{v} frame did not change after a move (stale render?)"
+        prev = obs
+
+
+def test_wrist_camera_moves_with_the_hand(render_env):
+    env = render_env
+    env.reset(2)
+    cam = env.model.camera(CAMERAS["wrist"]).id
+    c0, s0 = env.data.cam_xpos[cam].copy(), env.state()
+    env.step(_move(dx=0.05, dy=-0.04))
+    c1, s1 = env.data.cam_xpos[cam].copy(), env.state()
+    assert np.allclose(c1 - c0, s1[:3] - s0[:3], atol=3e-3)  # base frame is axis-aligned with the world
+    side = env.model.camera(CAMERAS["side"]).id
+    assert np.allclose(env.data.cam_xpos[side], SIDE_CAMERA.pos)  # the side camera is static
+
+
+def _project(env, cam_name, p_world):
+    cam = env.model.camera(cam_name).id
+    c, r = env.data.cam_xpos[cam], env.data.cam_xmat[cam].reshape(3, 3)
+    pc = r.T @ (p_world - c)
+    s = env.image_size
+    f = (s / 2) / math.tan(math.radians(env.model.cam_fovy[cam]) / 2)
+    return (s / 2 - f * pc[1] / -pc[2], s / 2 + f * pc[0] / -pc[2])  # (row, col), row 0 at the top
+
+
+def test_side_image_is_upright_and_shows_the_gripper(render_env):
+    env = render_env
+    env.reset(0)
+    seg = env.render_segmentation("side")
+    m = env.model
+    grip = {g for g in range(m.ngeom) if m.body(m.geom_bodyid[g]).name.startswith("gripper0_")}
+    table = {m.geom("table_visual").id}
+    rows, cols = np.nonzero(np.isin(seg, list(grip)))
+    assert len(rows) > 5, "the side camera must see the gripper"
+    r_eef, c_eef = _project(env, "side", env.data.site_xpos[env._site])
+    d = np.min(np.hypot(rows - r_eef, cols - c_eef))
+    assert d < 4, f"gripper pixels are {d:.1f} px from the projected end-effector (flipped image?)"
+    trows, _ = np.nonzero(np.isin(seg, list(table)))
+    assert trows.mean() > rows.mean()  # the table top lies below the raised gripper
+
+
+def test_goal_observation_restores_the_state_exactly(render_env):
+    env = render_env
+    env.reset(3)
+    obs, _ = env.step(_move(dx=0.03))
+    qpos, qvel = env.data.qpos.copy(), env.data.qvel.copy()
+    goal = env.goal_observation()
+    assert np.array_equal(env.data.qpos, qpos) and np.array_equal(env.data.qvel, qvel)
+    after, _ = env.step(_move(dy=0.03))
+    env.reset(3)
+    env.step(_move(dx=0.03))
+    twin, _ = env.step(_move(dy=0.03))
+    assert np.array_equal(after["state"], twin["state"]) and np.array_equal(after["side"], twin["side"])
+    pe, oe = G.position_error(goal["state"][:3], env.goal_state[:3]), G.euler_orientation_error(
+        goal["state"][3:6], env.goal_state[3:6])
+    assert pe < 2e-3 and oe < 2e-2
+    assert np.abs(goal["side"].astype(int) - obs["side"].astype(int)).mean() > 0.5
+    assert np.abs(goal["wrist"].astype(int) - obs["wrist"].astype(int)).mean() > 0.5
+
+
+def test_step_tracks_the_commanded_delta(breakfast_env):
+    env = breakfast_env
+    env.reset(0)
+    rng = np.random.default_rng(0)
+    pos_err, ori_err = [], []
+    for _ in range(25):
+        a = rng.uniform(-1, 1, 7) * ACTION_LIMITS * np.array([1, 1, 1, 0.5, 0.5, 1, 0])
+        s = env.state()
+        tgt = G.apply_action(s, a)
+        if np.any(tgt[:3] < env_low()) or np.any(tgt[:3] > env_high()):
+            a[:3] = 0.0  # stay inside the workspace box so the clip does not count as error
+            tgt = G.apply_action(s, a)
+        _, info = env.step(a)
+        s1 = env.state()
+        pos_err.append(float(G.position_error(s1[:3], tgt[:3])))
+        ori_err.append(float(G.euler_orientation_error(s1[3:6], tgt[3:6])))
+        assert info["tracking_pos_error"] == pytest.approx(pos_err[-1], abs=1e-9)
+    assert np.mean(pos_err) < 0.01 and np.max(pos_err) < 0.025
+    assert math.degrees(np.mean(ori_err)) < 2.0 and math.degrees(np.max(ori_err)) < 5.0
+
+
+def env_low():
+    from duetwm.sim.tasks import WORKSPACE_LOW
+
+    return WORKSPACE_LOW
+
+
+def env_high():
+    from duetwm.sim.tasks import WORKSPACE_HIGH
+
+    return WORKSPACE_HIGH
+
+
+def test_long_random_episode_stays_clear_of_joint_limits(breakfast_env):
+    from duetwm.sim.oracle import move_towards
+    from duetwm.sim.tasks import HOME_STATE
+
+    env = breakfast_env
+    env.reset(1)
+    rng = np.random.default_rng(2)
+    lim = env.kin.joint_limits
+    for _ in range(100):
+        env.step(rng.uniform(-1, 1, 7) * ACTION_LIMITS * np.array([1, 1, 1, 1, 1, 1, 0]))
+        q = env.joint_positions()
+        assert np.all(q > lim[:, 0] + 0.02) and np.all(q < lim[:, 1] - 0.02)
+    for _ in range(25):  # and it can still go home
+        env.step(move_towards(env.state(), HOME_STATE))
+    assert G.position_error(env.state()[:3], HOME_STATE[:3]) < 0.02
+
+
+def test_actions_are_clipped_and_validated(breakfast_env):
+    env = breakfast_env
+    env.reset(0)
+    s = env.state()
+    tgt = env.target_state(np.array([1.0, 0, 0, 0, 0, 2.0, 5.0]))
+    assert tgt[0] - s[0] == pytest.approx(ACTION_LIMITS[0])
+    assert G.euler_orientation_error(tgt[3:6], s[3:6]) == pytest.approx(ACTION_LIMITS[5], abs=1e-9)
+    assert tgt[6] == 1.0
+    with pytest.raises(ConfigError, match="action"):
+        env.step(np.array([0.0, np.nan, 0, 0, 0, 0, 0]))
+    with pytest.raises(ConfigError, match="action"):
+        env.step(np.zeros(6))
+    with pytest.raises(ConfigError, match="objects"):
+        env.set_task("lift_cube_cw")
+
+
+def test_shifted_scene_layout_background_camera():
+    env = make_env("reach_red_cube", layout="L1", background="flat", camera_seed=3, render=False)
+    try:
+        assert [o.name for o in env.objects] == ["cube"]
+        pose = shifts.perturb_camera(SIDE_CAMERA, 3)
+        cam = env.model.camera("side").id
+        assert np.allclose(env.model.cam_pos[cam], pose.pos)
+        assert np.allclose(np.abs(env.model.cam_quat[cam] @ pose.quat_wxyz), 1.0, atol=1e-6)
+        env.reset(0)
+        assert env.goal_state[2] > env.world_to_base(env.object_position("cube"))[2]
+    finally:
+        env.close()
+    with pytest.raises(ConfigError, match="image_size"):
+        make_env("reach_red_cube", image_size=3)
