@@ -10,7 +10,7 @@ Each measurement runs in its own process so that peak resident memory is per mod
 with ``--json``, one JSON object. Numbers depend on the machine; only the ratio measured in one run means
 something.
 
-    python benchmarks/train_speed.py [--steps 8] [--batch 8] [--json]
+    python benchmarks/train_speed.py [--steps 6] [--batch 8] [--json]
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ def _config(data_root: str, steps: int, batch: int):
     cfg = load_config("cpu-duet", overrides={
         "data": {"sources": [{"format": "lerobot", "root": data_root}], "frames": 4, "fps": 7.5,
                  "val_fraction": 0.0, "num_workers": 0},
-        "train": {"steps": steps, "batch_size": batch, "warmup_steps": 1, "anneal_steps": 1, "log_every": steps,
+        "train": {"steps": steps, "batch_size": batch, "warmup_steps": 1, "anneal_steps": 1, "log_every": 1,
                   "val_every": steps, "ckpt_every": steps, "val_clips": 0},
     })
     return cfg
@@ -46,15 +46,19 @@ def _worker(mode: str, work: Path, steps: int, batch: int) -> dict:
         t0 = time.perf_counter()
         m = encode_dataset(cfg, work / "cache", device="cpu", progress=False)
         return {"encode_s": time.perf_counter() - t0, "frames": m["index"]["frames"]}
-    s = train(cfg, work / f"run-{mode}", cache_dir=work / "cache" if mode == "cache" else None, device="cpu",
-              progress=False)
-    return {"clips_per_s": s["train"]["clips_per_s"], "peak_rss_gb": s["mem/peak_rss_gb"],
+    run = work / f"run-{mode}"
+    s = train(cfg, run, cache_dir=work / "cache" if mode == "cache" else None, device="cpu", progress=False)
+    # per-step throughput from metrics.jsonl, leaving out the first (warm-up) step
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    per_step = [x["clips_per_s"] for x in lines if x["kind"] == "train"][1:]
+    clips_per_s = len(per_step) / sum(1.0 / c for c in per_step)  # total clips / total time
+    return {"clips_per_s": clips_per_s, "peak_rss_gb": s["mem/peak_rss_gb"],
             "flops_per_step": s["flops_per_step"], "loss": s["train"]["loss/total"]}
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--steps", type=int, default=8, help="optimiser steps per mode")
+    ap.add_argument("--steps", type=int, default=6, help="optimiser steps per mode (the first is not timed)")
     ap.add_argument("--batch", type=int, default=8, help="clips per step")
     ap.add_argument("--episodes", type=int, default=6, help="episodes in the generated dataset")
     ap.add_argument("--json", action="store_true", help="print one JSON object")

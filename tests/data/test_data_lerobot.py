@@ -18,7 +18,7 @@ H, W = 32, 48
 def test_writer_layout_is_v3(tmp_path):
     T.write_lerobot(tmp_path, lengths=(10, 12))
     info = json.loads((tmp_path / "meta/info.json").read_text())
-    assert info["codebase_version"] == "v3.0" and info["fps"] == 15.0
+    assert info["codebase_version"] == "v3.0" and info["fps"] == 15 and isinstance(info["fps"], int)
     assert info["total_episodes"] == 2 and info["total_frames"] == 22 and info["total_tasks"] == 2
     assert info["data_path"] == "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
     assert info["video_path"] == "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
@@ -84,7 +84,7 @@ def test_float32_states_and_explicit_actions(tmp_path):
 def test_resume_appends_and_exposes_extras(tmp_path):
     with LeRobotWriter(tmp_path, fps=15, image_size=(H, W)) as w:
         for seed in (11, 12):
-            w.add_episode(T.row_frames(6, 1), T.row_frames(6, 3), T.known_states(6, seed=seed), extra={"seed": seed})
+            w.add_episode(T.row_frames(6, 1), T.row_frames(6, 3), T.known_states(6, seed=seed), extra={"seed": np.int64(seed)})
     w = LeRobotWriter(tmp_path, fps=15, image_size=(H, W))
     assert w.num_episodes == 2 and [e["seed"] for e in w.episode_extras()] == [11, 12]
     assert w.add_episode(T.row_frames(7, 1), T.row_frames(7, 3), T.known_states(7, seed=13), extra={"seed": 13}) == 2

@@ -81,6 +81,22 @@ def test_singularity(kin):
     assert _filter(kin, min_manipulability=0.0).check(kin.fk_state(q0), kin.fk_state(q)[None], q0).safe
 
 
+def test_self_collision(kin):
+    q = np.array([0.37, 0.57, -0.3, -2.97, -0.03, 2.23, 0.64])  # hand folded into the robot base, within limits
+    target = kin.fk_state(q)[None]
+    v = _filter(kin).check(target[0], target, q)
+    assert not v.safe and v.reason == "self_collision" and "robot0_link0" in v.detail
+    assert _filter(kin, check_self_collision=False).check(target[0], target, q).safe
+    # Every IK'd pose of a workspace grid is collision-free: the check does not fire on normal poses.
+    f = _filter(kin)
+    s0 = kin.fk_state(HOME_Q)
+    for x in (0.35, 0.5, 0.65):
+        for y in (-0.25, 0.0, 0.25):
+            t = s0.copy()
+            t[:3] = (x, y, 0.1)
+            assert f.check(s0, t[None], HOME_Q).reason == "ok"
+
+
 def test_per_step_limits(kin):
     s0 = kin.fk_state(HOME_Q)
     far = interpolate_plan(s0, np.array([[0.1, 0.1, 0.0, 0, 0, 0, 0]]), 4)  # 14 cm in one planning step

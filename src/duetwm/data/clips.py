@@ -55,9 +55,11 @@ def resize_frames(frames: np.ndarray, size: int, mode: str = "squash") -> torch.
     return y.round_().clamp_(0, 255).to(torch.uint8)
 
 
-def sample_clip(ep: Episode, start: int, frames: int = 8, fps: float = 4.0, load_images: bool = True) -> dict[str, Any]:
-    """One clip of ``ep`` at native resolution: side/wrist ``uint8 [T, H, W, 3]``, states ``float64 [T, 7]``,
-    actions ``float64 [T-1, 7]``, rows ``int64 [T]``."""
+def sample_clip(
+    ep: Episode, start: int, frames: int = 8, fps: float = 4.0, load_images: bool = True, size: tuple[int, int] | None = None
+) -> dict[str, Any]:
+    """One clip of ``ep``: side/wrist ``uint8 [T, H, W, 3]`` (native resolution, or squashed to ``size``),
+    states ``float64 [T, 7]``, actions ``float64 [T-1, 7]``, rows ``int64 [T]``."""
     stride = clip_stride(ep.rate, fps)
     rows = clip_rows(start, frames, stride)
     if start < 0 or rows[-1] >= ep.length:
@@ -68,7 +70,7 @@ def sample_clip(ep: Episode, start: int, frames: int = 8, fps: float = 4.0, load
     states = ep.states[rows]
     out = {"states": states, "actions": geometry.actions_from_states(states), "rows": rows}
     if load_images:
-        out["side"], out["wrist"] = ep.side_frames(rows), ep.wrist_frames(rows)
+        out["side"], out["wrist"] = ep.side_frames(rows, size), ep.wrist_frames(rows, size)
     return out
 
 
@@ -285,7 +287,8 @@ class ClipDataset(torch.utils.data.Dataset):
         stride = clip_stride(row["rate"], self.fps)
         rows = clip_rows(start, self.frames, stride)
         if self.load_images:
-            clip = sample_clip(self._episode(s, e), start, self.frames, self.fps, load_images=True)
+            size = (self.image_size, self.image_size) if self.resize == "squash" else None  # squash while decoding
+            clip = sample_clip(self._episode(s, e), start, self.frames, self.fps, load_images=True, size=size)
             states = clip["states"]
         else:  # no frame is decoded; states come from a per-process cache of episode states
             states = self._states(s, e)[rows]
@@ -324,9 +327,10 @@ class ClipDataset(torch.utils.data.Dataset):
             raise DataError(f"episode {episode_id!r} is not in this dataset")
         ep = self._episode(*self._where[episode_id])
         rows = np.asarray(rows, dtype=np.int64)
+        size = (self.image_size, self.image_size) if self.resize == "squash" else None
         return {
-            "side": resize_frames(ep.side_frames(rows), self.image_size, self.resize),
-            "wrist": resize_frames(ep.wrist_frames(rows), self.image_size, self.resize),
+            "side": resize_frames(ep.side_frames(rows, size), self.image_size, self.resize),
+            "wrist": resize_frames(ep.wrist_frames(rows, size), self.image_size, self.resize),
         }
 
     def close(self) -> None:

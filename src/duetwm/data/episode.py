@@ -27,7 +27,7 @@ class FrameSource(Protocol):
 
     num_frames: int
 
-    def read(self, rows: np.ndarray) -> np.ndarray:  # -> uint8 [T, H, W, 3]
+    def read(self, rows: np.ndarray, size: tuple[int, int] | None = None) -> np.ndarray:  # -> uint8 [T, H, W, 3]
         ...
 
     def close(self) -> None: ...
@@ -53,12 +53,12 @@ class VideoFrames:
         self._resolve()
         return self._num
 
-    def read(self, rows) -> np.ndarray:
+    def read(self, rows, size: tuple[int, int] | None = None) -> np.ndarray:
         self._resolve()
         rows = np.asarray(rows, dtype=np.int64)
         if len(rows) and (rows.min() < 0 or rows.max() >= self._num):
             raise DataError(f"{self.path}: row out of range (asked {rows.min()}..{rows.max()}, episode has {self._num})")
-        return self.reader.read(rows + self._offset)
+        return self.reader.read(rows + self._offset, size=size)
 
     def close(self) -> None:
         self.reader.close()
@@ -71,11 +71,11 @@ class JpegFrames:
         self.images, self.where = list(images), where
         self.num_frames = len(self.images)
 
-    def read(self, rows) -> np.ndarray:
+    def read(self, rows, size: tuple[int, int] | None = None) -> np.ndarray:
         rows = np.asarray(rows, dtype=np.int64)
         if len(rows) and (rows.min() < 0 or rows.max() >= self.num_frames):
             raise DataError(f"{self.where}: row out of range (asked {rows.min()}..{rows.max()}, has {self.num_frames})")
-        out = [decode_jpeg(self.images[r], f"{self.where} step {r}") for r in rows.tolist()]
+        out = [decode_jpeg(self.images[r], f"{self.where} step {r}", size) for r in rows.tolist()]
         if len({o.shape for o in out}) > 1:
             raise DataError(f"{self.where}: images of different sizes {sorted({o.shape for o in out})}")
         return np.stack(out) if out else np.zeros((0, 0, 0, 3), np.uint8)
@@ -91,8 +91,15 @@ class ArrayFrames:
         self.frames = np.asarray(frames, dtype=np.uint8)
         self.num_frames = len(self.frames)
 
-    def read(self, rows) -> np.ndarray:
-        return self.frames[np.asarray(rows, dtype=np.int64)]
+    def read(self, rows, size: tuple[int, int] | None = None) -> np.ndarray:
+        out = self.frames[np.asarray(rows, dtype=np.int64)]
+        if size is None or out.shape[1:3] == tuple(size):
+            return out
+        import torch
+
+        x = torch.from_numpy(np.ascontiguousarray(out)).permute(0, 3, 1, 2).float()
+        y = torch.nn.functional.interpolate(x, size=tuple(size), mode="bilinear", antialias=True, align_corners=False)
+        return y.round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).numpy()
 
     def close(self) -> None:
         pass
@@ -131,20 +138,21 @@ class Episode:
     def length(self) -> int:
         return len(self.states)
 
-    def frames(self, view: str, rows) -> np.ndarray:
-        """``uint8 [T, H, W, 3]`` frames of ``view`` ("side" or "wrist") at episode ``rows``."""
+    def frames(self, view: str, rows, size: tuple[int, int] | None = None) -> np.ndarray:
+        """``uint8 [T, H, W, 3]`` frames of ``view`` ("side" or "wrist") at episode ``rows``
+        (squashed to ``size=(h, w)`` while decoding if given)."""
         if view not in VIEWS:
             raise DataError(f"unknown view {view!r} (known: {VIEWS})")
         rows = np.asarray(rows, dtype=np.int64)
         if len(rows) and (rows.min() < 0 or rows.max() >= self.length):
             raise DataError(f"{self.meta['path']}: rows {rows.min()}..{rows.max()} outside episode of {self.length}")
-        return (self.side if view == "side" else self.wrist).read(rows)
+        return (self.side if view == "side" else self.wrist).read(rows, size=size)
 
-    def side_frames(self, rows) -> np.ndarray:
-        return self.frames("side", rows)
+    def side_frames(self, rows, size: tuple[int, int] | None = None) -> np.ndarray:
+        return self.frames("side", rows, size)
 
-    def wrist_frames(self, rows) -> np.ndarray:
-        return self.frames("wrist", rows)
+    def wrist_frames(self, rows, size: tuple[int, int] | None = None) -> np.ndarray:
+        return self.frames("wrist", rows, size)
 
     def close(self) -> None:
         self.side.close()

@@ -44,6 +44,13 @@ def _pa():
     return pa, pq
 
 
+def _json_default(o: Any) -> Any:
+    """numpy scalars and arrays in ``extra`` become plain JSON numbers and lists."""
+    if isinstance(o, (np.generic, np.ndarray)):
+        return o.tolist()
+    raise TypeError(f"{type(o).__name__} is not JSON-serialisable")
+
+
 def _write_json(path: Path, obj: Any) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(obj, indent=2))
@@ -87,6 +94,10 @@ def _merge_stats(parts: list[dict[str, np.ndarray]]) -> dict[str, list]:
         "std": np.sqrt(np.maximum(var, 0)).tolist(),
         "count": [int(total)],
     }
+
+
+def _num(x: float) -> int | float:
+    return int(x) if float(x).is_integer() else float(x)
 
 
 class LeRobotWriter:
@@ -170,6 +181,9 @@ class LeRobotWriter:
         if tasks_path.exists():
             t = pq.read_table(tasks_path).to_pydict()
             self._tasks = dict(zip(t["task"], t["task_index"]))
+        for e in self._episodes:  # tasks.parquet is written after the episodes table: catch up if a kill came between
+            for task in e.get("tasks") or []:
+                self._tasks.setdefault(task, len(self._tasks))
 
     # -- public API -----------------------------------------------------------------------------
     @property
@@ -221,7 +235,7 @@ class LeRobotWriter:
         if actions.shape != (n, 7):
             raise DataError(f"{where}: actions must be [{n}, 7], got {list(actions.shape)}")
         try:
-            extra_json = json.dumps(extra or {})
+            extra_json = json.dumps(extra or {}, default=_json_default)
         except TypeError as e:
             raise DataError(f"{where}: extra is not JSON-serialisable ({e})") from None
 
@@ -302,7 +316,7 @@ class LeRobotWriter:
                     "video.codec": _CODEC_NAMES.get(self.video["codec"], self.video["codec"]),
                     "video.pix_fmt": self.video["pix_fmt"],
                     "video.is_depth_map": False,
-                    "video.fps": self.fps,
+                    "video.fps": _num(self.fps),
                     "video.channels": 3,
                     "has_audio": False,
                 },
@@ -355,7 +369,7 @@ class LeRobotWriter:
             "chunks_size": self.chunks_size,
             "data_files_size_in_mb": 100,
             "video_files_size_in_mb": 500,
-            "fps": self.fps,
+            "fps": _num(self.fps),
             "splits": {"train": f"0:{self.num_episodes}"},
             "data_path": DATA_PATH,
             "video_path": VIDEO_PATH,

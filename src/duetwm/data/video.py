@@ -154,8 +154,12 @@ class VideoReader:
         self._decoder = self._container.decode(self._stream)
         self._next = k
 
-    def read(self, indices) -> np.ndarray:
-        """Frames at ``indices`` (any order, repeats allowed) -> ``uint8 [T, H, W, 3]`` RGB."""
+    def read(self, indices, size: tuple[int, int] | None = None) -> np.ndarray:
+        """Frames at ``indices`` (any order, repeats allowed) -> ``uint8 [T, H, W, 3]`` RGB.
+
+        ``size=(h, w)`` scales each frame (area filter) during the YUV -> RGB conversion, which is
+        about ten times cheaper than decoding at full size and resizing afterwards.
+        """
         self._open()
         av = _av()
         indices = np.asarray(indices, dtype=np.int64).reshape(-1)
@@ -178,7 +182,12 @@ class VideoReader:
                     self._next = pos + 1
                     if pos == idx:
                         # threads=1: swscale's automatic thread pool deadlocks in forked DataLoader workers
-                        got[idx] = frame.to_ndarray(format="rgb24", threads=1)
+                        if size is None:
+                            got[idx] = frame.to_ndarray(format="rgb24", threads=1)
+                        else:
+                            got[idx] = frame.to_ndarray(
+                                width=int(size[1]), height=int(size[0]), format="rgb24", interpolation="AREA", threads=1
+                            )
                         break
                     if pos > idx:
                         raise DataError(f"{self.path}: could not decode frame {idx} (decoder skipped to {pos})")
@@ -186,7 +195,8 @@ class VideoReader:
                 self._next = -1
                 raise DataError(f"{self.path}: corrupt video data near frame {idx} ({e})") from None
         if not len(indices):
-            return np.zeros((0, self.height, self.width, 3), np.uint8)
+            h, w = size if size is not None else (self.height, self.width)
+            return np.zeros((0, h, w, 3), np.uint8)
         return np.stack([got[i] for i in indices.tolist()])
 
     def close(self) -> None:
@@ -201,13 +211,17 @@ class VideoReader:
         self.__init__(state["path"])
 
 
-def decode_jpeg(data: bytes, where: str) -> np.ndarray:
-    """JPEG (or PNG) bytes -> ``uint8 [H, W, 3]`` RGB; :class:`DataError` naming ``where`` if corrupt."""
+def decode_jpeg(data: bytes, where: str, size: tuple[int, int] | None = None) -> np.ndarray:
+    """JPEG (or PNG) bytes -> ``uint8 [H, W, 3]`` RGB (scaled to ``size=(h, w)`` if given);
+    :class:`DataError` naming ``where`` if corrupt."""
     from PIL import Image  # pillow comes with matplotlib
 
     try:
         with Image.open(io.BytesIO(bytes(data))) as im:
-            return np.asarray(im.convert("RGB"))
+            im = im.convert("RGB")
+            if size is not None and im.size != (size[1], size[0]):
+                im = im.resize((int(size[1]), int(size[0])), Image.Resampling.BILINEAR)
+            return np.asarray(im)
     except Exception as e:  # PIL raises OSError, SyntaxError, ValueError... for bad data
         raise DataError(f"{where}: corrupt image ({type(e).__name__}: {e})") from None
 

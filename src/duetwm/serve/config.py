@@ -29,6 +29,9 @@ class SafetyConfig:
         joint_limit_margin: how far inside the model's joint limits every joint target must stay (radians).
         min_manipulability: Yoshikawa manipulability ``sqrt(det(J J^T))`` below which a pose counts as
             near-singular and is rejected.
+        check_self_collision: reject joint targets at which the robot model's links or gripper penetrate
+            each other or the robot base (contacts inside the gripper are ignored; needs a MuJoCo robot
+            model such as ``PandaKinematics``).
         ik_tolerance_pos: largest position error (metres) of an IK solution still accepted as reaching the target.
         ik_tolerance_rot: largest orientation error (radians) of an accepted IK solution.
         replan_attempts: replans (with fresh samples) tried after a rejected proposal before holding.
@@ -46,6 +49,7 @@ class SafetyConfig:
     max_joint_step: float = 0.15
     joint_limit_margin: float = 0.03
     min_manipulability: float = 0.005
+    check_self_collision: bool = True
     ik_tolerance_pos: float = 0.005
     ik_tolerance_rot: float = 0.02
     replan_attempts: int = 1

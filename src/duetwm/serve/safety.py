@@ -11,6 +11,7 @@ first failing reason, when a target
 - has no inverse-kinematics solution on the Franka model (``no_ik``),
 - needs a joint inside the joint-limit margin (``joint_limits``),
 - needs a joint to move more than ``max_joint_step`` in one control step (``joint_step``),
+- puts the arm into itself or its base (``self_collision``, on the MuJoCo Franka model),
 - is near a singularity: manipulability below the threshold (``singularity``).
 
 The caller (:class:`duetwm.serve.policy.PolicySession`) replans or holds on a rejection and asks
@@ -38,7 +39,8 @@ from duetwm.serve.config import SafetyConfig
 
 log = logging.getLogger("duetwm.serve")
 
-REASONS = ("non_finite", "below_table", "workspace", "step_limit", "no_ik", "joint_limits", "joint_step", "singularity")
+REASONS = ("non_finite", "below_table", "workspace", "step_limit", "no_ik", "joint_limits", "joint_step",
+           "self_collision", "singularity")
 
 
 class Kinematics(Protocol):
@@ -75,6 +77,39 @@ def _pose_matrix(pose: np.ndarray) -> np.ndarray:
     return G.euler_to_matrix(np.asarray(pose[3:6], dtype=np.float64))
 
 
+class SelfCollision:
+    """Penetrating contacts of a MuJoCo robot model at given arm joints (own ``MjData``; one per thread).
+
+    Pairs of bodies that both belong to the gripper (named ``gripper*``) are ignored: the 2F-85's
+    linkage overlaps by design. Any other contact with negative distance is a collision.
+    """
+
+    def __init__(self, model, joint_names):
+        import mujoco
+
+        self._mj = mujoco
+        self.model = model
+        self.data = mujoco.MjData(model)
+        self._qadr = np.array([model.joint(n).qposadr[0] for n in joint_names])
+        names = [model.body(int(b)).name for b in model.geom_bodyid]
+        self._geom_body = names
+        self._gripper = np.array([n.startswith("gripper") for n in names])
+
+    def contacts(self, q: np.ndarray) -> list[tuple[str, str, float]]:
+        """``(body_a, body_b, penetration_m)`` of every colliding pair at joints ``q [7]``."""
+        d = self.data
+        d.qpos[:] = self.model.qpos0
+        d.qpos[self._qadr] = q
+        self._mj.mj_forward(self.model, d)
+        out = []
+        for i in range(d.ncon):
+            c = d.contact[i]
+            if c.dist >= 0 or (self._gripper[c.geom1] and self._gripper[c.geom2]):
+                continue
+            out.append((self._geom_body[c.geom1], self._geom_body[c.geom2], float(-c.dist)))
+        return out
+
+
 class SafetyFilter:
     """Checks proposals against :class:`SafetyConfig` and counts consecutive unsafe planning steps.
 
@@ -88,6 +123,11 @@ class SafetyFilter:
         self.cfg = cfg
         self.kin = kinematics
         self.consecutive_unsafe = 0
+        self.collision = None
+        if cfg.check_self_collision and kinematics is not None and hasattr(kinematics, "model"):
+            from duetwm.sim.kinematics import ARM_JOINTS
+
+            self.collision = SelfCollision(kinematics.model, ARM_JOINTS)
 
     # -------------------------------------------------------------- state
     def reset(self) -> None:
@@ -159,6 +199,12 @@ class SafetyFilter:
             j = int(np.argmax(dq))
             return "joint_step", (f"control step {step}: joint {j + 1} moves {dq[j]:.3f} rad in one control step "
                                   f"(limit {c.max_joint_step:.3f} rad)"), q
+        if self.collision is not None:
+            hits = self.collision.contacts(q)
+            if hits:
+                a, b, depth = max(hits, key=lambda h: h[2])
+                return "self_collision", (f"control step {step}: {a} collides with {b} "
+                                          f"({1000 * depth:.1f} mm deep, {len(hits)} contact(s))"), q
         m = float(kin.manipulability(q))
         if m < c.min_manipulability:
             return "singularity", (f"control step {step}: manipulability {m:.5f} is below "

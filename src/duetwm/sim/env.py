@@ -22,6 +22,7 @@ exterior camera; the wrist camera is robosuite's ``robot0_eye_in_hand``.
 
 from __future__ import annotations
 
+import logging
 import math
 
 import mujoco
@@ -91,6 +92,8 @@ class DuetEnv:
         sim_seed: int = 0,
     ):
         from robosuite.controllers import load_composite_controller_config
+
+        logging.getLogger("robosuite_logs").setLevel(logging.ERROR)  # robosuite logs every controller config
 
         if not isinstance(image_size, int) or image_size < 16 or image_size > 1024:
             raise ConfigError(f"image_size = {image_size!r}: needs an int in [16, 1024]")

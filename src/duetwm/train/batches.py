@@ -121,20 +121,11 @@ def build_frame_reader(cfg, image_size: int):
     """Frames for the feature cache: every episode of every source (training and held out).
 
     The returned dataset has ``usable_rows() -> {episode_id: rows}`` and
-    ``frames(episode_id, rows) -> {view: uint8 [n, 3, S, S]}``, resized exactly as the clips are.
+    ``read_frames(episode_id, rows) -> {view: uint8 [n, 3, S, S]}``, resized exactly as the clips are.
     """
     from duetwm.data import ClipDataset
 
     return ClipDataset.from_config(cfg.data, image_size=image_size, split="all", load_images=True)
-
-
-def read_frames(reader, episode_id: str, rows) -> dict[str, torch.Tensor]:
-    """``reader.frames(episode_id, rows)`` called through the class: ``ClipDataset`` instances also carry an
-    int attribute ``frames`` (T) that hides the method on the instance."""
-    method = getattr(type(reader), "frames", None)
-    if callable(method):
-        return method(reader, episode_id, rows)
-    return reader.frames(episode_id, rows)
 
 
 class EpochItems(Dataset):

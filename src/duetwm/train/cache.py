@@ -181,7 +181,7 @@ def encode_dataset(cfg, out_dir: str | Path, *, sources=None, device: str | None
     from tqdm.auto import tqdm
 
     from duetwm.encoders import build_encoder
-    from duetwm.train.batches import apply_sources, build_frame_reader, read_frames
+    from duetwm.train.batches import apply_sources, build_frame_reader
 
     if sources is not None:
         cfg = apply_sources(cfg, sources)
@@ -236,7 +236,7 @@ def encode_dataset(cfg, out_dir: str | Path, *, sources=None, device: str | None
             parts = {v: [] for v in VIEWS}
             for e in np.unique(ep_of[lo:hi]).tolist():
                 sel = np.arange(lo, hi)[ep_of[lo:hi] == e]
-                images = read_frames(reader, str(index["episode_ids"][e]), index["rows"][sel])  # {v: u8 [n, 3, S, S]}
+                images = reader.read_frames(str(index["episode_ids"][e]), index["rows"][sel])  # {v: u8 [n, 3, S, S]}
                 for v in VIEWS:
                     parts[v].append(encoder.encode(images[v]).to("cpu", dtype))  # [n, P, D]
                 bar.update(len(sel))

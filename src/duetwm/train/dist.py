@@ -90,9 +90,17 @@ def barrier(env: DistEnv) -> None:
 
 
 def all_reduce_sum(t: torch.Tensor, env: DistEnv) -> torch.Tensor:
-    """Sum ``t`` over ranks (in place, returned for chaining); identity for one process."""
+    """Sum ``t`` over ranks (in place, returned for chaining); identity for one process.
+
+    NCCL only reduces CUDA tensors, so a CPU tensor makes a round trip through the rank's GPU.
+    """
     if env.distributed:
-        tdist.all_reduce(t, op=tdist.ReduceOp.SUM)
+        if env.backend == "nccl" and t.device.type != "cuda":
+            buf = t.to(env.device)
+            tdist.all_reduce(buf, op=tdist.ReduceOp.SUM)
+            t.copy_(buf.cpu())
+        else:
+            tdist.all_reduce(t, op=tdist.ReduceOp.SUM)
     return t
 
 

@@ -320,7 +320,7 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
     try:
         while step < last_step:
             # forward/backward over grad_accum micro-batches; DDP syncs gradients on the last one
-            micro_terms = torch.zeros(len(term_keys) + 1, dtype=torch.float64)
+            micro_terms = torch.zeros(len(term_keys) + 1, device=env.device)  # stays on device: no sync
             for micro in range(accum):
                 batch = next(data_iter)
                 feats, states, actions = clip_features(batch, encoder, model.views, env.device)
@@ -329,13 +329,16 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
                     with autocast_context(tcfg.amp, env.device):
                         total, terms = ddp_model(feats, states, actions)
                     (total / accum).backward()
-                micro_terms += torch.tensor([float(terms[k]) for k in term_keys] + [float(total.detach())],
-                                            dtype=torch.float64) / accum
+                micro_terms += torch.stack([terms[k].float() for k in term_keys] + [total.detach().float()]) / accum
             max_norm = tcfg.grad_clip if tcfg.grad_clip > 0 else float("inf")
-            grad_norm = float(torch.nn.utils.clip_grad_norm_(params, max_norm))
-            # every rank takes the same decision: skip if any rank saw a non-finite loss or gradient
-            bad = torch.tensor([0.0 if math.isfinite(float(micro_terms[-1])) and math.isfinite(grad_norm) else 1.0])
+            norm = torch.nn.utils.clip_grad_norm_(params, max_norm)
+            # one host sync per step; every rank takes the same decision: skip the update if any rank saw a
+            # non-finite loss or gradient
+            step_vals = torch.cat([micro_terms, norm.detach().float().reshape(1)]).double().cpu()
+            grad_norm = float(step_vals[-1])
+            bad = torch.tensor([0.0 if bool(torch.isfinite(step_vals).all()) else 1.0])
             dist.all_reduce_sum(bad, env)
+            micro_terms = step_vals[:-1]
             lr = scheduler.get_last_lr()[0]
             if bad.item() > 0:
                 optimizer.zero_grad(set_to_none=True)
