@@ -17,11 +17,15 @@ Every function works on NumPy arrays and on torch tensors, with any leading batc
 from __future__ import annotations
 
 import math
+import sys
+from typing import TYPE_CHECKING, Union
 
 import numpy as np
-import torch
 
-Array = np.ndarray | torch.Tensor
+if TYPE_CHECKING:  # torch is imported lazily: the simulator uses these functions without torch
+    import torch
+
+Array = Union[np.ndarray, "torch.Tensor"]
 
 STATE_DIM = 7
 ACTION_DIM = 7
@@ -29,44 +33,51 @@ ACTION_NAMES = ("dx", "dy", "dz", "droll", "dpitch", "dyaw", "dgripper")
 STATE_NAMES = ("x", "y", "z", "roll", "pitch", "yaw", "gripper")
 
 
+def _torch():
+    import torch
+
+    return torch
+
+
 def _is_torch(x: Array) -> bool:
-    return isinstance(x, torch.Tensor)
+    torch = sys.modules.get("torch")  # a tensor can only exist once torch is imported
+    return torch is not None and isinstance(x, torch.Tensor)
 
 
 def _stack(xs: list[Array], axis: int) -> Array:
-    return torch.stack(xs, dim=axis) if _is_torch(xs[0]) else np.stack(xs, axis=axis)
+    return _torch().stack(xs, dim=axis) if _is_torch(xs[0]) else np.stack(xs, axis=axis)
 
 
 def _cat(xs: list[Array], axis: int) -> Array:
-    return torch.cat(xs, dim=axis) if _is_torch(xs[0]) else np.concatenate(xs, axis=axis)
+    return _torch().cat(xs, dim=axis) if _is_torch(xs[0]) else np.concatenate(xs, axis=axis)
 
 
 def _clip(x: Array, lo: float, hi: float) -> Array:
-    return torch.clamp(x, lo, hi) if _is_torch(x) else np.clip(x, lo, hi)
+    return _torch().clamp(x, lo, hi) if _is_torch(x) else np.clip(x, lo, hi)
 
 
 def _atan2(y: Array, x: Array) -> Array:
-    return torch.atan2(y, x) if _is_torch(y) else np.arctan2(y, x)
+    return _torch().atan2(y, x) if _is_torch(y) else np.arctan2(y, x)
 
 
 def _asin(x: Array) -> Array:
-    return torch.asin(x) if _is_torch(x) else np.arcsin(x)
+    return _torch().asin(x) if _is_torch(x) else np.arcsin(x)
 
 
 def _sqrt(x: Array) -> Array:
-    return torch.sqrt(x) if _is_torch(x) else np.sqrt(x)
+    return _torch().sqrt(x) if _is_torch(x) else np.sqrt(x)
 
 
 def _abs(x: Array) -> Array:
-    return torch.abs(x) if _is_torch(x) else np.abs(x)
+    return _torch().abs(x) if _is_torch(x) else np.abs(x)
 
 
 def _sin(x: Array) -> Array:
-    return torch.sin(x) if _is_torch(x) else np.sin(x)
+    return _torch().sin(x) if _is_torch(x) else np.sin(x)
 
 
 def _cos(x: Array) -> Array:
-    return torch.cos(x) if _is_torch(x) else np.cos(x)
+    return _torch().cos(x) if _is_torch(x) else np.cos(x)
 
 
 def _swap_last2(m: Array) -> Array:
@@ -97,8 +108,8 @@ def matrix_to_euler(m: Array) -> Array:
     # Gimbal lock: R = Rz(yaw) Ry(+-pi/2) Rx(roll) only fixes yaw -+ roll; put it all in yaw.
     yaw_lock = _atan2(-m[..., 0, 1], m[..., 1, 1])
     if _is_torch(m):
-        roll = torch.where(regular, roll, torch.zeros_like(roll))
-        yaw = torch.where(regular, yaw, yaw_lock)
+        roll = _torch().where(regular, roll, _torch().zeros_like(roll))
+        yaw = _torch().where(regular, yaw, yaw_lock)
     else:
         roll = np.where(regular, roll, 0.0)
         yaw = np.where(regular, yaw, yaw_lock)
@@ -135,9 +146,9 @@ def matrix_to_quat(m: Array) -> Array:
     choice = keys.argmax(-1) if is_t else np.argmax(keys, axis=-1)
     allq = _stack(cands, -2)  # [..., 4 candidates, 4]
     if is_t:
-        q = torch.gather(allq, -2, choice[..., None, None].expand(*choice.shape, 1, 4)).squeeze(-2)
+        q = _torch().gather(allq, -2, choice[..., None, None].expand(*choice.shape, 1, 4)).squeeze(-2)
         q = q / q.norm(dim=-1, keepdim=True)
-        q = torch.where(q[..., 3:4] < 0, -q, q)
+        q = _torch().where(q[..., 3:4] < 0, -q, q)
     else:
         q = np.take_along_axis(allq, choice[..., None, None], axis=-2)[..., 0, :]
         q = q / np.linalg.norm(q, axis=-1, keepdims=True)
@@ -159,7 +170,7 @@ def axis_angle_to_matrix(v: Array) -> Array:
     """Rotation vectors ``[..., 3]`` (axis * angle, radians) -> ``[..., 3, 3]`` (Rodrigues)."""
     if _is_torch(v):
         theta = v.norm(dim=-1, keepdim=True)[..., None]  # [..., 1, 1]
-        eye = torch.eye(3, dtype=v.dtype, device=v.device).expand(*v.shape[:-1], 3, 3)
+        eye = _torch().eye(3, dtype=v.dtype, device=v.device).expand(*v.shape[:-1], 3, 3)
     else:
         theta = np.linalg.norm(v, axis=-1, keepdims=True)[..., None]
         eye = np.broadcast_to(np.eye(3, dtype=v.dtype if v.dtype.kind == "f" else np.float64), (*v.shape[:-1], 3, 3))
@@ -171,8 +182,8 @@ def axis_angle_to_matrix(v: Array) -> Array:
     a = _sin(safe) / safe
     b = (1 - _cos(safe)) / (safe * safe)
     if _is_torch(v):
-        a = torch.where(small, torch.ones_like(a), a)
-        b = torch.where(small, torch.full_like(b, 0.5), b)
+        a = _torch().where(small, _torch().ones_like(a), a)
+        b = _torch().where(small, _torch().full_like(b, 0.5), b)
     else:
         a = np.where(small, 1.0, a)
         b = np.where(small, 0.5, b)
@@ -188,7 +199,7 @@ def matrix_to_axis_angle(m: Array) -> Array:
     small = s < 1e-8
     scale = angle / (s + small * 1.0)
     if _is_torch(m):
-        scale = torch.where(small, torch.full_like(scale, 2.0), scale)
+        scale = _torch().where(small, _torch().full_like(scale, 2.0), scale)
     else:
         scale = np.where(small, 2.0, scale)
     return xyz * scale[..., None]
@@ -231,7 +242,7 @@ def orientation_error(q_a: Array, q_b: Array) -> Array:
     if _is_torch(q_a):
         qa = q_a / q_a.norm(dim=-1, keepdim=True)
         qb = q_b / q_b.norm(dim=-1, keepdim=True)
-        return 2 * torch.acos(torch.clamp((qa * qb).sum(-1).abs(), 0.0, 1.0))
+        return 2 * _torch().acos(_torch().clamp((qa * qb).sum(-1).abs(), 0.0, 1.0))
     qa = q_a / np.linalg.norm(q_a, axis=-1, keepdims=True)
     qb = q_b / np.linalg.norm(q_b, axis=-1, keepdims=True)
     return 2 * np.arccos(np.clip(np.abs((qa * qb).sum(-1)), 0.0, 1.0))

@@ -133,3 +133,34 @@ def test_writer_rejects_bad_input(tmp_path):
     with pytest.raises(DataError, match="JSON"):
         w.add_episode(T.row_frames(4, 1), T.row_frames(4, 3), s, extra={"x": object()})
     assert w.num_episodes == 0
+
+
+def test_reads_episodes_packed_into_shared_files(tmp_path):
+    """LeRobot itself packs many episodes per data file and per video file (from/to timestamps)."""
+    import pyarrow as pa
+
+    from duetwm.data.video import encode_video
+
+    lengths = (9, 13)
+    T.write_lerobot(tmp_path, lengths=lengths)
+    eps = pq.read_table(tmp_path / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
+    tables = [pq.read_table(tmp_path / f"data/chunk-000/file-00{i}.parquet") for i in range(2)]
+    pq.write_table(pa.concat_tables(tables), tmp_path / "data/chunk-000/file-000.parquet")
+    (tmp_path / "data/chunk-000/file-001.parquet").unlink()
+    for key, cam in (("observation.images.side", 1), ("observation.images.wrist", 3)):
+        # one video: episode 0's rows 0..8 then episode 1's rows 0..12 (row-coded per episode)
+        frames = np.concatenate([T.row_frames(n, cam) for n in lengths])
+        encode_video(tmp_path / f"videos/{key}/chunk-000/file-000.mp4", frames, 15, pix_fmt="yuv444p", crf=0)
+        (tmp_path / f"videos/{key}/chunk-000/file-001.mp4").unlink()
+        eps[1][f"videos/{key}/file_index"] = 0
+        eps[1][f"videos/{key}/from_timestamp"] = lengths[0] / 15
+        eps[1][f"videos/{key}/to_timestamp"] = sum(lengths) / 15
+    eps[1]["data/file_index"] = 0
+    pq.write_table(pa.Table.from_pylist(eps), tmp_path / "meta/episodes/chunk-000/file-000.parquet")
+    ep = read_episode(tmp_path, "lerobot", episode=1)
+    assert ep.length == 13
+    np.testing.assert_array_equal(ep.states, T.known_states(13, seed=1).astype(np.float32))
+    assert [T.decode_row(f) for f in ep.side_frames([0, 6, 12])] == [(0, 1), (6, 1), (12, 1)]
+    assert [T.decode_row(f) for f in ep.wrist_frames([12])] == [(12, 3)]
+    ep0 = read_episode(tmp_path, "lerobot", episode=0)
+    assert ep0.length == 9 and [T.decode_row(f)[0] for f in ep0.side_frames(range(9))] == list(range(9))

@@ -1,5 +1,6 @@
 """The loss (paper eq. 4) by hand, and what an optimiser step touches."""
 
+import copy
 import types
 
 import pytest
@@ -93,6 +94,7 @@ def test_optimizer_step_leaves_encoder_untouched_and_updates_crossview(normalize
     assert not any(k.startswith("_encoder") or "conv" in k for k in model.state_dict())
     enc_ids = {id(p) for p in enc.parameters()}
     assert not enc_ids & {id(p) for p in model.parameters()}
+    assert copy.deepcopy(model).encoder is None and model.encoder is enc  # copies (e.g. EMA) leave it out
     before = {k: v.clone() for k, v in enc.state_dict().items()}
     xv_before = [p.detach().clone() for p in model.crossview.parameters()]
 

@@ -61,10 +61,11 @@ def test_lift_fails_without_closing_the_gripper():
     env = make_env("lift_cube_cw", render=False)
     try:
         env.reset(0)
-        for _ in range(env.episode_steps):
+        for _ in range(80):  # 60 reach + 10 grasp + 10 lift steps
             a = oracle_action(env)
             a[6] = -1.0  # never close
             _, info = env.step(a)
-        assert info["stage_success"][0] and not info["stage_success"][1] and not info["stage_success"][2]
+        assert info["stage"] == "lift_to_home"
+        assert info["stage_success"] == [True, False, False] and not env.is_holding()
     finally:
         env.close()

@@ -25,3 +25,14 @@ def tiny_cache(tiny_data, tmp_path_factory):
     out = tmp_path_factory.mktemp("train_cache")
     encode_dataset(tiny_config(tiny_data, cache_dtype="float32"), out, device="cpu", progress=False)
     return out
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """The tiny models here are overhead-bound: one intra-op thread is faster, above all on a busy CI box."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

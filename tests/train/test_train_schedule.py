@@ -71,7 +71,7 @@ def test_weighted_sampler_follows_weights():
     w = np.array([1.0] * 5 + [9.0] * 5)
     s = StepBatchSampler(10, batch_size=100, weights=w, seed=0)
     draws = np.concatenate([s.global_batch(k) for k in range(20)])
-    frac_heavy = np.mean(draws >= 5)
+    frac_heavy = np.mean(draws % 10 >= 5)  # stream ids are epoch * n + item
     assert 0.85 < frac_heavy < 0.95
     with pytest.raises(ConfigError, match="divisible"):
         StepBatchSampler(10, batch_size=5, grad_accum=1, world_size=2)

@@ -5,7 +5,8 @@ A clip is T frames (default 8) at a target rate (default 4 FPS) taken from one e
 both views at the same rows, states ``s_t`` at those rows and actions
 ``a_t = geometry.actions_from_states(s)`` between consecutive clip frames (the one definition the
 simulator and planner share). Frames are resized to the encoder's square input: ``squash`` (the
-paper: the whole 16:9 frame squashed) or ``crop`` (centre square crop, then resize).
+paper: the whole 16:9 frame squashed; done while decoding, swscale area filter) or ``crop`` (centre
+square crop, then antialiased bilinear).
 
 Clip starts lie on a grid (``start_grid``, default: the stride), so every row a clip can use is a
 multiple of the stride: a frozen-feature cache then stores 1/stride of the rows

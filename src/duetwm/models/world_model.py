@@ -85,6 +85,12 @@ class WorldModel(nn.Module):
                                   f"model was built for dim {self.enc_dim}, grid {self.patch_grid}")
         self.__dict__["_encoder"] = encoder
 
+    def __getstate__(self):
+        """Pickling / ``copy.deepcopy`` leave the frozen encoder out (re-attach it where needed)."""
+        state = self.__dict__.copy()
+        state["_encoder"] = None
+        return state
+
     def latents(self, feats: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Raw encoder features ``{view: [..., P, D]}`` -> model space (layer norm without affine)."""
         if not self.cfg.normalize_targets:
@@ -173,21 +179,25 @@ class WorldModel(nn.Module):
         H = actions.shape[1]
         if H < 1 or H + 1 > self.cfg.max_frames:
             raise DataError(f"{where}: horizon {H} must be in 1..{self.cfg.max_frames - 1} (model.max_frames)")
-        states = torch.cat([s0[:, None], geometry.rollout_states(s0, actions)[:, :-1]], dim=1)  # [B, H, 7]
-        return states
+        # propagate in float64 (rotation composition), feed the heads in their parameter dtype
+        s64, a64 = s0.double(), actions.double()
+        states = torch.cat([s64[:, None], geometry.rollout_states(s64, a64)[:, :-1]], dim=1)  # [B, H, 7]
+        dtype = next(self.parameters()).dtype
+        return states.to(dtype), actions.to(dtype)
 
     def rollout(self, z0: dict[str, torch.Tensor], s0: torch.Tensor, actions: torch.Tensor):
         """Autoregressive rollout with a KV cache (the planner's call).
 
         ``z0 {view: [B, P, D]}`` model-space latents, ``s0 [B, 7]``, ``actions [B, H, 7]`` ->
-        ``{view: [B, H, P, D]}`` predicted latents after each action. States follow ``apply_action``.
+        ``{view: [B, H, P, D]}`` predicted latents after each action. States follow ``apply_action``
+        (computed in float64; ``s0``/``actions`` of any float dtype are accepted).
         """
-        states = self._rollout_inputs(z0, s0, actions, "rollout")
+        states, actions = self._rollout_inputs(z0, s0, actions, "rollout")
         return self.rollout_teacher_states(z0, states, actions)
 
     def rollout_naive(self, z0: dict[str, torch.Tensor], s0: torch.Tensor, actions: torch.Tensor):
         """Reference rollout: at every step recompute all frames (cross-view and heads), views one by one."""
-        states = self._rollout_inputs(z0, s0, actions, "rollout_naive")
+        states, actions = self._rollout_inputs(z0, s0, actions, "rollout_naive")
         H = actions.shape[1]
         frames = {v: [z0[v]] for v in self.views}  # raw (unconditioned) latents of frames 0..h
         for h in range(H):
