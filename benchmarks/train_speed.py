@@ -61,12 +61,17 @@ def main() -> int:
     ap.add_argument("--steps", type=int, default=6, help="optimiser steps per mode (the first is not timed)")
     ap.add_argument("--batch", type=int, default=8, help="clips per step")
     ap.add_argument("--episodes", type=int, default=6, help="episodes in the generated dataset")
+    ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's choice)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--worker", choices=["encode", "cache", "fly"], help=argparse.SUPPRESS)
     ap.add_argument("--work", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
 
     if args.worker:
+        if args.threads:
+            import torch
+
+            torch.set_num_threads(args.threads)
         print(json.dumps(_worker(args.worker, Path(args.work), args.steps, args.batch)))
         return 0
 
@@ -78,7 +83,8 @@ def main() -> int:
 
         def run(mode):
             out = subprocess.run([sys.executable, __file__, "--worker", mode, "--work", str(work),
-                                  "--steps", str(args.steps), "--batch", str(args.batch)],
+                                  "--steps", str(args.steps), "--batch", str(args.batch)]
+                                 + (["--threads", str(args.threads)] if args.threads else []),
                                  check=True, capture_output=True, text=True)
             return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -87,7 +93,7 @@ def main() -> int:
         fly = run("fly")
     result = {
         "config": "cpu-duet (efficientnet-lite0 128 px, depth 4 x width 128, 4-frame clips)",
-        "steps": args.steps, "batch": args.batch,
+        "steps": args.steps, "batch": args.batch, "threads": args.threads or "default",
         "encode_s": enc["encode_s"], "cache_frames": enc["frames"],
         "cache_clips_per_s": cache["clips_per_s"], "fly_clips_per_s": fly["clips_per_s"],
         "speedup_cache_vs_fly": cache["clips_per_s"] / fly["clips_per_s"],

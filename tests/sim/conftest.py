@@ -22,6 +22,6 @@ def render_env():
     """A small rendered scene (64 px images) for image checks."""
     from duetwm.sim.env import make_env
 
-    env = make_env("reach_red_cube", image_size=64, render=True)
+    env = make_env("angled_down_cw", image_size=64, render=True)
     yield env
     env.close()

@@ -49,3 +49,16 @@ def test_collect_writes_readable_dataset_and_resumes(tmp_path):
         assert np.linalg.norm(ep.states[-1, :3] - ep.states[0, :3]) > 0.01
         seeds.append(ep.meta["extra"]["seed"])
     assert sorted(seeds) == [10, 11]
+
+
+def test_cli_parses_collect_arguments():
+    import argparse
+
+    from duetwm.sim.cli import add_parser
+
+    parser = argparse.ArgumentParser()
+    add_parser(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["collect", "--scene", "lift", "--episodes", "3", "--out", "x", "--workers", "2",
+                              "--image-size", "96", "--steps", "40", "--seed", "7"])
+    assert (args.scene, args.episodes, args.workers, args.image_size, args.steps, args.seed) == ("lift", 3, 2, 96, 40, 7)
+    assert callable(args.func)

@@ -36,9 +36,9 @@ def test_same_seed_same_scene_and_images(render_env):
     b1, _ = env.step(_move(dx=0.04, dyaw=0.2))
     for k in ("side", "wrist", "state"):
         assert np.array_equal(a[k], b[k]) and np.array_equal(a1[k], b1[k])
-    pos5 = env.object_position("cube")
+    pos5 = env.object_position("block")
     env.reset(6)
-    assert np.linalg.norm(env.object_position("cube") - pos5) > 1e-3  # another seed, another placement
+    assert np.linalg.norm(env.object_position("block") - pos5) > 1e-3  # another seed, another placement
 
 
 def test_frames_change_when_the_robot_moves(render_env):
@@ -136,8 +136,8 @@ def test_step_tracks_the_commanded_delta(breakfast_env):
         ori_err.append(float(G.euler_orientation_error(s1[3:6], tgt[3:6])))
         assert info["tracking_pos_error"] == pytest.approx(pos_err[-1], abs=1e-9)
     # Random 6 cm / 8 deg steps in all directions (harder than planner output; see docs/benchmark.md).
-    assert np.mean(pos_err) < 0.02 and np.max(pos_err) < 0.05
-    assert math.degrees(np.mean(ori_err)) < 4.0 and math.degrees(np.max(ori_err)) < 10.0
+    assert np.mean(pos_err) < 0.015 and np.max(pos_err) < 0.045
+    assert math.degrees(np.mean(ori_err)) < 3.0 and math.degrees(np.max(ori_err)) < 9.0
     # From rest, a single step lands close to its target.
     env.reset(0)
     s = env.state()
@@ -188,16 +188,30 @@ def test_actions_are_clipped_and_validated(breakfast_env):
 
 
 def test_shifted_scene_layout_background_camera():
-    env = make_env("reach_red_cube", layout="L1", background="flat", camera_seed=3, render=False)
+    env = make_env("angled_diag_cw", layout="L1", background="flat", camera_seed=3, render=False)
     try:
-        assert [o.name for o in env.objects] == ["cube"]
+        assert [o.name for o in env.objects] == ["bread"]
         pose = shifts.perturb_camera(SIDE_CAMERA, 3)
         cam = env.model.camera("side").id
         assert np.allclose(env.model.cam_pos[cam], pose.pos)
         assert np.allclose(np.abs(env.model.cam_quat[cam] @ pose.quat_wxyz), 1.0, atol=1e-6)
         env.reset(0)
-        assert env.goal_state[2] > env.world_to_base(env.object_position("cube"))[2]
+        assert env.goal_state[2] > env.world_to_base(env.object_position("bread"))[2] + 0.1
     finally:
         env.close()
     with pytest.raises(ConfigError, match="image_size"):
-        make_env("reach_red_cube", image_size=3)
+        make_env("angled_diag_cw", image_size=3)
+
+
+def test_targets_never_tilt_the_gripper_over(breakfast_env):
+    from duetwm.sim.env import MAX_TILT, _tilt
+
+    env = breakfast_env
+    env.reset(0)
+    for _ in range(12):  # keep pitching: the tilt saturates at the limit, yaw still applies
+        env.step(np.array([0.0, 0.0, 0.0, 0.0, 0.3, 0.1, 0.0]))
+    r = G.euler_to_matrix(env.state()[3:6])
+    assert _tilt(r) < MAX_TILT + math.radians(5)
+    s = env.state()
+    tgt = env.target_state(np.array([0.0, 0.0, 0.0, 0.0, 0.3, 0.2, 0.0]))
+    assert _tilt(G.euler_to_matrix(tgt[3:6])) <= max(_tilt(G.euler_to_matrix(s[3:6])), MAX_TILT) + 1e-6

@@ -25,13 +25,12 @@ def test_oracle_solves_every_reach_task(breakfast_env):
         assert info["step"] <= 40
 
 
-def test_oracle_solves_every_angled_reach_task():
-    env = make_env("angled_down_cw", render=False)
+@pytest.mark.parametrize("task", [c.task for c in get_suite("angled_reach")])
+def test_oracle_solves_every_angled_reach_task(task):
+    env = make_env(task, render=False)
     try:
-        for case in get_suite("angled_reach"):
-            env.set_task(case.task)
-            info = _run_until_success(env, seed=2)
-            assert info["episode_success"], f"{case.task}: pos {info['pos_error']:.3f} m, ori {info['ori_error']:.3f} rad"
+        info = _run_until_success(env, seed=2)
+        assert info["episode_success"], f"{task}: pos {info['pos_error']:.3f} m, ori {info['ori_error']:.3f} rad"
     finally:
         env.close()
 

@@ -39,11 +39,14 @@ def test_reach_objects_are_distinct():
 
 
 def test_layouts_one_to_five_objects_with_similar_distractors():
-    target = tasks.get_task("reach_red_cube")
-    tgt = next(o for o in target.objects if o.name == "cube")
+    task = tasks.get_task("angled_down_cw")
+    tgt = next(o for o in task.objects if o.name == task.target)
     counts = [len(tasks.layout_objects(f"L{i}", tgt)) for i in range(1, 6)]
     assert counts == [1, 2, 3, 4, 5]
-    assert "orange_cube" in {o.kind for o in tasks.layout_objects("L3", tgt)}  # same shape, near colour
+    l5 = tasks.layout_objects("L5", tgt)
+    similar = [o for o in l5[1:] if o.kind == tgt.kind]
+    assert len(similar) == 2 and all(o.tint is not None for o in similar)  # recoloured copies of the target
+    assert len({o.name for o in l5}) == 5
     for i in range(1, 6):
         for o in tasks.layout_objects(f"L{i}", tgt)[1:]:
             assert math.dist(o.xy, tgt.xy) >= 0.12
@@ -51,11 +54,19 @@ def test_layouts_one_to_five_objects_with_similar_distractors():
         tasks.layout_objects("L9", tgt)
 
 
+def test_angled_targets_lie_under_their_goals():
+    for name in tasks.ANGLED:
+        t = tasks.get_task(name)
+        tgt = next(o for o in t.objects if o.name == t.target)
+        goal_xy = tasks.BASE_WORLD[:2] + tasks.HOME_STATE[:2] + np.array(t.offset[:2])
+        assert np.allclose(tgt.xy, goal_xy)
+
+
 def test_suites_cover_shifts_and_camera():
     shift = tasks.get_suite("shifts")
-    assert len(shift) == 25 and len({(c.background, c.layout) for c in shift}) == 25
+    assert len(shift) == 100 and len({(c.task, c.background, c.layout) for c in shift}) == 100
     cam = tasks.get_suite("camera")
-    assert all(c.camera_seed is not None for c in cam)
+    assert len(cam) == 30 and len({c.camera_seed for c in cam}) == 30
     with pytest.raises(ConfigError, match="suite"):
         tasks.get_suite("nope")
     with pytest.raises(ConfigError, match="task"):

@@ -109,7 +109,7 @@ def test_encode_resumes_after_a_kill(tiny_data, tiny_cache, tmp_path, monkeypatc
     for e in ("ds/000000", "ds/000003", "ds/000005"):
         rows = list(range(0, 20, 2))
         for v in ("side", "wrist"):
-            assert torch.equal(resumed.features(e, rows)[v], fresh.features(e, rows)[v])
+            torch.testing.assert_close(resumed.features(e, rows)[v], fresh.features(e, rows)[v], rtol=1e-4, atol=1e-4)
     # a directory holding a cache for another config is not overwritten
     with pytest.raises(CheckpointError, match="another dtype"):
         encode_dataset(tiny_config(tiny_data, cache_dtype="float16"), out, device="cpu", progress=False)

@@ -42,6 +42,15 @@ def _worker(rank, world, port, argv, out):
     torch.save(params, Path(out) / f"rank{rank}.pt")
 
 
+def _encode_worker(rank, world, port, argv):
+    os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
+                      MASTER_PORT=str(port))
+    torch.set_num_threads(1)
+    from duetwm.train.__main__ import main
+
+    assert main(argv) == 0
+
+
 def _free_port():
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -80,3 +89,26 @@ def test_ddp_two_processes_match_single_process(tiny_data, tiny_cache, tmp_path,
     saved = load_file(str(ddp_out / "checkpoints" / f"step_{STEPS:08d}" / "model.safetensors"))
     for k in saved:
         assert torch.equal(saved[k], ck[k])
+
+
+@pytest.mark.slow
+def test_encode_shards_over_two_processes(tiny_data, tiny_cache, tmp_path):
+    from duetwm.train.cache import FeatureCache
+
+    cfg = tiny_config(tiny_data, cache_dtype="float32")
+    (tmp_path / "cfg.yaml").write_text(cfg.to_yaml())
+    out = tmp_path / "cache"
+    argv = ["encode", "--config", str(tmp_path / "cfg.yaml"), "--out", str(out), "--device", "cpu", "--no-progress"]
+    tmp_mp.spawn(_encode_worker, args=(2, _free_port(), argv), nprocs=2, join=True)
+    two, one = FeatureCache(out), FeatureCache(tiny_cache)
+    assert two.manifest["num_shards"] == one.manifest["num_shards"] == 4 and two.manifest["complete"]
+    from safetensors import safe_open
+
+    from duetwm.train.cache import shard_path
+
+    writers = [safe_open(str(shard_path(out, i)), "pt").metadata()["rank"] for i in range(4)]
+    assert writers == ["0", "1", "0", "1"]  # rank r encoded shards r, r + 2
+    for e in two.episode_ids.tolist():
+        rows = list(range(0, 20, 2))
+        for v in ("side", "wrist"):
+            torch.testing.assert_close(two.features(e, rows)[v], one.features(e, rows)[v], rtol=1e-4, atol=1e-4)

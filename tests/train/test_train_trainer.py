@@ -106,3 +106,33 @@ def test_too_many_nonfinite_stop_and_keep_last_good(tiny_data, tiny_cache, tmp_p
     assert latest_checkpoint(tmp_path).name == "step_00000004"
     model, _ = load_world_model(tmp_path, with_encoder=False)
     assert all(torch.isfinite(p).all() for p in model.parameters())
+
+
+def _with_model(cfg, **model):
+    from duetwm.config import load_config
+
+    d = cfg.to_dict()
+    d["model"].update(model)
+    return load_config(d)
+
+
+def test_independent_variant_trains_like_a_single_view_run(tiny_data, tiny_cache, tmp_path):
+    base = tiny_config(tiny_data, steps=3, warmup_steps=1, anneal_steps=1, grad_clip=0.01, val_clips=0)
+    indep = train(_with_model(base, variant="independent"), tmp_path / "indep", cache_dir=tiny_cache,
+                  device="cpu", progress=False)
+    train(_with_model(base, variant="single", views=["side"]), tmp_path / "side", cache_dir=tiny_cache,
+          device="cpu", progress=False)
+    a, b = _weights(tmp_path / "indep"), _weights(tmp_path / "side")
+    side_keys = [k for k in b if k.startswith("predictors.side.")]
+    assert side_keys and indep["train"]["grad_norm"] > 0.01  # clipping was active
+    for k in side_keys:  # per-view clipping: the side head is unaffected by the wrist head's gradients
+        torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6)
+
+
+def test_resume_refuses_another_model(tiny_data, tiny_cache, tmp_path):
+    from duetwm.errors import CheckpointError
+
+    cfg = tiny_config(tiny_data, steps=4, warmup_steps=1, anneal_steps=1)
+    train(cfg, tmp_path, cache_dir=tiny_cache, device="cpu", max_steps=1, progress=False)
+    with pytest.raises(CheckpointError, match=r"model config changed: model.width \(checkpoint 16, config 32\)"):
+        train(_with_model(cfg, width=32), tmp_path, cache_dir=tiny_cache, device="cpu", resume=True, progress=False)

@@ -29,7 +29,7 @@ data:
 train:
   steps: 400
   batch_size: 16
-  lr: 1.0e-3
+  lr: 1.5e-3
   warmup_start_lr: 1.0e-4
   warmup_steps: 20
   anneal_steps: 100
@@ -44,6 +44,6 @@ plan:
   horizon: 1
   temperature: 0.1
   # full 7-DoF sampling; small rotation steps (the reach goals keep the home orientation), gripper fixed
-  init_std: [0.03, 0.03, 0.03, 0.05, 0.05, 0.05, 0.0]
+  init_std: [0.03, 0.03, 0.03, 0.02, 0.02, 0.02, 0.0]
   max_action: [0.06, 0.06, 0.06, 0.3, 0.3, 0.3, 1.0]   # the simulator's per-step limits
   chunk_size: 256

@@ -206,9 +206,13 @@ class ActionConditionedPredictor(nn.Module):
         """
         B, T, P, D = z.shape
         past = cache.frames if cache is not None else 0
+        if B > 1 and z.stride(0) == 0:  # one observation expanded to all samples (planning): embed it once
+            patches = self.patch_embed(z[:1]).expand(B, -1, -1, -1)
+        else:
+            patches = self.patch_embed(z)  # [B, T, P, W]
         x = torch.cat([self.action_embed(actions)[:, :, None],  # [B, T, 1, W]
                        self.state_embed(states)[:, :, None],  # [B, T, 1, W]
-                       self.patch_embed(z)], dim=2)  # [B, T, N, W]
+                       patches], dim=2)  # [B, T, N, W]
         x = x.reshape(B, T * self.tokens_per_frame, self.width)  # [B, T*N, W]
         cos, sin = self._rope(past, T, x.dtype)
         mask = self._mask(past, T, x.device)

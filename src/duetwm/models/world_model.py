@@ -125,7 +125,7 @@ class WorldModel(nn.Module):
         if all(z[v].dim() >= 3 and z[v].shape[0] > 1 and z[v].stride(0) == 0 for v in self.views):
             # a batch expanded from one sample (the planner's z0 for all samples): compute it once
             one = self.crossview({v: z[v][:1] for v in self.views})
-            return {v: one[v].expand_as(z[v]) for v in self.views}
+            return {v: one[v].expand_as(z[v]).contiguous() for v in self.views}  # dense: faster matmuls
         return self.crossview(z)
 
     def forward_clip(self, z: dict[str, torch.Tensor], states: torch.Tensor, actions: torch.Tensor):

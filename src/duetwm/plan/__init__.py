@@ -1,6 +1,6 @@
 """Latent planning: the normalised goal cost, CEM / MPPI, the MPC controller, an analytic test model.
 
-Public API::
+See ``docs/planning.md``. Public API::
 
     PlanConfig, plan_preset(name, **overrides), PLAN_PRESETS          # plan/config.py
     CEMPlanner(cfg).plan(model, z, state, goal, generator, init_mean) -> PlanResult
@@ -8,12 +8,34 @@ Public API::
     PlanningCost(model, z, state, goal, horizon)(actions) -> (J [B], per-view raw costs)  # plan/costs.py
     run_episode(env, policy, seed, ...), PlannerPolicy, ZeroPolicy, RandomPolicy, CallablePolicy  # plan/mpc.py
     AnalyticWorldModel(views, num_patches, dim, seed)                 # plan/analytic.py
+
+Torch-backed names are imported lazily, so the config loader (which imports ``duetwm.plan.config``)
+stays light.
 """
 
-from duetwm.plan.analytic import AnalyticWorldModel
-from duetwm.plan.cem import CEMPlanner, MPPIPlanner, PlanResult, build_planner, shift_plan
 from duetwm.plan.config import PLAN_PRESETS, PlanConfig, plan_preset
-from duetwm.plan.costs import PlanningCost
 
-__all__ = ["AnalyticWorldModel", "CEMPlanner", "MPPIPlanner", "PlanResult", "build_planner", "shift_plan",
-           "PLAN_PRESETS", "PlanConfig", "plan_preset", "PlanningCost"]
+_LAZY = {
+    "AnalyticWorldModel": "duetwm.plan.analytic",
+    "CEMPlanner": "duetwm.plan.cem",
+    "MPPIPlanner": "duetwm.plan.cem",
+    "PlanResult": "duetwm.plan.cem",
+    "build_planner": "duetwm.plan.cem",
+    "shift_plan": "duetwm.plan.cem",
+    "PlanningCost": "duetwm.plan.costs",
+    "run_episode": "duetwm.plan.mpc",
+    "PlannerPolicy": "duetwm.plan.mpc",
+    "ZeroPolicy": "duetwm.plan.mpc",
+    "RandomPolicy": "duetwm.plan.mpc",
+    "CallablePolicy": "duetwm.plan.mpc",
+}
+
+__all__ = ["PLAN_PRESETS", "PlanConfig", "plan_preset", *_LAZY]
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'duetwm.plan' has no attribute {name!r}")

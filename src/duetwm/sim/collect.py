@@ -67,13 +67,15 @@ def scene_for_seed(scene: str, seed: int) -> dict:
     kind = scene if scene != "mixed" else ("reach" if seed % 2 == 0 else "lift")
     bg = sorted(BACKGROUNDS)[int(rng.integers(len(BACKGROUNDS)))]
     if kind == "reach":
-        tasks = sorted(n for n, t in TASKS.items() if t.family == "reach")
+        tasks = sorted(n for n, t in TASKS.items() if t.family in ("reach", "angled_reach"))
         layout = LAYOUT_CHOICES[int(rng.integers(len(LAYOUT_CHOICES)))]
     else:
         tasks = sorted(n for n, t in TASKS.items() if t.family == "lift")
         layout = ["lift", "L1", "L2", "L3", "L4", "L5"][int(rng.integers(6))]
     task = tasks[int(rng.integers(len(tasks)))]
-    return {"task": task, "background": bg, "layout": None if layout in ("breakfast", "lift") else layout, "kind": kind}
+    if layout == TASKS[task].layout:
+        layout = None  # the task's own scene
+    return {"task": task, "background": bg, "layout": None if layout == "lift" else layout, "kind": kind}
 
 
 class _EnvCache:
@@ -161,10 +163,13 @@ def generate_episode(scene: str, seed: int, steps: int, image_size: int) -> dict
     if _CACHE is None or _CACHE.image_size != image_size:
         _CACHE = _EnvCache(image_size)
     env = _CACHE.get(info["task"], info["background"], info["layout"])
+    env.observe_images = False  # the 15 Hz recording renders what is written; skip per-step images
     rng = np.random.default_rng([int(seed), 0x5C12])
     env.reset(seed)
     segs = _script(env, rng)
     track = []
+    free_target = next((o.name for o in env.objects if o.free), None)
+    grasp_steps = 0
     n, si = 0, 0
     hold = 0
     while n < steps:
@@ -186,13 +191,15 @@ def generate_episode(scene: str, seed: int, steps: int, image_size: int) -> dict
             done = hold >= 3
         _, step_info = env.step(a)
         track.append(step_info["tracking_pos_error"])
+        grasp_steps += int(bool(free_target) and env.is_holding(free_target))
         n += 1
         if done:
             hold = 0
             si += 1
     rec = env.pop_recording()
     extra = dict(info, seed=int(seed), steps=int(steps), rate_hz=15.0,
-                 tracking_pos_error_mean=float(np.mean(track)), tracking_pos_error_max=float(np.max(track)))
+                 tracking_pos_error_mean=float(np.mean(track)), tracking_pos_error_max=float(np.max(track)),
+                 holding_steps=int(grasp_steps))
     return {"side": rec["side"], "wrist": rec["wrist"], "states": rec["states"],
             "task": env.task.instruction, "extra": extra}
 

@@ -5,13 +5,13 @@ Control. An action is a 7-D end-effector delta in the robot base frame in physic
 of ``duetwm.geometry``: the target pose is ``geometry.apply_action(state, action)``. One ``step`` lasts
 0.25 s of simulated time (one planning step of the 4 FPS clips): 15 controller ticks at 60 Hz, each
 sending robosuite's operational-space controller (``BASIC`` composite controller, OSC_POSE with absolute
-base-frame targets) a target that ramps from the current pose to the target pose over the first 12 ticks
-and then holds, so the arm arrives and settles. Robosuite's OSC null-space term pulls the redundant
-joint towards the home configuration, which keeps 100+ step episodes away from the joint limits.
+base-frame targets) a point of a cubic Hermite curve from the measured pose and velocity to the target
+pose (reached after 0.1 s; the rest of the step settles). Robosuite's OSC null-space term pulls the
+redundant joint towards the home configuration, which keeps 100+ step episodes away from joint limits.
 The gripper channel integrates a position command ``c <- clip(c + dgripper, 0, 1)`` (so holding an
 object needs no further action); the state reports the measured opening.
 
-Time. Physics runs at 600 Hz so that 60 Hz control ticks, DROID's 15 Hz recording clock (every 4th
+Time. Physics runs at 300 Hz (OSC torques updated every 5th physics step) so that 60 Hz control ticks, DROID's 15 Hz recording clock (every 4th
 tick) and the 4 FPS step (15 ticks) all line up. With ``record=True`` each step also keeps the frames
 and states at 15 Hz (:meth:`DuetEnv.pop_recording`), which is what data collection writes.
 
@@ -44,10 +44,10 @@ CONTROL_HZ = 60
 RECORD_HZ = 15
 STEP_SECONDS = 0.25
 TICKS_PER_STEP = int(round(STEP_SECONDS * CONTROL_HZ))  # 15
-RAMP_SECONDS = 0.2  # the commanded motion takes 0.2 s; the last 0.05 s of a step settle
-VELOCITY_FEEDFORWARD = 1.0  # weight of the (kd/kp) x' lead
-ACCEL_FEEDFORWARD = 1.0  # weight of the x''/kp lead
-OSC_KP = 150.0
+RAMP_SECONDS = 0.1  # the reference reaches the target after 0.1 s; the rest of the step settles
+VELOCITY_FEEDFORWARD = 0.0  # weight of the (kd/kp) x' lead (off: it saturated the wrist torques)
+ACCEL_FEEDFORWARD = 0.0  # weight of the x''/kp lead (off, as above)
+OSC_KP = 800.0  # stiffer than robosuite's 150: random 6 cm steps track to ~1 cm instead of ~1.6 cm
 TICKS_PER_RECORD = CONTROL_HZ // RECORD_HZ  # 4
 # Per-step action limits (|a_i| <= limit): 6 cm, 0.3 rad (17 deg) per axis, full gripper range.
 ACTION_LIMITS = np.array([0.06, 0.06, 0.06, 0.3, 0.3, 0.3, 1.0])
@@ -57,7 +57,14 @@ OBJECT_JITTER = 0.02  # +- metres of seeded object placement noise
 OBJECT_YAW_JITTER = math.radians(5.0)
 HOLD_LIFT = 0.03  # an object counts as lifted this far above its resting height
 
+MAX_TILT = math.radians(75.0)  # largest angle between the gripper axis and straight down
+
 _HOME_Q_CACHE: dict[str, np.ndarray] = {}
+
+
+def _tilt(r: np.ndarray) -> float:
+    """Angle between a gripper rotation's approach axis (its z column) and straight down."""
+    return float(np.arccos(np.clip(-r[2, 2], -1.0, 1.0)))
 
 
 def home_joint_positions() -> np.ndarray:
@@ -158,6 +165,7 @@ class DuetEnv:
         self._opt = mujoco.MjvOption()
         self._seg_renderer: mujoco.Renderer | None = None
         self.episode_steps = task.episode_steps
+        self.observe_images = True  # False: step/reset return only the state (e.g. while recording)
         self._started = False
 
     # ------------------------------------------------------------------ properties
@@ -320,7 +328,7 @@ class DuetEnv:
 
     def _observation(self) -> dict:
         obs = {"state": self.state()}
-        if self._renderer is not None:
+        if self._renderer is not None and self.observe_images:
             for v in VIEWS:
                 obs[v] = self.render_view(v)
         return obs
@@ -379,8 +387,15 @@ class DuetEnv:
     def target_state(self, action) -> np.ndarray:
         """The pose ``step(action)`` drives to: ``apply_action(state, clip(action))``, inside the workspace box."""
         a = self.clip_action(action)
-        tgt = G.apply_action(self.state(), a)
+        s = self.state()
+        tgt = G.apply_action(s, a)
         tgt[:3] = np.clip(tgt[:3], T.WORKSPACE_LOW, T.WORKSPACE_HIGH)
+        # Safety: a target whose gripper axis would tilt more than MAX_TILT from pointing down keeps
+        # the current tilt (only the action's yaw is applied), so the hand never turns up or over.
+        if _tilt(G.euler_to_matrix(tgt[3:6])) > MAX_TILT and _tilt(G.euler_to_matrix(tgt[3:6])) > _tilt(
+                G.euler_to_matrix(s[3:6])):
+            r = G.euler_to_matrix(np.array([0.0, 0.0, a[5]])) @ G.euler_to_matrix(s[3:6])
+            tgt[3:6] = G.matrix_to_euler(r)
         tgt[6] = float(np.clip(self._grip_cmd + a[6], 0.0, 1.0))
         return tgt
 

@@ -110,21 +110,24 @@ def breakfast_objects() -> tuple[ObjectSpec, ...]:
     return tuple(ObjectSpec(kind, kind, xy) for kind, xy in BREAKFAST)
 
 
-# Layouts for the shift suites: the target plus 0-4 distractors; "similar" ones share the target's
-# shape or colour. Slots are world (x, y) positions at least 12 cm from the target's position.
-LAYOUT_SLOTS = ((0.16, -0.18), (-0.10, 0.20), (0.18, 0.16), (-0.12, -0.20))
+# Layouts for the shift suites: the target plus 0-4 objects; "similar" stands for a distractor that
+# looks like the target (a recoloured copy of a primitive, another instance of a textured object).
+# Slots are world (x, y) positions; those closer than 12 cm to the target are skipped.
+LAYOUT_SLOTS = ((0.16, -0.18), (-0.10, 0.22), (0.18, 0.16), (-0.12, -0.24), (0.06, 0.28), (0.08, -0.30))
 LAYOUTS: dict[str, tuple[str, ...]] = {
     "L1": (),
     "L2": ("milk",),
-    "L3": ("orange_cube", "milk"),
-    "L4": ("orange_cube", "apple", "milk"),
-    "L5": ("orange_cube", "apple", "milk", "bread"),
+    "L3": ("similar", "milk"),
+    "L4": ("similar", "apple", "milk"),
+    "L5": ("similar", "similar", "milk", "bread"),
 }
-SHIFT_TARGET_XY = (0.04, 0.0)
+SIMILAR_TINTS = ((0.55, 0.75, 1.6, 1.0), (1.4, 1.2, 0.5, 1.0))
 
 
 def layout_objects(layout: str, target: ObjectSpec | None) -> tuple[ObjectSpec, ...]:
     """Objects of ``layout`` ("breakfast" or L1..L5) around ``target`` (kept at its own position)."""
+    from duetwm.sim.scene import OBJECT_KINDS
+
     if layout == "breakfast":
         objs = list(breakfast_objects())
         if target is not None and target.name not in {o.name for o in objs}:
@@ -135,9 +138,18 @@ def layout_objects(layout: str, target: ObjectSpec | None) -> tuple[ObjectSpec, 
     objs = [] if target is None else [target]
     used = {o.name for o in objs}
     slots = [s for s in LAYOUT_SLOTS if target is None or math.dist(s, target.xy) >= 0.12]
+    n_similar = 0
     for kind, xy in zip(LAYOUTS[layout], slots):
-        name = kind if kind not in used else f"{kind}_2"
-        objs.append(ObjectSpec(kind, name, xy))
+        tint = None
+        if kind == "similar":
+            kind = target.kind if target is not None else "cube"
+            if "prim" in OBJECT_KINDS[kind]:
+                tint = SIMILAR_TINTS[n_similar % len(SIMILAR_TINTS)]
+            n_similar += 1
+        name, i = kind, 2
+        while name in used:
+            name, i = f"{kind}_{i}", i + 1
+        objs.append(ObjectSpec(kind, name, xy, tint=tint))
         used.add(name)
     return tuple(objs)
 
@@ -151,24 +163,31 @@ def _reach_tasks() -> list[TaskSpec]:
     for kind, _ in BREAKFAST:
         out.append(TaskSpec(f"reach_{kind}", "reach", f"reach above {OBJECT_KINDS[kind]['text']}",
                             breakfast_objects(), kind, "above_object", stage))
-    # The shift / camera suites' reach task: a red cube among layout-dependent distractors.
-    cube = ObjectSpec("cube", "cube", SHIFT_TARGET_XY)
-    out.append(TaskSpec("reach_red_cube", "reach", "reach above the red cube", layout_objects("L3", cube),
-                        "cube", "above_object", stage, layout="L3"))
     return out
 
 
 def _angled_reach_tasks() -> list[TaskSpec]:
+    """Goals relative to home (``offset`` through ``geometry.apply_action``) above a target object whose
+    own yaw matches the goal's turn; each task has its own tabletop scene (target + 2 others)."""
+    from duetwm.sim.scene import OBJECT_KINDS
+
     stage = (StageSpec("angled_reach", 100, 0.05, math.radians(12.0)),)
-    scenery = layout_objects("L3", ObjectSpec("cube", "cube", SHIFT_TARGET_XY))
     d = math.radians(45.0)
     specs = [
-        ("angled_down_cw", "move down and turn the gripper clockwise", (0.0, 0.0, -0.20, 0.0, 0.0, -d)),
-        ("angled_down_ccw", "move down and turn the gripper counter-clockwise", (0.0, 0.0, -0.20, 0.0, 0.0, d)),
-        ("angled_diag_cw", "move forward-left, down, turning clockwise", (0.12, 0.15, -0.12, 0.0, 0.0, -d)),
-        ("angled_diag_ccw", "move back-right, down, turning counter-clockwise", (-0.08, -0.16, -0.10, 0.0, 0.0, d)),
+        ("angled_down_cw", "block", (0.0, 0.0, -0.20, 0.0, 0.0, -d)),
+        ("angled_down_ccw", "butter", (0.0, 0.0, -0.20, 0.0, 0.0, d)),
+        ("angled_diag_cw", "bread", (0.12, 0.15, -0.12, 0.0, 0.0, -d)),
+        ("angled_diag_ccw", "can", (-0.08, -0.16, -0.10, 0.0, 0.0, d)),
     ]
-    return [TaskSpec(n, "angled_reach", t, scenery, None, "offset", stage, offset=o, layout="L3") for n, t, o in specs]
+    out = []
+    for name, kind, off in specs:
+        goal_world = BASE_WORLD[:2] + HOME_STATE[:2] + np.array(off[:2])
+        target = ObjectSpec(kind, kind, (float(goal_world[0]), float(goal_world[1])), yaw=off[5])
+        turn = "clockwise" if off[5] < 0 else "counter-clockwise"
+        text = f"reach over {OBJECT_KINDS[kind]['text']}, turning the gripper {turn}"
+        out.append(TaskSpec(name, "angled_reach", text, layout_objects("L3", target), kind, "offset", stage,
+                            offset=off, layout="L3"))
+    return out
 
 
 def _lift_tasks() -> list[TaskSpec]:
@@ -203,13 +222,18 @@ def get_task(name: str) -> TaskSpec:
     return TASKS[name]
 
 
+ANGLED = ("angled_down_cw", "angled_down_ccw", "angled_diag_cw", "angled_diag_ccw")
+
+
 def _suites() -> dict[str, list[EvalCase]]:
     return {
         "reach": [EvalCase(f"reach_{k}") for k, _ in BREAKFAST],
         "angled_reach": [EvalCase(t.name) for t in TASKS.values() if t.family == "angled_reach"],
         "lift": [EvalCase(t.name) for t in TASKS.values() if t.family == "lift"],
-        "shifts": [EvalCase("reach_red_cube", bg, lay) for bg in BACKGROUNDS for lay in LAYOUTS],
-        "camera": [EvalCase(f"reach_{k}", camera_seed=i + 1) for i, (k, _) in enumerate(BREAKFAST)],
+        # The paper's shift study: the four angled-reach tasks x 5 backgrounds x 5 layouts (100 runs).
+        "shifts": [EvalCase(t, bg, lay) for t in ANGLED for bg in BACKGROUNDS for lay in LAYOUTS],
+        # Camera-pose shifts on one reach task with 30 matched perturbation seeds (paper: ReachBanana).
+        "camera": [EvalCase("reach_lemon", camera_seed=i) for i in range(1, 31)],
     }
 
 

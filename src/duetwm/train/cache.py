@@ -243,7 +243,7 @@ def encode_dataset(cfg, out_dir: str | Path, *, sources=None, device: str | None
             tensors = {v: torch.cat(parts[v]).contiguous() for v in VIEWS}
             final = shard_path(out, s)
             tmp = final.with_name(final.name + ".tmp")
-            save_file(tensors, str(tmp), metadata={"first_frame": str(lo)})
+            save_file(tensors, str(tmp), metadata={"first_frame": str(lo), "rank": str(env.rank)})
             os.replace(tmp, final)
         bar.close()
         dist.barrier(env)

@@ -174,7 +174,10 @@ def read_checkpoint(path: str | Path, *, with_state: bool = True, device: str | 
 
 def load_model_weights(model: torch.nn.Module, weights: dict[str, torch.Tensor], where: str | Path) -> None:
     """``load_state_dict`` that allows only a frozen encoder's keys to be absent, naming any other mismatch."""
-    missing, unexpected = model.load_state_dict(weights, strict=False)
+    try:
+        missing, unexpected = model.load_state_dict(weights, strict=False)
+    except RuntimeError as e:  # shape mismatches
+        raise CheckpointError(f"{where}: weights do not fit the model built from its config: {e}") from None
     missing = [k for k in missing if not k.startswith("encoder.")]
     if missing or unexpected:
         raise CheckpointError(f"{where}: weights do not match the model built from its config "

@@ -64,7 +64,8 @@ def run_train(args) -> int:
         print(json.dumps(s, indent=2))
     else:
         val = s["val"].get("loss")
-        print(f"trained {s['steps']} steps ({s['start_step']} resumed) in {s['wall_s']:.1f} s, "
+        resumed = f" (resumed at step {s['start_step']})" if s["start_step"] else ""
+        print(f"trained to step {s['steps']}/{s['total_steps']}{resumed} in {s['wall_s']:.1f} s, "
               f"{s['clips_per_s']:.1f} clips/s; train loss {s['train'].get('loss/total', float('nan')):.4f}"
               + (f", val loss {val:.4f}" if val is not None else "")
               + f"; {s['total_flops']:.3g} FLOPs ({s['flops_per_step']:.3g}/step)")

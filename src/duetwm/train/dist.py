@@ -111,12 +111,3 @@ def all_gather_objects(obj: Any, env: DistEnv) -> list[Any]:
     out: list[Any] = [None] * env.world_size
     tdist.all_gather_object(out, obj)
     return out
-
-
-def broadcast_object(obj: Any, env: DistEnv, src: int = 0) -> Any:
-    """Rank ``src``'s ``obj`` on every rank."""
-    if not env.distributed:
-        return obj
-    box = [obj]
-    tdist.broadcast_object_list(box, src=src)
-    return box[0]

@@ -230,6 +230,9 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
     train_ds, val_ds, weights = build_clip_datasets(cfg, image_size=enc_info["image_size"],
                                                     load_images=cache is None)
     if cache is not None:
+        for ds in (train_ds, val_ds):  # fail now, not at the first batch that needs a missing frame
+            if ds is not None and hasattr(ds, "usable_rows"):
+                cache.check_covers(sorted(ds.usable_rows().items()))
         train_ds = CachedClips(train_ds, cache, cfg.model.views)
         val_ds = CachedClips(val_ds, cache, cfg.model.views) if val_ds is not None else None
     val_idx = val_indices(val_ds, tcfg.val_clips, tcfg.seed)
@@ -243,6 +246,10 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, Schedule.from_config(tcfg))
     params = [p for p in model.parameters() if p.requires_grad]
     n_params = sum(p.numel() for p in params)
+    # gradient clipping acts on the global norm; the independent dual-view baseline clips each view's head
+    # on its own, so that it trains exactly like two separate single-view runs
+    clip_groups = ([[p for p in model.predictors[v].parameters() if p.requires_grad] for v in model.views]
+                   if cfg.model.variant == "independent" else [params])
 
     # FLOPs: forward + backward of the world model ~ 3x its forward; the encoder runs forward only,
     # and only when features are not cached.
@@ -262,6 +269,10 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
                 raise CheckpointError(f"cannot resume from {ckpt}: trained with encoder "
                                       f"{ck['meta'].get('encoder_fingerprint')!r}, the config gives "
                                       f"{enc_info['encoder_fingerprint']!r}")
+            if ck["config"].model != cfg.model:
+                a, b = ck["config"].model.__dict__, cfg.model.__dict__
+                diff = [f"model.{k} (checkpoint {a[k]!r}, config {b[k]!r})" for k in a if a[k] != b[k]]
+                raise CheckpointError(f"cannot resume from {ckpt}: the model config changed: {', '.join(diff)}")
             load_model_weights(model, ck["model"], ckpt / "model.safetensors")
             state = ck["state"]
             optimizer.load_state_dict(state["optimizer"])
@@ -331,7 +342,7 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
                     (total / accum).backward()
                 micro_terms += torch.stack([terms[k].float() for k in term_keys] + [total.detach().float()]) / accum
             max_norm = tcfg.grad_clip if tcfg.grad_clip > 0 else float("inf")
-            norm = torch.nn.utils.clip_grad_norm_(params, max_norm)
+            norm = torch.stack([torch.nn.utils.clip_grad_norm_(g, max_norm) for g in clip_groups]).norm()
             # one host sync per step; every rank takes the same decision: skip the update if any rank saw a
             # non-finite loss or gradient
             step_vals = torch.cat([micro_terms, norm.detach().float().reshape(1)]).double().cpu()
