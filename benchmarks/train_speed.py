@@ -10,7 +10,7 @@ Each measurement runs in its own process so that peak resident memory is per mod
 with ``--json``, one JSON object. Numbers depend on the machine; only the ratio measured in one run means
 something.
 
-    python benchmarks/train_speed.py [--steps 6] [--batch 8] [--json]
+    python benchmarks/train_speed.py [--steps 4] [--batch 8] [--json]
 """
 
 from __future__ import annotations
@@ -58,7 +58,7 @@ def _worker(mode: str, work: Path, steps: int, batch: int) -> dict:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--steps", type=int, default=6, help="optimiser steps per mode (the first is not timed)")
+    ap.add_argument("--steps", type=int, default=4, help="optimiser steps per mode (the first is not timed)")
     ap.add_argument("--batch", type=int, default=8, help="clips per step")
     ap.add_argument("--episodes", type=int, default=6, help="episodes in the generated dataset")
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's choice)")

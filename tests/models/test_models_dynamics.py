@@ -150,9 +150,10 @@ def test_bad_shapes_raise_clear_errors():
         model.rollout({"side": z["side"][:, 0], "wrist": z["wrist"][:, 0, :, :3]}, s[:, 0], a)
 
 
-def test_rollout_from_an_expanded_batch_equals_the_repeated_batch():
-    """The planner expands one observation to N samples; the shortcut for expanded inputs is exact."""
-    model = tiny_model("duet").eval()
+@pytest.mark.parametrize("variant", ["duet", "noxattn"])
+def test_rollout_from_an_expanded_batch_equals_the_repeated_batch(variant):
+    """The planner expands one observation to N samples; the shortcuts for expanded inputs are exact."""
+    model = tiny_model(variant).eval()
     z, s, a = tiny_clip(B=1, T=4)
     N = 3
     acts = torch.randn(N, 3, 7, generator=torch.Generator().manual_seed(5)) * 0.05

@@ -68,8 +68,11 @@ def test_corrupt_weights_are_reported(tmp_path):
     (path / "model.safetensors").write_bytes(b"\x00" * 10)
     with pytest.raises(CheckpointError, match="model.safetensors"):
         read_checkpoint(path)
+    (tmp_path / "empty_run").mkdir()
     with pytest.raises(CheckpointError, match="no complete checkpoint"):
-        read_checkpoint(tmp_path / "empty_run") if (tmp_path / "empty_run").mkdir() is None else None
+        read_checkpoint(tmp_path / "empty_run")
+    with pytest.raises(CheckpointError, match="no such run directory"):
+        read_checkpoint(tmp_path / "missing")
 
 
 def test_rng_round_trip():

@@ -4,8 +4,9 @@
 # Compute (`duet info --config cpu-duet` prints the exact numbers): about 0.12 GFLOP (0.14 with cross-view blocks) per predictor step per
 # sample and view, so one planning step (128 samples x 2 iterations x horizon 1 x views) costs
 # about 35 GFLOP per view, about 0.6 s per view on 2 cores (measured about 60 GFLOP/s in fp32).
-# Training: 4-frame clips (3 teacher-forced steps + K=2 autoregressive), batch 16, about 0.7 s per step
-# for two views. Fields not written here keep the code defaults.
+# Training: 4-frame clips (3 teacher-forced steps + K=2 autoregressive), batch 16: 72 GFLOP forward +
+# backward per step with two views (31 with one), about 1 s (0.5 s) per step here.
+# Fields not written here keep the code defaults.
 name: cpu-duet
 encoder:
   name: efficientnet-lite0

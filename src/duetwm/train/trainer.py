@@ -28,7 +28,7 @@ from torch import nn
 from torch.utils.data import DataLoader
 from tqdm.auto import tqdm
 
-from duetwm.errors import CheckpointError, DuetError
+from duetwm.errors import CheckpointError, ConfigError, DuetError
 from duetwm.train import dist
 from duetwm.train.batches import CachedClips, EpochItems, build_clip_datasets, clip_features, collate_clips, val_indices
 from duetwm.train.checkpoint import (capture_rng, latest_checkpoint, load_model_weights, read_checkpoint,
@@ -205,7 +205,7 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
     last_step = tcfg.steps if max_steps is None else min(max_steps, tcfg.steps)
     world, accum = env.world_size, tcfg.grad_accum
     if tcfg.batch_size % (accum * world) != 0:
-        raise DuetError(f"config field 'train.batch_size' = {tcfg.batch_size}: must be divisible by "
+        raise ConfigError(f"config field 'train.batch_size' = {tcfg.batch_size}: must be divisible by "
                         f"train.grad_accum ({accum}) x number of processes ({world})")
     micro_batch = tcfg.batch_size // (accum * world)
     if env.is_main:
