@@ -1,7 +1,8 @@
 # DUET for `duet demo`: cross-view blocks (1 per view) + two small predictor heads, trained jointly.
 # Sized so that the whole demo (collect, encode, train two models, evaluate) fits about 20 minutes on
-# 2 CPU cores: EfficientNet-Lite0 block 10 at 128 px (8x8 patches x 112), depth-3 width-96 heads,
-# 4-frame clips of 4 FPS data, a few hundred steps; planning 64 samples x 2 iterations, horizon 1.
+# 2 CPU cores: EfficientNet-Lite0 block 10 at 128 px (8x8 patches x 112), depth-2 width-64 heads,
+# 4-frame clips of 4 FPS data, batch 8, a few hundred steps (~7.6 GFLOP per DUET step); planning 64 samples
+# x 2 iterations, horizon 1 (~7.4 GFLOP per DUET planning step).
 # `duet demo` sets data.sources to the dataset it collects and may shorten train.steps (--quick).
 name: demo-duet
 encoder:
@@ -11,13 +12,13 @@ encoder:
 model:
   variant: duet
   views: [side, wrist]
-  depth: 3
-  width: 96
+  depth: 2
+  width: 64
   heads: 4
   mlp_ratio: 4.0
   xattn_depth: 1
   xattn_heads: 4
-  xattn_mlp_ratio: 2.0
+  xattn_mlp_ratio: 1.0
   max_frames: 8
 data:
   sources:
@@ -27,8 +28,8 @@ data:
   val_fraction: 0.05
   num_workers: 0
 train:
-  steps: 400
-  batch_size: 16
+  steps: 300
+  batch_size: 8
   lr: 1.5e-3
   warmup_start_lr: 1.0e-4
   warmup_steps: 20

@@ -26,6 +26,7 @@ from duetwm.plan.config import PlanConfig
 from duetwm.plan.mpc import write_json
 
 BASELINES = ("oracle", "random", "zero")
+ENV_CACHE_SIZE = 4  # environments kept per process
 SEED_STRIDE = 1000
 
 
@@ -159,11 +160,18 @@ def get_env(case: dict, image_size: int | None, render: bool = True):
     if key not in _ENVS:
         from duetwm.sim.env import make_env
 
+        while len(_ENVS) >= ENV_CACHE_SIZE:  # bound memory: close the least recently used one
+            old = next(iter(_ENVS))
+            env = _ENVS.pop(old)
+            if hasattr(env, "close"):
+                env.close()
         kwargs = {k: v for k, v in case.items() if k != "task" and v is not None}
         if image_size:
             kwargs["image_size"] = image_size
         _ENVS[key] = make_env(case["task"], render=render, **kwargs)
-    return _ENVS[key]
+    env = _ENVS.pop(key)
+    _ENVS[key] = env  # most recently used last
+    return env
 
 
 def make_policy(entry: Entry, seed: int, env):

@@ -25,7 +25,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from duetwm import geometry as G
-from duetwm.errors import ConfigError
 
 SCENES = ("reach", "lift", "mixed")
 LAYOUT_CHOICES = ("breakfast", "L1", "L2", "L3", "L4", "L5")
@@ -190,6 +189,9 @@ def generate_episode(scene: str, seed: int, steps: int, image_size: int) -> dict
             hold += 1
             done = hold >= 3
         _, step_info = env.step(a)
+        if step_info["sim_unstable"]:
+            env.pop_recording()
+            return {"failed": True, "extra": dict(info, seed=int(seed)), "reason": f"simulation unstable at step {n}"}
         track.append(step_info["tracking_pos_error"])
         grasp_steps += int(bool(free_target) and env.is_holding(free_target))
         n += 1
@@ -204,7 +206,24 @@ def generate_episode(scene: str, seed: int, steps: int, image_size: int) -> dict
             "task": env.task.instruction, "extra": extra}
 
 
+def close_cached_envs() -> None:
+    """Close this process's cached environments (GL contexts must go before the interpreter exits)."""
+    global _CACHE
+    if _CACHE is not None:
+        for env in _CACHE.envs.values():
+            env.close()
+        _CACHE = None
+
+
+_ATEXIT = []
+
+
 def _worker(job: tuple) -> dict:
+    if not _ATEXIT:
+        import atexit
+
+        atexit.register(close_cached_envs)
+        _ATEXIT.append(True)
     return generate_episode(*job)
 
 
@@ -226,7 +245,7 @@ def collect(cfg: CollectConfig, out: str, progress: bool = True) -> dict:
     done = {int(e["seed"]) for e in writer.episode_extras() if "seed" in e}
     seeds = [cfg.seed + i for i in range(cfg.episodes) if cfg.seed + i not in done]
     jobs = [(cfg.scene, s, cfg.steps, cfg.image_size) for s in seeds]
-    written = []
+    written, failed = [], []
     bar = tqdm(total=cfg.episodes, initial=cfg.episodes - len(jobs), desc="collect", unit="ep", disable=not progress)
     try:
         if cfg.workers == 1 or len(jobs) <= 1:
@@ -238,6 +257,10 @@ def collect(cfg: CollectConfig, out: str, progress: bool = True) -> dict:
             pool = mp.get_context("spawn").Pool(min(cfg.workers, len(jobs)))
             results = pool.imap_unordered(_worker, jobs)
         for ep in results:
+            if ep.get("failed"):
+                failed.append({"seed": ep["extra"]["seed"], "reason": ep["reason"]})  # retried by a rerun
+                bar.update(1)
+                continue
             idx = writer.add_episode(ep["side"], ep["wrist"], ep["states"], None, task=ep["task"], extra=ep["extra"])
             written.append(dict(ep["extra"], episode_index=idx, frames=int(len(ep["states"]))))
             bar.update(1)
@@ -247,9 +270,10 @@ def collect(cfg: CollectConfig, out: str, progress: bool = True) -> dict:
     finally:
         bar.close()
         writer.close()
+        close_cached_envs()
     summary = {
         "out": str(out), "scene": cfg.scene, "episodes_total": writer.num_episodes, "frames_total": writer.num_frames,
-        "written_now": len(written), "skipped_done": cfg.episodes - len(jobs), "fps": RECORD_HZ,
+        "written_now": len(written), "skipped_done": cfg.episodes - len(jobs), "failed": failed, "fps": RECORD_HZ,
         "tracking_pos_error_mean": float(np.mean([w["tracking_pos_error_mean"] for w in written])) if written else None,
         "episodes": written,
     }

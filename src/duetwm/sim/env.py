@@ -11,7 +11,8 @@ redundant joint towards the home configuration, which keeps 100+ step episodes a
 The gripper channel integrates a position command ``c <- clip(c + dgripper, 0, 1)`` (so holding an
 object needs no further action); the state reports the measured opening.
 
-Time. Physics runs at 300 Hz (OSC torques updated every 5th physics step) so that 60 Hz control ticks, DROID's 15 Hz recording clock (every 4th
+Time. Physics runs at 300 Hz (OSC torques recomputed at every physics step) so that 60 Hz control
+ticks (new OSC targets), DROID's 15 Hz recording clock (every 4th
 tick) and the 4 FPS step (15 ticks) all line up. With ``record=True`` each step also keeps the frames
 and states at 15 Hz (:meth:`DuetEnv.pop_recording`), which is what data collection writes.
 
@@ -22,8 +23,10 @@ exterior camera; the wrist camera is robosuite's ``robot0_eye_in_hand``.
 
 from __future__ import annotations
 
+import atexit
 import logging
 import math
+import weakref
 
 import mujoco
 import numpy as np
@@ -39,7 +42,7 @@ from duetwm.sim.shifts import get_background, perturb_camera
 VIEWS = ("side", "wrist")
 CAMERAS = {"side": "side", "wrist": "robot0_eye_in_hand"}
 PHYSICS_HZ = 300
-CONTROL_EVERY = 5  # physics steps per OSC torque update (60 Hz torque loop, zero-order hold)
+CONTROL_EVERY = 1  # physics steps per OSC torque update (holding torques for 5 steps went unstable in contact)
 CONTROL_HZ = 60
 RECORD_HZ = 15
 STEP_SECONDS = 0.25
@@ -101,6 +104,9 @@ class DuetEnv:
         from robosuite.controllers import load_composite_controller_config
 
         logging.getLogger("robosuite_logs").setLevel(logging.ERROR)  # robosuite logs every controller config
+        # MuJoCo's warnings (e.g. diverging accelerations) go to Python logging, not to MUJOCO_LOG.TXT in
+        # the working directory; steps that trigger one report info["sim_unstable"].
+        mujoco.set_mju_user_warning(lambda msg: logging.getLogger("duetwm.sim").warning("MuJoCo: %s", msg))
 
         if not isinstance(image_size, int) or image_size < 16 or image_size > 1024:
             raise ConfigError(f"image_size = {image_size!r}: needs an int in [16, 1024]")
@@ -167,6 +173,8 @@ class DuetEnv:
         self.episode_steps = task.episode_steps
         self.observe_images = True  # False: step/reset return only the state (e.g. while recording)
         self._started = False
+        # GL contexts must be freed before EGL is torn down at exit (else noisy EGLErrors).
+        atexit.register(_close_if_alive, weakref.ref(self))
 
     # ------------------------------------------------------------------ properties
     @property
@@ -404,6 +412,7 @@ class DuetEnv:
         if not self._started:
             raise ConfigError("call reset() before step()")
         tgt = self.target_state(action)
+        bad_before = int(self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number)
         p0, r0 = self.eef_pose()
         r1 = G.euler_to_matrix(tgt[3:6])
         rel = G.matrix_to_axis_angle(r1 @ r0.T)
@@ -434,6 +443,8 @@ class DuetEnv:
         mujoco.mj_forward(self.model, self.data)
         self._steps += 1
         info = self._evaluate(tgt)
+        # MuJoCo resets the simulation when accelerations blow up; flag it rather than hide it.
+        info["sim_unstable"] = int(self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number) > bad_before
         return self._observation(), info
 
     def _evaluate(self, tgt: np.ndarray) -> dict:
@@ -462,6 +473,7 @@ class DuetEnv:
             "tracking_pos_error": tpe,
             "tracking_ori_error": toe,
             "done": done,
+            "sim_unstable": False,
         }
 
     def episode_summary(self) -> dict:
@@ -531,17 +543,26 @@ class DuetEnv:
         d.qpos[a["left_inner_finger_joint"]] = d.qpos[a["right_inner_finger_joint"]] = -0.25 * v
 
     def close(self) -> None:
+        """Free the GL contexts and the simulation (idempotent; also run at interpreter exit)."""
         for r in (self._renderer, self._seg_renderer):
             if r is not None:
                 r.close()
         self._renderer = self._seg_renderer = None
-        self._scene.close()
+        if self._scene is not None:
+            self._scene.close()
+            self._scene = None
 
     def __enter__(self):
         return self
 
     def __exit__(self, *exc):
         self.close()
+
+
+def _close_if_alive(ref) -> None:
+    env = ref()
+    if env is not None:
+        env.close()
 
 
 def make_env(
