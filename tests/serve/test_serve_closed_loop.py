@@ -27,7 +27,7 @@ PLAN_LIMITS = (0.06, 0.06, 0.06, 0.3, 0.3, 0.3, 1.0)
 
 @pytest.mark.slow
 def test_sim_franka_reaches_goal_through_the_server():
-    env = make_env("reach_red_cube", render=False)
+    env = make_env("reach_milk", render=False)
     try:
         obs = env.reset(seed=0)
         goal_state = env.goal_state.copy()

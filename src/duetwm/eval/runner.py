@@ -70,7 +70,7 @@ def run_seed(seed: int, task_index: int, run: int) -> int:
 
 
 def case_dir(task: str) -> str:
-    """File-system name of a suite case (``reach_red_cube/bg=wood/layout=L2`` -> ``reach_red_cube__bg=wood__layout=L2``)."""
+    """File-system name of a suite case (``reach_milk/bg=wood/layout=L2`` -> ``reach_milk__bg=wood__layout=L2``)."""
     return str(task).replace("/", "__")
 
 
