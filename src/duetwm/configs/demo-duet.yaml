@@ -1,7 +1,7 @@
 # DUET for `duet demo`: cross-view blocks (1 per view) + two small predictor heads, trained jointly.
 # Sized so that the whole demo (collect, encode, train two models, evaluate) fits about 20 minutes on
 # 2 CPU cores: EfficientNet-Lite0 block 10 at 128 px (8x8 patches x 112), depth-2 width-64 heads,
-# 4-frame clips of 4 FPS data, batch 8, a few hundred steps (~7.6 GFLOP per DUET step); planning 64 samples
+# 4-frame clips of 4 FPS data, batch 16, 600 steps (~15 GFLOP per DUET step); planning 64 samples
 # x 2 iterations, horizon 1 (~7.4 GFLOP per DUET planning step).
 # `duet demo` sets data.sources to the dataset it collects and may shorten train.steps (--quick).
 name: demo-duet
@@ -28,8 +28,8 @@ data:
   val_fraction: 0.05
   num_workers: 0
 train:
-  steps: 300
-  batch_size: 8
+  steps: 600
+  batch_size: 16
   lr: 1.5e-3
   warmup_start_lr: 1.0e-4
   warmup_steps: 20

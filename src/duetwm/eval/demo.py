@@ -57,7 +57,7 @@ class DemoSize:
     image_size: int = 128
 
 
-FULL = DemoSize(reach_tasks=None, episodes=40, steps=30, duet_steps=300, wrist_steps=200, eval_runs=1,
+FULL = DemoSize(reach_tasks=None, episodes=40, steps=30, duet_steps=600, wrist_steps=600, eval_runs=1,
                 eval_max_steps=40, angled_tasks=2, angled_max_steps=30)
 QUICK = DemoSize(reach_tasks=("reach_apple", "reach_cup", "reach_butter"), episodes=6, steps=16, duet_steps=40,
                  wrist_steps=30, eval_runs=1, eval_max_steps=12, angled_tasks=1, angled_max_steps=8)
