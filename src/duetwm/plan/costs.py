@@ -46,10 +46,10 @@ def model_normalization(model) -> str:
     return getattr(model, "cost_normalization", "joint")
 
 
-def autocast(dtype: str):
-    """Autocast context for the rollouts (``bfloat16``) or a no-op (``float32``)."""
+def autocast(dtype: str, device: torch.device):
+    """Autocast context for the rollouts on ``device`` (``bfloat16``) or a no-op (``float32``)."""
     if dtype == "bfloat16":
-        return torch.autocast("cpu" if not torch.cuda.is_available() else "cuda", dtype=torch.bfloat16)
+        return torch.autocast(device.type, dtype=torch.bfloat16)
     return contextlib.nullcontext()
 
 
@@ -76,9 +76,12 @@ class PlanningCost:
         missing = [v for v in self.views if v not in z or v not in goal]
         if missing:
             raise ConfigError(f"planning needs latents and goal latents for view(s) {missing} (model views {self.views})")
+        # Rollouts run where the latents live (the model's device); sampling and the CEM update stay on
+        # the CPU so that a seed gives the same candidates on every device.
+        self.device = z[self.views[0]].device
         self.z = {v: z[v] for v in self.views}
-        self.goal = {v: goal[v] for v in self.views}
-        self.state = torch.as_tensor(state, dtype=torch.float32)
+        self.goal = {v: goal[v].to(self.device) for v in self.views}
+        self.state = torch.as_tensor(state, dtype=torch.float32).to(self.device)
         self.horizon = horizon
         self.chunk_size = chunk_size
         self.dtype = dtype
@@ -92,15 +95,15 @@ class PlanningCost:
         """Un-normalised per-view costs ``{v: [B]}`` of ``actions [B, H, 7]``, rolled out in chunks."""
         out: dict[str, list[torch.Tensor]] = {v: [] for v in self.views}
         for start in range(0, actions.shape[0], self.chunk_size):
-            a = actions[start:start + self.chunk_size]
+            a = actions[start:start + self.chunk_size].to(self.device)
             b = a.shape[0]
             z0 = {v: self.z[v].unsqueeze(0).expand(b, *self.z[v].shape) for v in self.views}  # [b, P, D]
             s0 = self.state.unsqueeze(0).expand(b, 7)
-            with autocast(self.dtype):
+            with autocast(self.dtype, self.device):
                 pred = self.model.rollout(z0, s0, a)  # {v: [b, H, P, D]}
             last = {v: pred[v][:, -1] for v in self.views}  # [b, P, D]
             for v, c in view_costs(last, self.goal).items():
-                out[v].append(c)
+                out[v].append(c.float().cpu())
         return {v: torch.cat(cs) for v, cs in out.items()}
 
     def __call__(self, actions: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
