@@ -23,7 +23,9 @@ class PlanConfig:
             (the costs are ~1 at "no progress", so 1.0 weights the elites almost uniformly).
         init_std: initial standard deviation per action dimension ``[dx,dy,dz,droll,dpitch,dyaw,dgrip]``.
         max_action: clipping bound per action dimension (metres, radians, gripper units); samples
-            are clipped to ``[-max_action, +max_action]``.
+            are clipped to ``[-max_action, +max_action]``. The default is the simulator's per-step limit
+            (6 cm, 0.3 rad per axis per 0.25 s step), which also passes the server's default safety
+            limits (12 cm, 0.6 rad per step) on every diagonal.
         min_std: floor on the proposal standard deviation.
         momentum: blend of the previous mean/std into each update (0 = paper).
         warm_start: initialise the mean from the previous step's plan shifted by ``execute``.
@@ -40,7 +42,7 @@ class PlanConfig:
     horizon: int = 1
     temperature: float = 1.0
     init_std: tuple[float, ...] = (0.05, 0.05, 0.05, 0.2, 0.2, 0.2, 0.5)
-    max_action: tuple[float, ...] = (0.1, 0.1, 0.1, 0.5, 0.5, 0.5, 1.0)
+    max_action: tuple[float, ...] = (0.06, 0.06, 0.06, 0.3, 0.3, 0.3, 1.0)
     min_std: float = 1e-3
     momentum: float = 0.0
     warm_start: bool = False
