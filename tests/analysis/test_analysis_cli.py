@@ -174,3 +174,14 @@ def test_bad_episode_and_encoder_spec(workdir, capsys):
     assert main(["analyze", "latents", "--episode", workdir["clips"][0], "--encoder", "resnet50",
                  "--out", str(workdir["dir"] / "x")]) == 2
     assert "NAME[@SIZE][=PATH]" in capsys.readouterr().err
+
+
+def test_out_that_is_a_file_is_a_clear_error(workdir, capsys):
+    f = workdir["dir"] / "not_a_dir"
+    f.write_text("x")
+    for cmd in (["latents"], ["patches", "--t", "1", "--view", "wrist", "--patch", "0,0"]):
+        rc = main(["analyze", *cmd, "--episode", workdir["clips"][0], "--encoder", "efficientnet-lite0@64",
+                   "--out", str(f)])
+        assert rc == 2
+        assert "is not a directory" in capsys.readouterr().err
+    assert f.read_text() == "x"

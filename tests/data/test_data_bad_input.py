@@ -96,6 +96,9 @@ def test_corrupt_truncated_h5_and_missing_keys(good, tmp_path):
     meta.write_text(json.dumps(m))
     with pytest.raises(DataError, match="missing key 'wrist_cam_serial'"):
         read_episode(d, "droid-raw")
+    meta.write_text("[1, 2]")
+    with pytest.raises(DataError, match="metadata must be a JSON object"):
+        read_episode(d, "droid-raw")
     meta.write_text("{not json")
     with pytest.raises(DataError, match="corrupt JSON"):
         read_episode(d, "droid-raw")

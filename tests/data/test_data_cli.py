@@ -54,6 +54,9 @@ def test_cli_errors_exit_2(tmp_path, capsys):
     assert "--episode 3 out of range" in capsys.readouterr().err
     assert main(["data", "clip", str(tmp_path / "lr"), "--start", "5", "--out", str(tmp_path / "c.npz")]) == 2
     assert "clip start 5" in capsys.readouterr().err
+    for bad in (["--fps", "0"], ["--fps", "-4"], ["--frames", "1"]):  # no ZeroDivisionError, no 1-frame clip
+        assert main(["data", "clip", str(tmp_path / "lr"), "--start", "0", *bad, "--out", str(tmp_path / "c.npz")]) == 2
+        assert "frames >= 2 and fps > 0" in capsys.readouterr().err
     assert main(["data", "index", str(tmp_path / "lr"), "--format", "lerobot", "--out", str(tmp_path / "i.parquet"),
                  "--filters", "length,colour", "--quiet"]) == 2
     assert "colour" in capsys.readouterr().err

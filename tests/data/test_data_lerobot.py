@@ -133,6 +133,11 @@ def test_writer_rejects_bad_input(tmp_path):
     with pytest.raises(DataError, match="JSON"):
         w.add_episode(T.row_frames(4, 1), T.row_frames(4, 3), s, extra={"x": object()})
     assert w.num_episodes == 0
+    (tmp_path / "old" / "meta").mkdir(parents=True)  # appending to a dataset whose info.json is damaged
+    for text, msg in (("{\"fps\": 15", "unreadable info.json"), ("[15]", "not a LeRobot info object")):
+        (tmp_path / "old" / "meta" / "info.json").write_text(text)
+        with pytest.raises(DataError, match=msg):
+            LeRobotWriter(tmp_path / "old", fps=15, image_size=(H, W))
 
 
 def test_reads_episodes_packed_into_shared_files(tmp_path):

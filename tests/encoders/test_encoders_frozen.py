@@ -181,3 +181,27 @@ def test_bfloat16_runs_and_returns_float32():
     assert z.dtype == torch.float32 and enc.dtype == torch.bfloat16
     assert (z - zr).abs().mean() < 0.1 * zr.abs().mean()
     assert enc.fingerprint() != ref.fingerprint()
+
+
+def test_corrupt_or_missing_weights_are_checkpoint_errors(tiny_dinov3_dir, tmp_path):
+    import shutil
+    d = tmp_path / "ckpt"
+    shutil.copytree(tiny_dinov3_dir, d)
+    weights = next(d.glob("*.safetensors"))
+    weights.write_bytes(b"not a safetensors file")
+    with pytest.raises(CheckpointError, match="cannot load dinov3 weights"):
+        build_encoder(EncoderConfig(name="dinov3", path=str(d), image_size=64))
+    weights.unlink()
+    with pytest.raises(CheckpointError, match="cannot load dinov3 weights") as info:
+        build_encoder(EncoderConfig(name="dinov3", path=str(d), image_size=64))
+    assert "huggingface-cli" not in str(info.value)  # a local directory: the gated-hub hint would mislead
+
+
+def test_unavailable_or_malformed_device_is_a_config_error():
+    with pytest.raises(ConfigError, match="not a valid torch device"):
+        build_encoder(EncoderConfig(image_size=64), device="bogus")
+    if not torch.cuda.is_available():
+        with pytest.raises(ConfigError, match="not available on this machine"):
+            build_encoder(EncoderConfig(image_size=64), device="cuda")
+    with pytest.raises(ConfigError, match="not available on this machine"):
+        build_encoder(EncoderConfig(image_size=64), device=f"cuda:{torch.cuda.device_count() + 3}")

@@ -29,6 +29,7 @@ def test_duet_eval_baselines_on_real_sim(tmp_path, capsys):
     ([], "needs --checkpoint"),
     (["--planner", "zero", "--tasks", "reach_nothing"], "not in suite"),
     (["--planner", "zero", "--shard", "3/2"], "--shard"),
+    (["--planner", "zero", "--max-steps", "0"], "--max-steps 0"),
 ])
 def test_duet_eval_argument_errors(tmp_path, capsys, argv, msg):
     rc = main(["eval", "--suite", "reach", "--out", str(tmp_path), *argv])

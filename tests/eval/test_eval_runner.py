@@ -107,3 +107,29 @@ def test_corrupt_run_file_is_named(point_env, tmp_path):
     p.write_text("{not json")
     with pytest.raises(DataError, match="run0000.json"):
         evaluate([Entry("zero", "zero")], ["t0"], runs=1, seed=0, out=tmp_path, progress=False)
+
+
+def test_resume_with_different_settings_is_refused(point_env, tmp_path):
+    evaluate([Entry("zero", "zero")], ["t0"], runs=1, seed=0, out=tmp_path, progress=False, max_steps=3)
+    with pytest.raises(ConfigError, match="max_steps"):
+        evaluate([Entry("zero", "zero")], ["t0"], runs=1, seed=0, out=tmp_path, progress=False, max_steps=5)
+    with pytest.raises(ConfigError, match="seed"):
+        evaluate([Entry("zero", "zero")], ["t0"], runs=1, seed=1, out=tmp_path, progress=False, max_steps=3)
+    with pytest.raises(ConfigError, match="'zero' resumes with a different plan"):
+        evaluate([Entry("zero", "zero", plan=PlanConfig(samples=10, topk=5))], ["t0"], runs=1, seed=0,
+                 out=tmp_path, progress=False, max_steps=3)
+    # adding an entry next to finished ones is fine, and both stay in the saved config
+    evaluate([Entry("random", "random")], ["t0"], runs=1, seed=0, out=tmp_path, progress=False, max_steps=3)
+    saved = json.loads((tmp_path / "eval_config.json").read_text())
+    assert [e["name"] for e in saved["entries"]] == ["zero", "random"]
+
+
+def test_joining_two_models_of_one_view_is_refused(monkeypatch):
+    import duetwm.train
+
+    class Wrist:
+        views = ("wrist",)
+
+    monkeypatch.setattr(duetwm.train, "load_world_model", lambda *a, **k: (Wrist(), None))
+    with pytest.raises(ConfigError, match="two 'wrist' models"):
+        runner.load_entry_model(Entry("w+w", "cem", checkpoints=["a", "b"]))

@@ -138,3 +138,13 @@ def test_config_validation_names_field():
         plan_preset("nope")
     assert plan_preset("paper-hardware").samples == 500 and plan_preset("paper-hardware").iterations == 1
     assert PlanConfig().samples == 800 and PlanConfig().topk == 50 and PlanConfig().iterations == 2
+
+
+def test_bad_state_or_latent_shapes_are_named():
+    from duetwm.errors import DataError
+
+    model, goal = SequenceModel(), {"side": TARGET / SequenceModel.scale}
+    with pytest.raises(DataError, match=r"state has shape \(6,\)"):
+        PlanningCost(model, {"side": torch.zeros(2, 7)}, torch.zeros(6), goal, 2)
+    with pytest.raises(DataError, match="view 'side'"):
+        PlanningCost(model, {"side": torch.zeros(3, 7)}, torch.zeros(7), goal, 2)

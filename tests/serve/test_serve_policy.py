@@ -95,3 +95,27 @@ def test_warm_start_and_seeded_sessions_are_reproducible():
             out.append(step.actions)
         runs.append(np.stack(out))
     np.testing.assert_array_equal(runs[0], runs[1])
+
+
+def test_default_planner_bounds_fit_the_default_safety_step_limits(caplog):
+    """The default ``plan.max_action`` (simulator limits) passes the default per-step checks, no warning."""
+    import itertools
+
+    from duetwm.plan.analytic import AnalyticWorldModel
+    from duetwm.serve.policy import max_step_of
+    from duetwm.serve.safety import SafetyFilter
+
+    ma = np.asarray(PlanConfig().max_action)
+    move, turn = max_step_of(ma)
+    assert move == pytest.approx(np.linalg.norm(ma[:3])) and turn > np.linalg.norm(ma[3:6])  # true angle
+    filt, s0 = SafetyFilter(SafetyConfig()), np.array([0.5, 0.0, 0.4, np.pi, 0.1, 0.2, 0.0])  # mid-workspace
+    for signs in itertools.product((-1.0, 1.0), repeat=6):  # every corner of the action box
+        target = G.apply_action(s0, np.concatenate([np.array(signs) * ma[:6], [0.0]]))
+        assert filt.check(s0, target[None]).reason == "ok"
+    with caplog.at_level("WARNING", logger="duetwm.serve"):
+        Policy(AnalyticWorldModel(), PlanConfig(), ServeConfig())
+    assert "max_action" not in caplog.text
+    # A rotation limit between the Euler vector's norm (0.520) and the true worst turn (0.543) warns.
+    with caplog.at_level("WARNING", logger="duetwm.serve"):
+        Policy(AnalyticWorldModel(), PlanConfig(), ServeConfig(safety=SafetyConfig(max_rotation_per_step=0.53)))
+    assert "max_action" in caplog.text

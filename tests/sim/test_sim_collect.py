@@ -36,6 +36,8 @@ def test_collect_writes_readable_dataset_and_resumes(tmp_path):
     s2 = collect(CollectConfig(scene="lift", episodes=2, steps=8, image_size=48, seed=10), str(out), progress=False)
     assert s2["skipped_done"] == 1 and s2["written_now"] == 1 and s2["episodes_total"] == 2
     assert json.loads((out / "collect_summary.json").read_text())["episodes_total"] == 2
+    with pytest.raises(ConfigError, match="steps=8"):  # resuming with other settings would skip seeds wrongly
+        collect(CollectConfig(scene="lift", episodes=2, steps=6, image_size=48, seed=10), str(out), progress=False)
     seeds = []
     for i in range(2):
         ep = read_episode(str(out), format="lerobot", episode=i)

@@ -3,6 +3,7 @@
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from _train_helpers import tiny_config
@@ -113,3 +114,17 @@ def test_encode_resumes_after_a_kill(tiny_data, tiny_cache, tmp_path, monkeypatc
     # a directory holding a cache for another config is not overwritten
     with pytest.raises(CheckpointError, match="another dtype"):
         encode_dataset(tiny_config(tiny_data, cache_dtype="float16"), out, device="cpu", progress=False)
+
+
+def test_encode_into_a_corrupt_manifest_is_a_clear_error(tiny_data, tmp_path):
+    out = tmp_path / "cache"
+    out.mkdir()
+    (out / "manifest.json").write_text('{"version": ')  # e.g. a disk filled up while someone edited it
+    with pytest.raises(CheckpointError, match="unreadable cache manifest"):
+        encode_dataset(tiny_config(tiny_data), out, device="cpu", progress=False)
+    (out / "manifest.json").write_text("[1, 2]")
+    with pytest.raises(CheckpointError, match="not a feature-cache manifest"):
+        encode_dataset(tiny_config(tiny_data), out, device="cpu", progress=False)
+    np.savez(out / "index.npz", episode_ids=np.array(["a"]), ep_offsets=np.array([0, 1]), rows=np.array([0]))
+    with pytest.raises(CheckpointError, match="not a feature-cache manifest"):
+        FeatureCache(out)

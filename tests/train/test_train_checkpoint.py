@@ -10,7 +10,7 @@ from duetwm.config import load_config
 from duetwm.errors import CheckpointError
 from duetwm.models import build_world_model
 from duetwm.train import checkpoint as ckpt_mod
-from duetwm.train.checkpoint import (capture_rng, latest_checkpoint, list_checkpoints, read_checkpoint,
+from duetwm.train.checkpoint import (capture_rng, latest_checkpoint, list_checkpoints, load_world_model, read_checkpoint,
                                      restore_rng, save_checkpoint, trainable_state_dict)
 
 CFG = {"model": {"variant": "duet", "depth": 1, "width": 16, "heads": 2, "xattn_depth": 1, "xattn_heads": 2,
@@ -68,6 +68,10 @@ def test_corrupt_weights_are_reported(tmp_path):
     (path / "model.safetensors").write_bytes(b"\x00" * 10)
     with pytest.raises(CheckpointError, match="model.safetensors"):
         read_checkpoint(path)
+    path = _save(tmp_path, 2, m, cfg)
+    (path / "meta.json").write_text('{"step": 2}')  # a hand-edited or foreign meta.json: no raw KeyError
+    with pytest.raises(CheckpointError, match="meta.json must be an object with keys"):
+        load_world_model(path, with_encoder=False)
     (tmp_path / "empty_run").mkdir()
     with pytest.raises(CheckpointError, match="no complete checkpoint"):
         read_checkpoint(tmp_path / "empty_run")

@@ -36,3 +36,7 @@ def test_bad_input_exits_with_a_clear_error(tiny_data, tmp_path, capsys):
     assert "not a feature cache" in capsys.readouterr().err
     assert main(["train", "--config", str(path), "--device", "cuda:0", "--out", str(tmp_path / "r")]) == 2
     assert "CUDA is not available" in capsys.readouterr().err
+    for n in ("0", "-1"):  # used to "train" zero steps and report success
+        assert main(["train", "--config", str(path), "--max-steps", n, "--out", str(tmp_path / "r0"), "--device", "cpu"]) == 2
+        assert "must be >= 1" in capsys.readouterr().err
+    assert not (tmp_path / "r0").exists()

@@ -136,3 +136,16 @@ def test_resume_refuses_another_model(tiny_data, tiny_cache, tmp_path):
     train(cfg, tmp_path, cache_dir=tiny_cache, device="cpu", max_steps=1, progress=False)
     with pytest.raises(CheckpointError, match=r"model config changed: model.width \(checkpoint 16, config 32\)"):
         train(_with_model(cfg, width=32), tmp_path, cache_dir=tiny_cache, device="cpu", resume=True, progress=False)
+
+
+def test_grad_accum_reaches_the_same_global_batch(tiny_data, tiny_cache, tmp_path):
+    """2 micro-batches of 2 clips per step train like 1 batch of 4 (same clips, same update)."""
+    base = dict(steps=3, warmup_steps=1, anneal_steps=1, val_clips=0, log_every=3, ckpt_every=3)
+    one = train(tiny_config(tiny_data, **base), tmp_path / "one", cache_dir=tiny_cache, device="cpu", progress=False)
+    two = train(tiny_config(tiny_data, grad_accum=2, **base), tmp_path / "two", cache_dir=tiny_cache, device="cpu",
+                progress=False)
+    assert one["micro_batch"] == 4 and two["micro_batch"] == 2
+    assert two["train"]["loss/total"] == pytest.approx(one["train"]["loss/total"], rel=1e-5)
+    a, b = _weights(tmp_path / "one"), _weights(tmp_path / "two")
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-6)

@@ -11,6 +11,8 @@ encoders with different widths and grids are on comparable scales:
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -93,6 +95,18 @@ def aggregate_curves(curves: list[np.ndarray]) -> dict[str, np.ndarray]:
     mean = np.nanmean(stack, axis=0)
     std = np.sqrt(np.nanmean((stack - mean) ** 2, axis=0))  # population std; 0 for a single episode
     return {"mean": mean, "std": std, "n": n}
+
+
+def ensure_out_dir(path) -> Path:
+    """Create the output directory ``path``; a clear :class:`DataError` if it is a file or cannot be made."""
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise DataError(f"--out {str(out)!r} exists and is not a directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise DataError(f"cannot create output directory {str(out)!r}: {e}") from None
+    return out
 
 
 def sample_rows(length: int, rate: float, fps: float | None) -> np.ndarray:

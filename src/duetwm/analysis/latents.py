@@ -23,8 +23,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from duetwm.analysis.core import (aggregate_curves, consecutive_l1, layer_norm_features, one_step_predictions,
-                                  prediction_l1)
+from duetwm.analysis.core import (aggregate_curves, consecutive_l1, ensure_out_dir, layer_norm_features,
+                                  one_step_predictions, prediction_l1)
 from duetwm.analysis.episodes import VIEWS, AnalysisEpisode, to_encoder_batch
 from duetwm.analysis.sources import FeatureCache, FeatureSource
 
@@ -191,8 +191,7 @@ def run_latents(episodes: list[AnalysisEpisode], encoders: list[FeatureSource], 
                 out_dir: str | Path, normalize: bool = True, context: int = 1, device: str = "cpu",
                 progress: bool = True) -> dict:
     """Compute the curves and write ``latents.{json,csv,png,pdf}`` and ``latents_episodes.csv`` to ``out_dir``."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = ensure_out_dir(out_dir)
     result = latent_curves(episodes, encoders, predictors, normalize=normalize, context=context, device=device,
                            progress=progress)
     _write_text_atomic(out / "latents.json", json.dumps(result, indent=1))

@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from duetwm.analysis.core import check_patch, layer_norm_features, one_step_predictions, patch_maps, pixel_to_patch
+from duetwm.analysis.core import (check_patch, ensure_out_dir, layer_norm_features, one_step_predictions, patch_maps,
+                                  pixel_to_patch)
 from duetwm.analysis.episodes import AnalysisEpisode, check_view, resize_frames, to_encoder_batch
 from duetwm.analysis.sources import FeatureSource
 from duetwm.errors import DataError
@@ -134,8 +135,7 @@ def run_patches(ep: AnalysisEpisode, t: int, view: str, sources: list[FeatureSou
     """Compute the maps and write ``patches.{png,pdf,npz,json}`` to ``out_dir``; returns the JSON summary."""
     if not sources:
         raise DataError("no encoder or checkpoint to analyse")
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = ensure_out_dir(out_dir)
     results = patch_analysis(ep, t, view, sources, patch=patch, pixel=pixel, normalize=normalize,
                              context=context, device=device)
     arrays = {}

@@ -29,7 +29,7 @@ train:
   batch_size: 16
   lr: 1.0e-3
   warmup_start_lr: 1.0e-4
-  warmup_steps: 25      # 3.75% of the steps, as the paper's 4.5k of 120k
+  warmup_steps: 25      # about 4% of the steps (the paper: 4.5k of 120k = 3.75%)
   anneal_steps: 150     # the last 25%, as the paper's 30k of 120k
   val_every: 100
   log_every: 10

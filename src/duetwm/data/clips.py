@@ -61,6 +61,8 @@ def sample_clip(
 ) -> dict[str, Any]:
     """One clip of ``ep``: side/wrist ``uint8 [T, H, W, 3]`` (native resolution, or squashed to ``size``),
     states ``float64 [T, 7]``, actions ``float64 [T-1, 7]``, rows ``int64 [T]``."""
+    if int(frames) < 2 or not float(fps) > 0:
+        raise DataError(f"{ep.meta.get('path')}: a clip needs frames >= 2 and fps > 0, got frames={frames}, fps={fps}")
     stride = clip_stride(ep.rate, fps)
     rows = clip_rows(start, frames, stride)
     if start < 0 or rows[-1] >= ep.length:

@@ -52,9 +52,12 @@ def _droid_metadata(folder: Path) -> tuple[dict[str, Any], Path]:
     if not files:
         raise DataError(f"{folder}: no metadata_*.json in the trajectory folder")
     try:
-        return json.loads(files[0].read_text()), files[0]
+        meta = json.loads(files[0].read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise DataError(f"{files[0]}: corrupt JSON ({e})") from None
+    if not isinstance(meta, dict):
+        raise DataError(f"{files[0]}: metadata must be a JSON object, got {type(meta).__name__}")
+    return meta, files[0]
 
 
 def _droid_video(folder: Path, meta: dict, cam: str, serial: str) -> Path:

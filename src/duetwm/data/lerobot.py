@@ -156,8 +156,13 @@ class LeRobotWriter:
 
     # -- resuming -------------------------------------------------------------------------------
     def _resume(self) -> None:
-        info = json.loads((self.root / "meta" / "info.json").read_text())
         where = self.root / "meta" / "info.json"
+        try:
+            info = json.loads(where.read_text())
+        except (OSError, ValueError) as e:  # ValueError: JSONDecodeError, bad UTF-8
+            raise DataError(f"{where}: cannot append, unreadable info.json ({e})") from None
+        if not isinstance(info, dict) or "fps" not in info:
+            raise DataError(f"{where}: cannot append, info.json is not a LeRobot info object with 'fps'")
         if info.get("codebase_version") != CODEBASE_VERSION:
             raise DataError(f"{where}: codebase_version {info.get('codebase_version')!r}, can only append to v3.0")
         if abs(float(info["fps"]) - self.fps) > 1e-9:

@@ -22,9 +22,22 @@ def _check_name(cfg: EncoderConfig) -> None:
                           f"(known: {list(ENCODER_NAMES)})")
 
 
+def _check_device(device: str | torch.device) -> torch.device:
+    """``device`` as a ``torch.device``; a :class:`ConfigError` if it is malformed or not available here."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as e:
+        raise ConfigError(f"device {device!r} is not a valid torch device ({e})") from None
+    if dev.type == "cuda" and (not torch.cuda.is_available() or (dev.index or 0) >= torch.cuda.device_count()):
+        raise ConfigError(f"device {device!r} is not available on this machine "
+                          f"({torch.cuda.device_count()} CUDA device(s)); use --device cpu")
+    return dev
+
+
 def build_encoder(cfg: EncoderConfig, device: str | torch.device = "cpu") -> FrozenEncoder:
     """Load the frozen encoder described by ``cfg`` onto ``device`` (eval mode, no gradients)."""
     _check_name(cfg)
+    device = _check_device(device)
     if cfg.name == "efficientnet-lite0":
         from duetwm.encoders.efficientnet import EfficientNetLite0Encoder
         return EfficientNetLite0Encoder(cfg, device)

@@ -151,11 +151,12 @@ class _HFEncoder(FrozenEncoder):
         config = load_config(cfg)
         _, model_cls = _classes(cfg.name)
         self.source, self.local = resolve_path(cfg)
+        from safetensors import SafetensorError
         try:
             model = model_cls.from_pretrained(self.source, config=config, dtype=self.dtype)
-        except OSError as e:
+        except (OSError, SafetensorError, RuntimeError, ValueError) as e:  # missing, corrupt or mismatched weights
             hint = (" — the DINOv3 checkpoints are gated: accept the licence on huggingface.co and run "
-                    "`huggingface-cli login`" if cfg.name == "dinov3" else "")
+                    "`huggingface-cli login`" if cfg.name == "dinov3" and not self.local else "")
             raise CheckpointError(f"cannot load {cfg.name} weights from {self.source!r}: {e}{hint}") from None
         ps = config.patch_size if isinstance(config.patch_size, int) else config.patch_size[0]
         self.patch_size = ps

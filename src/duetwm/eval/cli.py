@@ -125,6 +125,8 @@ def _eval_main(args) -> int:
         raise ConfigError(f"--runs {args.runs}: must be >= 1")
     if args.workers < 1:
         raise ConfigError(f"--workers {args.workers}: must be >= 1")
+    if args.max_steps is not None and args.max_steps < 1:
+        raise ConfigError(f"--max-steps {args.max_steps}: must be >= 1")
     tasks = suite_tasks(args.suite)  # case names; runner.case_of parses them back
     if args.tasks:
         wanted = [t.strip() for t in args.tasks.split(",") if t.strip()]

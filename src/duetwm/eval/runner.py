@@ -143,6 +143,9 @@ def load_entry_model(entry: Entry):
             if len(m.views) != 1:
                 raise ConfigError(f"--checkpoint {'+'.join(entry.checkpoints)}: {c} is not a single-view model "
                                   f"(views {m.views}); '+' joins single-view runs into the independent baseline")
+            if m.views[0] in by_view:
+                raise ConfigError(f"--checkpoint {'+'.join(entry.checkpoints)}: two {m.views[0]!r} models; the "
+                                  f"independent baseline joins one side and one wrist run")
             by_view[m.views[0]] = m
         model = IndependentDualView(by_view)
     model.eval()
@@ -234,9 +237,10 @@ def evaluate(entries: list[Entry], tasks: list[str], runs: int, seed: int, out: 
     names = [t if isinstance(t, str) else t.name for t in tasks]
     jobs = build_jobs(entries, tasks, runs, seed, shard)
     todo = [j for j in jobs if not run_path(out, j["entry"], j["task"], j["run"]).is_file()]
-    write_json(out / "eval_config.json", {"entries": [_entry_dict(e) for e in entries], "tasks": names,
-                                          "runs": runs, "seed": seed, "shard": list(shard),
-                                          "max_steps": max_steps, "stop_on_success": stop_on_success})
+    config = {"entries": [_entry_dict(e) for e in entries], "tasks": names, "runs": runs, "seed": seed,
+              "shard": list(shard), "max_steps": max_steps, "stop_on_success": stop_on_success}
+    config["entries"] = _check_resume(out / "eval_config.json", json.loads(json.dumps(config)))
+    write_json(out / "eval_config.json", config)
     bar = tqdm(total=len(todo), desc="eval", disable=not progress)
     if workers <= 1 or len(todo) <= 1:
         for j in todo:
@@ -256,6 +260,33 @@ def evaluate(entries: list[Entry], tasks: list[str], runs: int, seed: int, out: 
                 bar.update(1)
     bar.close()
     return write_results(out, entries, names, runs, title=title)
+
+
+def _check_resume(path: Path, config: dict) -> list[dict]:
+    """Refuse to resume into ``path``'s results directory with settings that differ from its finished runs.
+
+    Skipped runs were produced with the saved settings, so mixing them with new ones would silently
+    aggregate different experiments. Returns the saved entries merged with the new ones.
+    """
+    if not path.is_file():
+        return config["entries"]
+    try:
+        old = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise DataError(f"{path} is not valid JSON ({e}); delete it or use a new --out") from None
+    for key in ("seed", "max_steps", "stop_on_success"):
+        if key in old and old[key] != config[key]:
+            raise ConfigError(f"{path.parent}: resuming with {key}={config[key]!r}, but its finished runs used "
+                              f"{key}={old[key]!r}; use a new --out or the same settings")
+    saved = {e["name"]: e for e in old.get("entries", [])}
+    for e in config["entries"]:
+        o = saved.get(e["name"])
+        for key in ("planner", "plan", "image_size"):
+            if o is not None and o.get(key) != e[key]:
+                raise ConfigError(f"{path.parent}: entry {e['name']!r} resumes with a different {key} than its "
+                                  f"finished runs; use a new --out, another --name, or the same settings")
+    saved.update({e["name"]: e for e in config["entries"]})
+    return list(saved.values())
 
 
 def _entry_dict(e: Entry) -> dict:

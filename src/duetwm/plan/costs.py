@@ -20,7 +20,7 @@ import contextlib
 
 import torch
 
-from duetwm.errors import ConfigError
+from duetwm.errors import ConfigError, DataError
 
 _EPS = 1e-12
 
@@ -82,6 +82,13 @@ class PlanningCost:
         self.z = {v: z[v] for v in self.views}
         self.goal = {v: goal[v].to(self.device) for v in self.views}
         self.state = torch.as_tensor(state, dtype=torch.float32).to(self.device)
+        if tuple(self.state.shape) != (7,):
+            raise DataError(f"planning state has shape {tuple(self.state.shape)}, expected (7,) "
+                            "[x, y, z, roll, pitch, yaw, gripper]")
+        for v in self.views:
+            if self.z[v].dim() != 2 or self.z[v].shape != self.goal[v].shape:
+                raise DataError(f"view {v!r}: current latents {tuple(self.z[v].shape)} and goal latents "
+                                f"{tuple(self.goal[v].shape)} must both be [P, D]")
         self.horizon = horizon
         self.chunk_size = chunk_size
         self.dtype = dtype

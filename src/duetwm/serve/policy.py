@@ -273,13 +273,12 @@ class Policy:
         if not sc.enabled:
             log.warning("safety filter DISABLED: actions go to the robot unchecked (simulation only)")
         else:
-            ma = np.asarray(plan_cfg.max_action, dtype=np.float64)
-            if (np.linalg.norm(ma[:3]) > sc.max_translation_per_step
-                    or np.linalg.norm(ma[3:6]) > sc.max_rotation_per_step):
-                log.warning("planner bounds plan.max_action=%s allow moves beyond the safety per-step limits "
-                            "(%.3f m, %.3f rad): such plans will be rejected; lower plan.max_action or raise "
-                            "the limits",
-                            list(plan_cfg.max_action), sc.max_translation_per_step, sc.max_rotation_per_step)
+            move, turn = max_step_of(plan_cfg.max_action)
+            if move > sc.max_translation_per_step or turn > sc.max_rotation_per_step:
+                log.warning("planner bounds plan.max_action=%s allow moves up to %.3f m / %.3f rad, beyond the "
+                            "safety per-step limits (%.3f m, %.3f rad): such plans will be rejected; lower "
+                            "plan.max_action or raise the limits", list(plan_cfg.max_action), move, turn,
+                            sc.max_translation_per_step, sc.max_rotation_per_step)
         self.default_goal = None if goal is None else self.encode_goal(goal)
 
     # -------------------------------------------------------------- encoding
@@ -336,6 +335,18 @@ class Policy:
             "views": list(self.views),
             "server": "duetwm",
         }
+
+
+def max_step_of(max_action) -> tuple[float, float]:
+    """Largest move (m) and turn (rad) one planning step clipped to ``+-max_action`` can make.
+
+    The turn of an Euler "xyz" action is the angle of the composed rotation, largest at a corner of
+    the box (0.543 rad for 0.3 rad per axis, more than the 0.520 rad norm of the Euler vector).
+    """
+    ma = np.abs(np.asarray(max_action, dtype=np.float64))
+    corners = np.array(list(itertools.product((-1.0, 1.0), repeat=3))) * ma[3:6]  # [8, 3]
+    turn = float(np.linalg.norm(G.matrix_to_axis_angle(G.euler_to_matrix(corners)), axis=-1).max())
+    return float(np.linalg.norm(ma[:3])), turn
 
 
 class PolicySession:

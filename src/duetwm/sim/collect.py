@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from duetwm import geometry as G
+from duetwm.errors import ConfigError
 
 SCENES = ("reach", "lift", "mixed")
 LAYOUT_CHOICES = ("breakfast", "L1", "L2", "L3", "L4", "L5")
@@ -242,12 +243,19 @@ def collect(cfg: CollectConfig, out: str, progress: bool = True) -> dict:
     from duetwm.sim.env import RECORD_HZ
 
     writer = LeRobotWriter(out, fps=RECORD_HZ, image_size=(cfg.image_size, cfg.image_size), robot_type="franka")
-    done = {int(e["seed"]) for e in writer.episode_extras() if "seed" in e}
+    extras = {int(e["seed"]): e for e in writer.episode_extras() if "seed" in e}
+    done = set(extras)
     seeds = [cfg.seed + i for i in range(cfg.episodes) if cfg.seed + i not in done]
     jobs = [(cfg.scene, s, cfg.steps, cfg.image_size) for s in seeds]
     written, failed = [], []
     bar = tqdm(total=cfg.episodes, initial=cfg.episodes - len(jobs), desc="collect", unit="ep", disable=not progress)
     try:
+        for s in range(cfg.seed, cfg.seed + cfg.episodes):  # a skipped episode must be the one asked for
+            e, kind = extras.get(s), scene_for_seed(cfg.scene, s)["kind"]
+            if e is not None and (e.get("steps", cfg.steps) != cfg.steps or e.get("kind", kind) != kind):
+                raise ConfigError(f"{out}: episode seed {s} was collected with steps={e.get('steps')}, "
+                                  f"kind={e.get('kind')!r}; resuming asks for steps={cfg.steps}, kind={kind!r} "
+                                  f"(use the same settings, another --seed range or a new --out)")
         if cfg.workers == 1 or len(jobs) <= 1:
             results = (generate_episode(*j) for j in jobs)
             pool = None

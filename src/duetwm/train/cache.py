@@ -88,6 +88,8 @@ class FeatureCache:
                 index = {k: z[k] for k in ("episode_ids", "ep_offsets", "rows")}
         except (OSError, ValueError, KeyError) as e:
             raise CheckpointError(f"{self.dir}: unreadable cache manifest or index: {e}") from None
+        if not isinstance(self.manifest, dict):
+            raise CheckpointError(f"{mpath}: not a feature-cache manifest (a JSON object); re-run duet encode")
         if self.manifest.get("version") != CACHE_VERSION:
             raise CheckpointError(f"{mpath}: cache version {self.manifest.get('version')!r}, this duetwm reads "
                                   f"version {CACHE_VERSION}")
@@ -207,7 +209,12 @@ def encode_dataset(cfg, out_dir: str | Path, *, sources=None, device: str | None
         }
         mpath = out / "manifest.json"
         if mpath.is_file():
-            old = json.loads(mpath.read_text())
+            try:
+                old = json.loads(mpath.read_text())
+            except (OSError, ValueError) as e:  # ValueError covers JSONDecodeError and bad UTF-8
+                raise CheckpointError(f"{mpath}: unreadable cache manifest ({e}); delete {out} or use another --out") from None
+            if not isinstance(old, dict):
+                raise CheckpointError(f"{mpath}: not a feature-cache manifest; delete {out} or use another --out")
             keys = ("version", "encoder", "dtype", "views", "index", "shard_frames")
             diff = [k for k in keys if old.get(k) != manifest[k]]
             if diff:

@@ -155,6 +155,9 @@ def read_checkpoint(path: str | Path, *, with_state: bool = True, device: str | 
         cfg_dict = yaml.safe_load((ckpt / "config.yaml").read_text())
     except (OSError, ValueError, yaml.YAMLError) as e:
         raise CheckpointError(f"{ckpt}: unreadable meta.json/config.yaml: {e}") from None
+    need = ("encoder_fingerprint", "enc_dim", "patch_grid")
+    if not isinstance(meta, dict) or any(k not in meta for k in need):
+        raise CheckpointError(f"{ckpt}/meta.json must be an object with keys {list(need)}")
     try:
         cfg = load_config(cfg_dict)
     except DuetError as e:

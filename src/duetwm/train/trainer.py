@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import random
 import resource
 import time
@@ -185,6 +186,8 @@ def train(cfg, out_dir: str | Path, *, sources=None, cache_dir: str | Path | Non
 
     if not isinstance(cfg, Config):
         raise TypeError(f"train() needs a duetwm.config.Config, got {type(cfg).__name__}")
+    if max_steps is not None and int(max_steps) < 1:
+        raise ConfigError(f"--max-steps / max_steps = {max_steps}: must be >= 1")
     if sources is not None:
         cfg = apply_sources(cfg, sources)
     env = dist.setup(device)
@@ -295,7 +298,8 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
     # --- logging --------------------------------------------------------------------------------------
     logger = RunLogger(run_dir, enabled=env.is_main)
     if env.is_main:
-        (run_dir / "config.yaml").write_text(cfg.to_yaml())
+        (run_dir / "config.yaml.tmp").write_text(cfg.to_yaml())
+        os.replace(run_dir / "config.yaml.tmp", run_dir / "config.yaml")
         if env.device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(env.device)
     describe = (f"{n_params / 1e6:.2f}M trainable parameters, {world} process(es), global batch "
@@ -417,7 +421,7 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
         "paper_config_flops": PAPER_TRAIN_FLOPS,
         "wall_s": wall, "clips_per_s": (step - start_step) * tcfg.batch_size / max(wall, 1e-9),
         "nonfinite_total": nonfinite_total, "train": last_train, "val": last_val,
-        "checkpoint": str(latest_checkpoint(run_dir)) if env.is_main else None,
+        "checkpoint": str(ckpt_path) if env.is_main and (ckpt_path := latest_checkpoint(run_dir)) else None,
         **peak_memory_gb(env.device), "encoder": enc_info,
     }
     if env.is_main:
