@@ -11,6 +11,7 @@ encoders with different widths and grids are on comparable scales:
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -165,3 +166,18 @@ def one_step_predictions(model, z: dict[str, torch.Tensor], states: torch.Tensor
                 for j, t in enumerate(chunk):
                     preds[v][t] = out[v][j, -1].float()
     return {v: torch.stack(preds[v]) for v in views}
+
+
+def save_figure(fig, out_base: Path) -> list[Path]:
+    """Write a matplotlib figure as ``out_base.png`` and ``out_base.pdf`` atomically, then close it."""
+    import matplotlib.pyplot as plt
+
+    paths = []
+    for ext in ("png", "pdf"):
+        path = Path(out_base).with_suffix(f".{ext}")
+        tmp = path.with_name(f"{path.stem}.tmp.{ext}")
+        fig.savefig(tmp, dpi=150)
+        os.replace(tmp, path)
+        paths.append(path)
+    plt.close(fig)
+    return paths

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from duetwm.analysis.core import (aggregate_curves, consecutive_l1, ensure_out_dir, layer_norm_features,
+from duetwm.analysis.core import (save_figure, aggregate_curves, consecutive_l1, ensure_out_dir, layer_norm_features,
                                   one_step_predictions, prediction_l1)
 from duetwm.analysis.episodes import VIEWS, AnalysisEpisode, to_encoder_batch
 from duetwm.analysis.sources import FeatureCache, FeatureSource
@@ -176,15 +176,7 @@ def plot_latents(result: dict, out_base: Path) -> list[Path]:
     spread = f"mean ± std over {n_ep} episodes" if n_ep > 1 else "1 episode"
     fig.suptitle(f"Latent change per action step ({spread})", fontsize=11)
     fig.tight_layout()
-    paths = []
-    for ext in ("png", "pdf"):
-        path = out_base.with_suffix(f".{ext}")
-        tmp = path.with_name(f"{path.stem}.tmp.{ext}")
-        fig.savefig(tmp, dpi=150)
-        os.replace(tmp, path)
-        paths.append(path)
-    plt.close(fig)
-    return paths
+    return save_figure(fig, out_base)
 
 
 def run_latents(episodes: list[AnalysisEpisode], encoders: list[FeatureSource], predictors: list[FeatureSource],

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from duetwm.analysis.core import (check_patch, ensure_out_dir, layer_norm_features, one_step_predictions, patch_maps,
+from duetwm.analysis.core import (save_figure, check_patch, ensure_out_dir, layer_norm_features, one_step_predictions, patch_maps,
                                   pixel_to_patch)
 from duetwm.analysis.episodes import AnalysisEpisode, check_view, resize_frames, to_encoder_batch
 from duetwm.analysis.sources import FeatureSource
@@ -118,15 +118,7 @@ def plot_patches(results: list[dict], ep_name: str, t: int, view: str, out_base:
         fig.colorbar(im, ax=list(axes[r, 2:]), fraction=0.02, pad=0.01, label="mean L1")
         axes[r, 0].set_ylabel(f"{res['label']}\n{h}x{w} patches", fontsize=8)
     fig.suptitle(f"Patch-wise L1 distances, {view} view, episode {ep_name}", fontsize=10)
-    paths = []
-    for ext in ("png", "pdf"):
-        path = out_base.with_suffix(f".{ext}")
-        tmp = path.with_name(f"{path.stem}.tmp.{ext}")
-        fig.savefig(tmp, dpi=150)
-        os.replace(tmp, path)
-        paths.append(path)
-    plt.close(fig)
-    return paths
+    return save_figure(fig, out_base)
 
 
 def run_patches(ep: AnalysisEpisode, t: int, view: str, sources: list[FeatureSource], out_dir: str | Path,
