@@ -5,7 +5,7 @@ Names are imported lazily, so ``from duetwm.data import LeRobotWriter`` (the sim
 and ``duetwm.data.config`` do not import torch; only ``ClipDataset`` and friends do.
 """
 
-import importlib
+from duetwm._lazy import lazy_exports
 
 _EXPORTS = {
     "ClipDataset": "clips", "clip_rows": "clips", "resize_frames": "clips", "sample_clip": "clips", "split_of": "clips",
@@ -18,7 +18,4 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name):
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(f"duetwm.data.{_EXPORTS[name]}"), name)
-    raise AttributeError(f"module 'duetwm.data' has no attribute {name!r}")
+__getattr__ = lazy_exports(__name__, _EXPORTS)

@@ -10,6 +10,7 @@ Torch-backed names are imported lazily, so ``duetwm.models.config`` (used by the
 does not import torch.
 """
 
+from duetwm._lazy import lazy_exports
 from duetwm.models.config import VARIANTS, VIEWS, ModelConfig
 
 _LAZY = {
@@ -26,9 +27,4 @@ _LAZY = {
 __all__ = ["VARIANTS", "VIEWS", "ModelConfig", *_LAZY]
 
 
-def __getattr__(name):
-    if name in _LAZY:
-        import importlib
-
-        return getattr(importlib.import_module(_LAZY[name]), name)
-    raise AttributeError(f"module 'duetwm.models' has no attribute {name!r}")
+__getattr__ = lazy_exports(__name__, _LAZY)

@@ -11,13 +11,12 @@ Cross-view attention works per frame: it mixes the two views of the same time st
 
 from __future__ import annotations
 
-import math
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from duetwm.models.predictor import LN_EPS, MLP
+from duetwm.models.predictor import LN_EPS, MLP, init_weights
 
 
 class CrossAttention(nn.Module):
@@ -69,15 +68,7 @@ class CrossView(nn.Module):
         self._init_weights()
 
     def _init_weights(self):
-        for m in self.modules():
-            if isinstance(m, nn.Linear):
-                nn.init.trunc_normal_(m.weight, std=0.02)
-                nn.init.zeros_(m.bias)
-        with torch.no_grad():
-            for stack in self.stacks.values():
-                for i, blk in enumerate(stack):
-                    blk.attn.proj.weight.div_(math.sqrt(2.0 * (i + 1)))
-                    blk.mlp.fc2.weight.div_(math.sqrt(2.0 * (i + 1)))
+        init_weights(self, self.stacks.values())
 
     def other(self, view: str) -> str:
         return self.views[1] if view == self.views[0] else self.views[0]

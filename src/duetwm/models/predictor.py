@@ -133,6 +133,23 @@ class Block(nn.Module):
         return x, kv
 
 
+def init_weights(module: nn.Module, stacks) -> None:
+    """Truncated-normal(0.02) linears, zero biases, unit LayerNorms; in each stack of blocks, block i's
+    residual projections (``attn.proj``, ``mlp.fc2``) are scaled by 1/sqrt(2 * (i + 1))."""
+    for m in module.modules():
+        if isinstance(m, nn.Linear):
+            nn.init.trunc_normal_(m.weight, std=0.02)
+            nn.init.zeros_(m.bias)
+        elif isinstance(m, nn.LayerNorm):
+            nn.init.ones_(m.weight)
+            nn.init.zeros_(m.bias)
+    with torch.no_grad():
+        for stack in stacks:
+            for i, blk in enumerate(stack):
+                blk.attn.proj.weight.div_(math.sqrt(2.0 * (i + 1)))
+                blk.mlp.fc2.weight.div_(math.sqrt(2.0 * (i + 1)))
+
+
 # ----------------------------------------------------------------------------------- the predictor
 
 
@@ -159,18 +176,7 @@ class ActionConditionedPredictor(nn.Module):
         self._init_weights()
 
     def _init_weights(self):
-        """Truncated-normal(0.02) linears, zero biases; residual projections scaled by 1/sqrt(2 * layer)."""
-        for m in self.modules():
-            if isinstance(m, nn.Linear):
-                nn.init.trunc_normal_(m.weight, std=0.02)
-                nn.init.zeros_(m.bias)
-            elif isinstance(m, nn.LayerNorm):
-                nn.init.ones_(m.weight)
-                nn.init.zeros_(m.bias)
-        with torch.no_grad():
-            for i, blk in enumerate(self.blocks):
-                blk.attn.proj.weight.div_(math.sqrt(2.0 * (i + 1)))
-                blk.mlp.fc2.weight.div_(math.sqrt(2.0 * (i + 1)))
+        init_weights(self, [self.blocks])
 
     def _rope(self, first_frame: int, frames: int, dtype: torch.dtype):
         """``cos, sin [frames * N, hd/2]`` for frames ``first_frame .. first_frame + frames - 1``."""

@@ -13,6 +13,7 @@ Torch-backed names are imported lazily, so the config loader (which imports ``du
 stays light.
 """
 
+from duetwm._lazy import lazy_exports
 from duetwm.plan.config import PLAN_PRESETS, PlanConfig, plan_preset
 
 _LAZY = {
@@ -33,9 +34,4 @@ _LAZY = {
 __all__ = ["PLAN_PRESETS", "PlanConfig", "plan_preset", *_LAZY]
 
 
-def __getattr__(name):
-    if name in _LAZY:
-        import importlib
-
-        return getattr(importlib.import_module(_LAZY[name]), name)
-    raise AttributeError(f"module 'duetwm.plan' has no attribute {name!r}")
+__getattr__ = lazy_exports(__name__, _LAZY)

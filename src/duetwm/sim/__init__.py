@@ -4,7 +4,7 @@ scripted data collection, and the Panda kinematics the server's safety filter us
 Names are imported lazily so that ``import duetwm.sim`` does not import robosuite (about 2 s).
 """
 
-import importlib
+from duetwm._lazy import lazy_exports
 
 _EXPORTS = {
     "DuetEnv": "env", "make_env": "env", "VIEWS": "env", "ACTION_LIMITS": "env", "RECORD_HZ": "env",
@@ -21,7 +21,4 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name):
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(f"duetwm.sim.{_EXPORTS[name]}"), name)
-    raise AttributeError(f"module 'duetwm.sim' has no attribute {name!r}")
+__getattr__ = lazy_exports(__name__, _EXPORTS)

@@ -7,6 +7,8 @@ Public API (imported lazily, so ``import duetwm.train`` and its config stay ligh
     load_world_model(run_dir_or_checkpoint, device="cpu", with_encoder=True) -> (model, cfg)
 """
 
+from duetwm._lazy import lazy_exports
+
 _LAZY = {
     "train": "duetwm.train.trainer",
     "NonFiniteLossError": "duetwm.train.trainer",
@@ -20,9 +22,4 @@ _LAZY = {
 __all__ = list(_LAZY)
 
 
-def __getattr__(name):
-    if name in _LAZY:
-        import importlib
-
-        return getattr(importlib.import_module(_LAZY[name]), name)
-    raise AttributeError(f"module 'duetwm.train' has no attribute {name!r}")
+__getattr__ = lazy_exports(__name__, _LAZY)
