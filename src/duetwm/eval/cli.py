@@ -1,4 +1,5 @@
-"""``duet eval`` (planners on task suites -> paper-style tables) and ``duet demo`` (the CPU end-to-end run)."""
+"""``duet eval`` (planners on task suites -> paper-style tables), ``duet study`` (the paper's comparison) and
+``duet demo`` (its ``demo`` preset, the CPU end-to-end run)."""
 
 from __future__ import annotations
 
@@ -19,8 +20,10 @@ def add_parser(subparsers) -> None:
                    help="run directory or checkpoint of a world model (repeatable); join two single-view runs "
                         "with '+' for the independent dual-view baseline (SIDE_RUN+WRIST_RUN)")
     p.add_argument("--name", action="append", default=[], help="row name for each --checkpoint, in order")
-    p.add_argument("--planner", action="append", default=[], choices=("cem", "oracle", "random", "zero"),
-                   help="cem plans with each checkpoint; oracle/random/zero are model-free baselines "
+    p.add_argument("--planner", action="append", default=[], choices=("cem", "cem-sim", "oracle", "random", "zero"),
+                   help="cem plans with each checkpoint; cem-sim plans with the simulator as a perfect predictor "
+                        "(the first checkpoint's encoder, or EfficientNet-Lite0 at --image-size); "
+                        "oracle/random/zero are model-free baselines "
                         "(repeatable; default: cem if checkpoints are given)")
     p.add_argument("--suite", required=True, choices=SUITES)
     p.add_argument("--tasks", default=None, help="comma-separated subset of the suite's tasks")
@@ -43,18 +46,36 @@ def add_parser(subparsers) -> None:
     p.add_argument("--json", action="store_true", help="print results.json's entries to stdout")
     p.set_defaults(func=_eval_main)
 
+    st = subparsers.add_parser(
+        "study", help="the paper's comparison as one resumable job: collect, encode, train, evaluate, tables",
+        description="Collect goal-free data, cache features, train every entry of the preset (DUET, no "
+                    "cross-attention, single side, single wrist; the independent dual-view baseline joins the "
+                    "two single-view runs), evaluate them with cem-sim, random, zero and oracle on every suite "
+                    "with shared per-run seeds, and write study.md / study.json (SR with 95%% Wilson intervals, "
+                    "FPE/FAE, paired per-seed tests). Every stage resumes.")
+    st.add_argument("--preset", required=True, help="demo, cpu or paper (duetwm.eval.study.PRESETS)")
+    _study_args(st, default_out=None)
+    st.add_argument("--shard", default=None, help="i/n: evaluate only every n-th job starting at i (job arrays)")
+    st.set_defaults(func=_study_main)
+
     d = subparsers.add_parser(
-        "demo", help="end-to-end CPU demo: collect, encode, train DUET + wrist baseline, evaluate",
-        description="On a fresh machine without a GPU: collect a small simulated dataset, cache features, train "
-                    "a small DUET model and a single-view wrist baseline, evaluate them with random and zero "
-                    "baselines on the reach suite (and a short angled-reach run). Stages resume.")
-    d.add_argument("--out", default="runs/demo", help="demo directory (default runs/demo)")
-    d.add_argument("--quick", action="store_true", help="smoke test (< 5 min): fewer episodes, steps and tasks")
-    d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--workers", type=int, default=1, help="parallel evaluation processes")
-    d.add_argument("--json", action="store_true", help="print the final table as JSON")
-    d.add_argument("--force", action="store_true", help="redo every stage even if its outputs exist")
-    d.set_defaults(func=_demo_main)
+        "demo", help="end-to-end CPU demo: the `demo` study preset (collect, encode, train DUET + wrist, evaluate)",
+        description="On a fresh machine without a GPU: `duet study --preset demo`. Collect goal-free simulated "
+                    "data, cache features, train a small DUET model and a single-view wrist baseline, evaluate "
+                    "them with random and zero baselines on the reach suite and a short angled-reach run. "
+                    "Stages resume.")
+    _study_args(d, default_out="runs/demo")
+    d.set_defaults(func=_demo_main, preset="demo", shard=None)
+
+
+def _study_args(p, default_out: str | None) -> None:
+    p.add_argument("--out", required=default_out is None, default=default_out,
+                   help="study directory" + (f" (default {default_out})" if default_out else ""))
+    p.add_argument("--quick", action="store_true", help="smoke test of the same stages (minutes)")
+    p.add_argument("--seed", type=int, default=0, help="moves every evaluation seed (seed + 1000 t + r)")
+    p.add_argument("--workers", type=int, default=1, help="parallel processes for collection and evaluation")
+    p.add_argument("--json", action="store_true", help="print only the final tables as one JSON object")
+    p.add_argument("--force", action="store_true", help="delete --out and redo every stage")
 
 
 def _plan_config(args, base):
@@ -82,6 +103,7 @@ def _plan_config(args, base):
 def build_entries(args) -> list:
     """Entries from ``--checkpoint`` / ``--name`` / ``--planner``."""
     import re
+    from dataclasses import replace
 
     from duetwm.errors import ConfigError
     from duetwm.eval.runner import Entry
@@ -89,7 +111,7 @@ def build_entries(args) -> list:
 
     planners = list(dict.fromkeys(args.planner or (["cem"] if args.checkpoint else [])))
     if not planners:
-        raise ConfigError("duet eval needs --checkpoint RUN (planner cem) or --planner oracle|random|zero")
+        raise ConfigError("duet eval needs --checkpoint RUN (planner cem) or --planner cem-sim|oracle|random|zero")
     if "cem" in planners and not args.checkpoint:
         raise ConfigError("--planner cem needs at least one --checkpoint")
     if args.checkpoint and "cem" not in planners:
@@ -97,7 +119,7 @@ def build_entries(args) -> list:
     if args.name and len(args.name) != len(args.checkpoint):
         raise ConfigError(f"--name given {len(args.name)} times for {len(args.checkpoint)} --checkpoint(s)")
     entries = []
-    first_plan = None
+    first_plan, first_encoder = None, None
     if "cem" in planners:
         for i, spec in enumerate(args.checkpoint):
             paths = spec.split("+")
@@ -108,12 +130,21 @@ def build_entries(args) -> list:
             name = re.sub(r"[^A-Za-z0-9_.+-]", "_", name)
             plan = _plan_config(args, cfgs[0].plan)
             first_plan = first_plan or plan
+            first_encoder = first_encoder or cfgs[0].encoder
             entries.append(Entry(name=name, planner="cem", checkpoints=paths, plan=plan, views=views,
                                  image_size=cfgs[0].encoder.image_size))
     for b in planners:
-        if b != "cem":
-            entries.append(Entry(name=b, planner=b, plan=first_plan or _plan_config(args, None), views=[],
-                                 image_size=args.image_size or (entries[0].image_size if entries else None)))
+        if b == "cem":
+            continue
+        size = args.image_size or (entries[0].image_size if entries else None)
+        encoder = None
+        if b == "cem-sim":
+            from duetwm.encoders import EncoderConfig
+
+            size = size or 128
+            encoder = replace(first_encoder, image_size=size) if first_encoder else EncoderConfig(image_size=size)
+        entries.append(Entry(name=b, planner=b, plan=first_plan or _plan_config(args, None),
+                             views=["side", "wrist"] if b == "cem-sim" else [], image_size=size, encoder=encoder))
     return entries
 
 
@@ -147,8 +178,13 @@ def _eval_main(args) -> int:
     return 0
 
 
-def _demo_main(args) -> int:
-    from duetwm.eval.demo import run_demo
+def _study_main(args) -> int:
+    from duetwm.eval.runner import parse_shard
+    from duetwm.eval.study import run_study
 
-    return run_demo(out=args.out, quick=args.quick, seed=args.seed, workers=args.workers, as_json=args.json,
-                    force=args.force)
+    run_study(args.preset, args.out, seed=args.seed, workers=args.workers, shard=parse_shard(args.shard),
+              smoke=args.quick, force=args.force, as_json=args.json)
+    return 0
+
+
+_demo_main = _study_main

@@ -20,27 +20,33 @@ import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from duetwm.encoders.config import EncoderConfig
 from duetwm.errors import ConfigError, DataError
 from duetwm.eval import tables
 from duetwm.plan.config import PlanConfig
 from duetwm.plan.mpc import write_json
 
 BASELINES = ("oracle", "random", "zero")
+PLANNERS = ("cem", "cem-sim") + BASELINES  # cem: a learned world model; cem-sim: the simulator as one
 ENV_CACHE_SIZE = 4  # environments kept per process
 SEED_STRIDE = 1000
 
 
 @dataclass
 class Entry:
-    """One row of the results: ``planner`` ``cem``/``mppi`` with ``checkpoints``, or a baseline with none.
+    """One row of the results: ``planner`` ``cem`` with ``checkpoints``, ``cem-sim``, or a baseline.
 
     Attributes:
         name: row name (file-system safe).
-        planner: ``cem`` (uses ``plan.optimizer``), ``oracle``, ``random`` or ``zero``.
+        planner: ``cem`` (a learned model; uses ``plan.optimizer``), ``cem-sim`` (the same planner and
+            cost with the simulator as a perfect predictor, :mod:`duetwm.eval.sim_model`), ``oracle``,
+            ``random`` or ``zero``.
         checkpoints: run directories; two joined entries form the independent dual-view baseline.
         plan: planner settings (random uses its ``init_std`` / ``max_action``).
         views: the views the entry plans with (for the table's check marks).
         image_size: render size the entry's encoder wants (``None``: the environment's default).
+        encoder: the frozen encoder of a ``cem-sim`` entry (``None`` for the others, whose encoder is
+            the checkpoint's).
     """
 
     name: str
@@ -49,6 +55,13 @@ class Entry:
     plan: PlanConfig = field(default_factory=PlanConfig)
     views: list[str] = field(default_factory=list)
     image_size: int | None = None
+    encoder: EncoderConfig | None = None
+
+    def __post_init__(self):
+        if self.planner not in PLANNERS:
+            raise ConfigError(f"entry {self.name!r}: planner {self.planner!r} must be one of {list(PLANNERS)}")
+        if self.planner == "cem-sim" and self.encoder is None:
+            raise ConfigError(f"entry {self.name!r}: a cem-sim entry needs an encoder config")
 
 
 def parse_shard(text: str | None) -> tuple[int, int]:
@@ -187,7 +200,23 @@ def make_policy(entry: Entry, seed: int, env):
         return mpc.RandomPolicy(entry.plan, seed=seed)
     if entry.planner == "oracle":
         return mpc.CallablePolicy(oracle_fn(env), name="oracle")
+    if entry.planner == "cem-sim":
+        from duetwm.eval.sim_model import SimulatorWorldModel
+
+        policy = mpc.PlannerPolicy(SimulatorWorldModel(env, load_entry_encoder(entry)), entry.plan, seed=seed)
+        policy.name = "cem-sim"
+        return policy
     return mpc.PlannerPolicy(load_entry_model(entry), entry.plan, seed=seed)
+
+
+def load_entry_encoder(entry: Entry):
+    """The frozen encoder of a ``cem-sim`` entry (cached per process)."""
+    key = ("encoder", entry.name)
+    if key not in _MODELS:
+        from duetwm.encoders import build_encoder
+
+        _MODELS[key] = build_encoder(entry.encoder, device="cpu")
+    return _MODELS[key]
 
 
 def oracle_fn(env):
@@ -205,7 +234,7 @@ def run_job(entry: Entry, job: dict, out: Path, video: bool = False, max_steps: 
     from duetwm.plan.mpc import run_episode
 
     torch.set_num_threads(max(1, torch.get_num_threads()))
-    env = get_env(job["case"], entry.image_size, render=entry.planner == "cem" or video)
+    env = get_env(job["case"], entry.image_size, render=entry.planner in ("cem", "cem-sim") or video)
     policy = make_policy(entry, job["seed"], env)
     path = run_path(out, entry.name, job["task"], job["run"])
     vid = path.with_suffix(".mp4") if video and job["run"] == 0 else None
@@ -292,6 +321,8 @@ def _check_resume(path: Path, config: dict) -> list[dict]:
 def _entry_dict(e: Entry) -> dict:
     d = asdict(e)
     d["plan"] = asdict(e.plan)
+    if e.encoder is None:
+        d.pop("encoder")  # entries without one keep the settings key set of earlier runs
     return d
 
 

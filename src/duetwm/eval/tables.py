@@ -22,24 +22,35 @@ CHECK, DASH = "✓", "--"
 
 
 def summarize(records: list[dict]) -> dict:
-    """Metrics of a list of per-run records (``success``, ``final_position_error`` m, ``final_orientation_error`` deg)."""
+    """Metrics of a list of per-run records (``success``, ``final_position_error`` m, ``final_orientation_error`` deg).
+
+    ``sr_lo``/``sr_hi`` are the 95% Wilson interval of SR. A run the simulator reported unstable
+    (``unstable_step`` set) counts as a failure in SR, is left out of FPE and FAE (its final pose is
+    the physics' blow-up, not the planner's), and is counted in ``unstable``.
+    """
+    from duetwm.eval.stats import wilson_interval
+
     n = len(records)
     if n == 0:
-        return {"runs": 0, "sr": math.nan, "fpe_mean": math.nan, "fpe_std": math.nan,
-                "fae_mean": math.nan, "fae_std": math.nan, "stage_sr": {}}
+        return {"runs": 0, "sr": math.nan, "sr_lo": math.nan, "sr_hi": math.nan, "fpe_mean": math.nan,
+                "fpe_std": math.nan, "fae_mean": math.nan, "fae_std": math.nan, "stage_sr": {}, "unstable": 0}
     succ = np.array([bool(r["success"]) for r in records], dtype=np.float64)
-    fpe = np.array([r["final_position_error"] for r in records], dtype=np.float64) * 100.0  # cm
-    fae = np.array([r["final_orientation_error"] for r in records], dtype=np.float64)
+    stable = [r for r in records if r.get("unstable_step") is None]
+    fpe = np.array([r["final_position_error"] for r in stable], dtype=np.float64) * 100.0  # cm
+    fae = np.array([r["final_orientation_error"] for r in stable], dtype=np.float64)
     stages: dict[str, list[float]] = {}
     for r in records:
         for name, ok in (r.get("stages") or {}).items():
-            stages.setdefault(name, []).append(float(bool(ok)))
+            stages.setdefault(name, []).append(float(bool(ok) and r.get("unstable_step") is None))
+    lo, hi = wilson_interval(int(succ.sum()), n)
+    nan = math.nan
     return {
         "runs": n,
-        "sr": 100.0 * float(succ.mean()),
-        "fpe_mean": float(fpe.mean()), "fpe_std": float(fpe.std()),
-        "fae_mean": float(fae.mean()), "fae_std": float(fae.std()),
+        "sr": 100.0 * float(succ.mean()), "sr_lo": lo, "sr_hi": hi,
+        "fpe_mean": float(fpe.mean()) if len(fpe) else nan, "fpe_std": float(fpe.std()) if len(fpe) else nan,
+        "fae_mean": float(fae.mean()) if len(fae) else nan, "fae_std": float(fae.std()) if len(fae) else nan,
         "stage_sr": {k: 100.0 * float(np.mean(v)) for k, v in stages.items()},
+        "unstable": n - len(stable),
     }
 
 
@@ -56,6 +67,8 @@ def aggregate(records_by_entry: dict[str, list[dict]], entries_meta: dict[str, d
             "kind": entries_meta.get(entry, {}).get("kind", ""),
             "overall": summarize(recs),
             "tasks": {t: summarize(rs) for t, rs in sorted(tasks.items())},
+            "unstable_runs": [f"{r['task']} run {r.get('run')} (step {r['unstable_step']})" for r in recs
+                              if r.get("unstable_step") is not None],
         }
     return {"entries": out}
 
@@ -68,6 +81,13 @@ def _sr(v: float) -> str:
     return "n/a" if math.isnan(v) else f"{v:.1f}%"
 
 
+def _sr_ci(m: dict) -> str:
+    """SR with its 95% Wilson interval, e.g. ``70.0% [39.7, 89.2]``."""
+    if math.isnan(m["sr"]):
+        return "n/a"
+    return f"{m['sr']:.1f}% [{m.get('sr_lo', math.nan):.0f}, {m.get('sr_hi', math.nan):.0f}]"
+
+
 def markdown_tables(results: dict, title: str = "") -> str:
     """The aggregate table (paper layout) followed by one per-task breakdown table per entry."""
     entries = results["entries"]
@@ -75,16 +95,22 @@ def markdown_tables(results: dict, title: str = "") -> str:
     lines = []
     if title:
         lines += [f"## {title}", ""]
-    head = ["Side", "Wrist", "Predictor", "Runs", "SR (%) ↑", "FPE (cm) ↓", "FAE (°) ↓"]
+    head = ["Side", "Wrist", "Predictor", "Runs", "SR (%) [95% CI] ↑", "FPE (cm) ↓", "FAE (°) ↓", "Unstable"]
     head += [f"{s} SR (%) ↑" for s in stage_names]
     lines += ["| " + " | ".join(head) + " |", "|" + "|".join([":-:", ":-:", ":--"] + [":-:"] * (len(head) - 3)) + "|"]
+    unstable_runs = []
     for name, e in entries.items():
         m = e["overall"]
         views = e.get("views", [])
         row = [CHECK if "side" in views else DASH, CHECK if "wrist" in views else DASH, name, str(m["runs"]),
-               _sr(m["sr"]), _pm(m["fpe_mean"], m["fpe_std"]), _pm(m["fae_mean"], m["fae_std"])]
+               _sr_ci(m), _pm(m["fpe_mean"], m["fpe_std"]), _pm(m["fae_mean"], m["fae_std"]),
+               str(m.get("unstable", 0))]
         row += [_sr(m["stage_sr"].get(s, math.nan)) for s in stage_names]
         lines.append("| " + " | ".join(row) + " |")
+        unstable_runs += [f"{name}: {r}" for r in e.get("unstable_runs", [])]
+    lines.append("")
+    lines.append("SR counts a run the simulator reported unstable as a failure; FPE and FAE leave such runs out. "
+                 + ("Unstable runs: " + "; ".join(unstable_runs) + "." if unstable_runs else "No run was unstable."))
     lines.append("")
     for name, e in entries.items():
         lines += [f"### {name}: per task", "", "| Task | Runs | SR (%) | FPE (cm) | FAE (°) |", "|:--|:-:|:-:|:-:|:-:|"]

@@ -37,6 +37,14 @@ class ModelConfig:
         normalize_targets: layer-normalise encoder features (no affine; inputs and targets) as
             V-JEPA 2 does, so the L1 loss and planning costs are on a per-patch unit scale.
         action_dim / state_dim: 7 (xyz, roll-pitch-yaw, gripper).
+        action_scale: per-dimension divisor applied to the actions before the action token's linear
+            map (``None``: raw actions, as V-JEPA 2-AC). Raw end-effector deltas of a few centimetres
+            barely move a briefly trained head; the CPU presets divide by the simulator's per-step
+            limits (6 cm, 0.3 rad, 1) so every input lies in [-1, 1].
+        state_encoding: ``raw`` (the 7-D state as is, V-JEPA 2-AC's input, needed for its official
+            weights) or ``sincos`` (xyz, sin and cos of roll-pitch-yaw, gripper: 10 inputs). A gripper
+            pointing down has roll near +-pi, where the raw Euler angle jumps by 2 pi between nearly equal
+            poses; ``sincos`` is continuous there.
     """
 
     variant: Literal["duet", "single", "noxattn", "independent"] = "duet"
@@ -54,6 +62,8 @@ class ModelConfig:
     normalize_targets: bool = True
     action_dim: int = 7
     state_dim: int = 7
+    action_scale: tuple[float, ...] | None = None
+    state_encoding: Literal["raw", "sincos"] = "raw"
 
     def __post_init__(self):
         check(self.variant in VARIANTS, "model.variant", self.variant, f"must be one of {list(VARIANTS)}")
@@ -85,6 +95,22 @@ class ModelConfig:
         check(self.max_frames >= 2, "model.max_frames", self.max_frames, "must be >= 2")
         check(self.action_dim >= 1, "model.action_dim", self.action_dim, "must be >= 1")
         check(self.state_dim >= 1, "model.state_dim", self.state_dim, "must be >= 1")
+        if self.action_scale is not None:
+            check(isinstance(self.action_scale, (list, tuple)), "model.action_scale", self.action_scale,
+                  f"must be a list of {self.action_dim} positive numbers or null")
+            self.action_scale = tuple(float(v) for v in self.action_scale)
+            check(len(self.action_scale) == self.action_dim and all(v > 0 for v in self.action_scale),
+                  "model.action_scale", self.action_scale, f"needs {self.action_dim} positive numbers")
+        check(self.state_encoding in ("raw", "sincos"), "model.state_encoding", self.state_encoding,
+              "must be 'raw' or 'sincos'")
+        if self.state_encoding == "sincos":
+            check(self.state_dim == 7, "model.state_dim", self.state_dim,
+                  "state_encoding 'sincos' needs the 7-D [xyz, roll, pitch, yaw, gripper] state")
+
+    @property
+    def state_inputs(self) -> int:
+        """Inputs of the state token's linear map: 7 raw, or 10 with ``sincos`` (xyz, sin/cos rpy, gripper)."""
+        return 10 if self.state_encoding == "sincos" else self.state_dim
 
     @property
     def cost_normalization(self) -> str:

@@ -164,8 +164,11 @@ class ActionConditionedPredictor(nn.Module):
         self.width, self.depth, self.heads, self.max_frames = cfg.width, cfg.depth, cfg.heads, cfg.max_frames
         self.mlp_hidden = int(cfg.width * cfg.mlp_ratio)
         self.action_dim, self.state_dim = cfg.action_dim, cfg.state_dim
+        self.state_encoding = cfg.state_encoding
+        scale = torch.tensor(cfg.action_scale if cfg.action_scale is not None else [1.0] * cfg.action_dim)
+        self.register_buffer("action_scale", scale, persistent=False)  # [7], from the config
         self.action_embed = nn.Linear(cfg.action_dim, cfg.width)
-        self.state_embed = nn.Linear(cfg.state_dim, cfg.width)
+        self.state_embed = nn.Linear(cfg.state_inputs, cfg.width)
         self.patch_embed = nn.Linear(enc_dim, cfg.width)
         self.blocks = nn.ModuleList(Block(cfg.width, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.depth))
         self.norm = nn.LayerNorm(cfg.width, eps=LN_EPS)
@@ -177,6 +180,13 @@ class ActionConditionedPredictor(nn.Module):
 
     def _init_weights(self):
         init_weights(self, [self.blocks])
+
+    def _state_inputs(self, states: torch.Tensor) -> torch.Tensor:
+        """``[B, T, 7]`` states -> the state token's inputs (``[B, T, 10]`` with ``sincos``)."""
+        if self.state_encoding == "raw":
+            return states
+        rpy = states[..., 3:6]
+        return torch.cat([states[..., :3], rpy.sin(), rpy.cos(), states[..., 6:]], dim=-1)
 
     def _rope(self, first_frame: int, frames: int, dtype: torch.dtype):
         """``cos, sin [frames * N, hd/2]`` for frames ``first_frame .. first_frame + frames - 1``."""
@@ -216,8 +226,8 @@ class ActionConditionedPredictor(nn.Module):
             patches = self.patch_embed(z[:1]).expand(B, -1, -1, -1)
         else:
             patches = self.patch_embed(z)  # [B, T, P, W]
-        x = torch.cat([self.action_embed(actions)[:, :, None],  # [B, T, 1, W]
-                       self.state_embed(states)[:, :, None],  # [B, T, 1, W]
+        x = torch.cat([self.action_embed(actions / self.action_scale.to(actions.dtype))[:, :, None],  # [B, T, 1, W]
+                       self.state_embed(self._state_inputs(states))[:, :, None],  # [B, T, 1, W]
                        patches], dim=2)  # [B, T, N, W]
         x = x.reshape(B, T * self.tokens_per_frame, self.width)  # [B, T*N, W]
         cos, sin = self._rope(past, T, x.dtype)
@@ -243,7 +253,7 @@ class ActionConditionedPredictor(nn.Module):
         n, p, w = self.tokens_per_frame, self.num_patches, self.width
         tokens = new_frames * n
         keys = (past_frames + new_frames) * n
-        embed = new_frames * (p * self.enc_dim * w + (self.action_dim + self.state_dim) * w)
+        embed = new_frames * (p * self.enc_dim * w + (self.action_dim + self.state_embed.in_features) * w)
         per_block = tokens * (3 * w * w + w * w + 2 * w * self.mlp_hidden)
         out = new_frames * p * w * self.enc_dim
         attn = self.depth * 2 * tokens * keys * w

@@ -216,8 +216,10 @@ def run_episode(env, policy: Policy, seed: int, max_steps: int | None = None, vi
             final errors include what happens after success, as in the paper).
 
     Returns:
-        ``{"success", "steps", "final_position_error" (m), "final_orientation_error" (deg), "stages",
-        "seconds", "log": [per-step dicts]}``; ``stages`` maps each stage of the task to its success.
+        ``{"success", "unstable_step", "steps", "final_position_error" (m), "final_orientation_error" (deg),
+        "stages", "seconds", "log": [per-step dicts]}``; ``stages`` maps each stage of the task to its
+        success; ``unstable_step`` is the first step the simulator reported unstable (``None``: none),
+        and such a run counts as a failure.
     """
     t0 = time.perf_counter()
     budget = int(max_steps if max_steps is not None else getattr(env, "episode_steps", None) or env.max_steps)
@@ -228,7 +230,7 @@ def run_episode(env, policy: Policy, seed: int, max_steps: int | None = None, vi
     writer = VideoWriter(video) if video else None
     if writer:
         writer.add(obs, goal)
-    log, steps, success = [], 0, False
+    log, steps, success, unstable = [], 0, False, None
     bar = None
     if progress:
         from tqdm import tqdm
@@ -246,6 +248,8 @@ def run_episode(env, policy: Policy, seed: int, max_steps: int | None = None, vi
                     bar.update(1)
                 pos, ang = pose_errors(obs["state"], goal["state"])
                 success = bool(info.get("episode_success", success or info.get("success", False)))
+                if info.get("sim_unstable") and unstable is None:
+                    unstable = steps  # the physics blew up: the run is a failure whatever follows
                 entry = {"step": steps, "action": [float(a) for a in action], "position_error": pos,
                          "orientation_error": ang, "success": success}
                 entry.update(pinfo)
@@ -275,7 +279,8 @@ def run_episode(env, policy: Policy, seed: int, max_steps: int | None = None, vi
     record = {
         "policy": policy.name,
         "seed": int(seed),
-        "success": success,
+        "success": success and unstable is None,
+        "unstable_step": unstable,
         "steps": steps,
         "final_position_error": pos,
         "final_orientation_error": ang,

@@ -492,26 +492,37 @@ class DuetEnv:
         For a goal that holds the object (lift-to-home) the object is drawn in the closed gripper.
         """
         goal = self.goal_state
-        q = self.kin.ik_state(goal, self.joint_positions())
-        if q is None:
+        carry = None
+        if self.stage.name == "lift_to_home" and self.task.target in self._obj_joint:
+            # Keep the object's pose relative to the hand as at the grasp goal.
+            gp = self._goals[0]
+            hand_p, hand_r = self.world_pose_of_base(gp[:3], G.euler_to_matrix(gp[3:6]))
+            obj_p = self.object_position(self.task.target).copy()
+            obj_p[2] = self._rest_z[self.task.target]
+            obj_r = self.data.xmat[self._obj_body[self.task.target]].reshape(3, 3).copy()
+            carry = (hand_r.T @ (obj_p - hand_p), hand_r.T @ obj_r)
+        obs = self.observe_at(goal, carry)
+        if obs is None:
             raise ConfigError(f"task {self.task.name}: goal pose {goal.tolist()} is not reachable")
+        return obs
+
+    def observe_at(self, pose: np.ndarray, carry: tuple | None = None) -> dict | None:
+        """The observation with the robot posed at ``pose [7]`` by IK (``None`` if IK finds no solution).
+
+        Kinematic only: nothing is integrated, and the simulation state is saved and restored exactly, so
+        the episode is unchanged. ``carry`` (object position and rotation in the hand frame) draws the
+        task's target object in the hand. The returned state's gripper is ``pose``'s.
+        """
+        q = self.kin.ik_state(pose, self.joint_positions())
+        if q is None:
+            return None
         m, d = self.model, self.data
         spec = mujoco.mjtState.mjSTATE_INTEGRATION
         mujoco.mj_getState(m, d, self._state_buf, spec)
         try:
-            carry = None
-            stage = self.stage
-            if stage.name == "lift_to_home" and self.task.target in self._obj_joint:
-                # Keep the object's pose relative to the hand as at the grasp goal.
-                gp = self._goals[0]
-                hand_p, hand_r = self.world_pose_of_base(gp[:3], G.euler_to_matrix(gp[3:6]))
-                obj_p = self.object_position(self.task.target).copy()
-                obj_p[2] = self._rest_z[self.task.target]
-                obj_r = d.xmat[self._obj_body[self.task.target]].reshape(3, 3).copy()
-                carry = (hand_r.T @ (obj_p - hand_p), hand_r.T @ obj_r)
             d.qpos[self._arm_qadr] = q
             d.qvel[:] = 0
-            self._pose_fingers(goal[6])
+            self._pose_fingers(pose[6])
             mujoco.mj_kinematics(m, d)
             if carry is not None:
                 hp = d.site_xpos[self._site].copy()
@@ -521,7 +532,7 @@ class DuetEnv:
                 d.qpos[a:a + 7] = np.concatenate([hp + hr @ carry[0], [qo[3], qo[0], qo[1], qo[2]]])
             mujoco.mj_forward(m, d)
             obs = {"state": self.state()}
-            obs["state"][6] = goal[6]
+            obs["state"][6] = pose[6]
             if self._renderer is not None:
                 for v in VIEWS:
                     obs[v] = self.render_view(v)

@@ -131,6 +131,34 @@ class RunLogger:
 
 
 @torch.no_grad()
+def proxy_sums(model: nn.Module, z: dict[str, torch.Tensor], states: torch.Tensor,
+               actions: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Sums behind the planning proxy, per view: ``[|f(a) - z'|, |z - z'|, |f(a) - f(0)|, elements]``.
+
+    ``f(a)`` are the teacher-forced one-step predictions of every transition of the clips, ``f(0)`` the
+    same with every action zeroed, ``z'`` the true next latents and ``z`` the current ones.
+    """
+    pred = model.forward_clip(z, states, actions)  # {v: [B, T-1, P, D]}
+    still = model.forward_clip(z, states, torch.zeros_like(actions))
+    out = {}
+    for v in model.views:
+        nxt, cur = z[v][:, 1:].float(), z[v][:, :-1].float()
+        out[v] = torch.tensor([float((pred[v].float() - nxt).abs().sum()), float((cur - nxt).abs().sum()),
+                               float((pred[v].float() - still[v].float()).abs().sum()), float(nxt.numel())],
+                              dtype=torch.float64)
+    return out
+
+
+def proxy_ratios(sums) -> dict[str, float]:
+    """The planning proxy from :func:`proxy_sums`: ``error_over_copy`` (one-step error over the error of
+    predicting no change; < 1 beats copying) and ``action_over_world`` (how far the prediction moves with
+    the action over how far the latents really move; ~1 when the action explains the change)."""
+    err, copy, moved = float(sums[0]), float(sums[1]), float(sums[2])
+    return {"error_over_copy": err / copy if copy > 0 else float("nan"),
+            "action_over_world": moved / copy if copy > 0 else float("nan")}
+
+
+@torch.no_grad()
 def validate(model: nn.Module, val_ds, indices: list[int], *, encoder, env: dist.DistEnv, micro_batch: int,
              rollout_steps: int, amp: str) -> dict[str, float]:
     """Loss terms and per-view L1 of ``rollout_steps``-step open-loop rollouts on held-out clips.
@@ -142,6 +170,7 @@ def validate(model: nn.Module, val_ds, indices: list[int], *, encoder, env: dist
     mine = indices[env.rank::env.world_size]
     keys = [f"{v}/{t}" for v in model.views for t in ("tf", "ar")] + [f"{v}/rollout_l1" for v in model.views]
     sums = torch.zeros(len(keys) + 2, dtype=torch.float64)  # terms..., total, count
+    proxy = torch.zeros(len(model.views), 4, dtype=torch.float64)  # per view: the sums of proxy_sums
     for start in range(0, len(mine), micro_batch):
         batch = collate_clips([val_ds[i] for i in mine[start:start + micro_batch]])
         feats, states, actions = clip_features(batch, encoder, model.views, env.device)
@@ -154,10 +183,16 @@ def validate(model: nn.Module, val_ds, indices: list[int], *, encoder, env: dist
         vals = [float(terms[k]) for k in keys[:2 * len(model.views)]]
         vals += [float((pred[v].float() - z[v][:, 1:rollout_steps + 1].float()).abs().mean()) for v in model.views]
         sums += torch.tensor([x * B for x in vals] + [float(total) * B, B], dtype=torch.float64)
+        with autocast_context(amp, env.device):
+            ps = proxy_sums(model, z, states, actions)
+        proxy += torch.stack([ps[v] for v in model.views])
     dist.all_reduce_sum(sums, env)
+    dist.all_reduce_sum(proxy, env)
     model.train()
     count = max(float(sums[-1]), 1.0)
     out = {k: float(s) / count for k, s in zip(keys, sums[:-2])}
+    for v, row in zip(model.views, proxy.tolist()):
+        out.update({f"{v}/{k}": r for k, r in proxy_ratios(row).items()})
     out["loss"] = float(sums[-2]) / count
     out["clips"] = int(sums[-1])
     return out

@@ -1,0 +1,400 @@
+"""``duet study``: the paper's comparison as one resumable job — collect, encode, train, evaluate, tables.
+
+Stages (each skipped when its output is complete, so an interrupted study resumes where it stopped):
+
+1. ``collect`` -> ``OUT/data``: goal-free episodes (:mod:`duetwm.eval.goal_free`): random targets over the
+   workspace, random yaw and gripper, never aimed at a suite's goal, seeds disjoint from evaluation.
+2. ``encode`` -> ``OUT/cache``: the frozen encoder's features of every frame, once.
+3. ``train`` -> ``OUT/train/<entry>``: every learned entry of the preset on the cached features.
+4. ``eval`` -> ``OUT/eval/<suite>``: every entry (learned models planned with CEM, the independent
+   dual-view baseline joining the two single-view runs, ``cem-sim``, ``random``, ``zero``, ``oracle``) on
+   every suite with shared per-run seeds (the same scenes and the same CEM noise for every entry).
+5. ``tables`` -> ``OUT/study.md``, ``OUT/study.json``, ``OUT/study.png`` (and each suite's
+   ``OUT/eval/<suite>/results.png``): SR with 95% Wilson
+   intervals, FPE / FAE mean +- std, stage-wise SR for lift, the validation proxy of every model, and
+   paired per-seed comparisons of DUET against every other entry (wins / losses / ties, exact McNemar
+   and sign-test p-values).
+
+Presets (:data:`PRESETS`): ``demo`` (what ``duet demo`` / ``make demo`` runs, <= 15 min on 2 cores),
+``cpu`` (the full CPU study) and ``paper`` (the paper's models, budgets and run counts, for a GPU
+cluster; ``--shard i/n`` splits its evaluation across a job array).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import sys
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+from duetwm.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class ModelEntry:
+    """A learned entry: a model preset trained for ``steps`` optimiser steps.
+
+    Attributes:
+        name: row name (and ``OUT/train/<name>``).
+        config: model preset (``configs/<config>.yaml``) or YAML path.
+        steps: optimiser steps (the preset's schedule is scaled to them).
+    """
+
+    name: str
+    config: str
+    steps: int
+
+
+@dataclass(frozen=True)
+class SuiteRun:
+    """One suite of the study.
+
+    Attributes:
+        suite: ``reach``, ``angled_reach``, ``lift``, ``shifts`` or ``camera``.
+        runs: runs per case (each with its own shared seed).
+        cases: how many of the suite's cases, evenly spaced over its list (``None``: all).
+        max_steps: step budget per episode (``None``: the tasks' own, 100 for reach).
+        sim_runs: runs per case of the ``cem-sim`` upper bound (0: not run on this suite).
+    """
+
+    suite: str
+    runs: int
+    cases: int | None = None
+    max_steps: int | None = None
+    sim_runs: int = 0
+
+
+@dataclass(frozen=True)
+class StudyPreset:
+    """Everything a study does, stage by stage.
+
+    Attributes:
+        name: preset name.
+        episodes / steps / image_size: goal-free data: episodes, 0.25 s steps each, render size.
+        models: the learned entries; ``side`` and ``wrist`` single-view entries also form the
+            independent dual-view entry when ``independent`` is set.
+        independent: add the independent dual-view baseline (the side and wrist runs joined).
+        suites: the evaluation suites.
+        baselines: model-free rows (``random``, ``zero``, ``oracle``).
+        sim_plan: planner overrides of the ``cem-sim`` upper bound (fewer samples: each is a render).
+        reference: the entry the paired comparisons are made against.
+    """
+
+    name: str
+    episodes: int
+    steps: int
+    image_size: int
+    models: tuple[ModelEntry, ...]
+    suites: tuple[SuiteRun, ...]
+    independent: bool = True
+    baselines: tuple[str, ...] = ("random", "zero", "oracle")
+    sim_plan: dict = field(default_factory=dict)
+    reference: str = "DUET"
+
+
+PRESETS: dict[str, StudyPreset] = {
+    "demo": StudyPreset(
+        name="demo", episodes=60, steps=40, image_size=128,
+        models=(ModelEntry("DUET", "demo-duet", 600), ModelEntry("wrist", "demo-single-wrist", 600)),
+        independent=False, baselines=("random", "zero"),
+        suites=(SuiteRun("reach", runs=2, max_steps=40), SuiteRun("angled_reach", runs=1, max_steps=30)),
+    ),
+    "cpu": StudyPreset(
+        name="cpu", episodes=300, steps=40, image_size=128,
+        models=(ModelEntry("DUET", "study-duet", 1500), ModelEntry("noxattn", "study-noxattn", 1500),
+                ModelEntry("side", "study-single-side", 1500), ModelEntry("wrist", "study-single-wrist", 1500)),
+        suites=(SuiteRun("reach", runs=3, max_steps=40, sim_runs=1),
+                SuiteRun("angled_reach", runs=5, max_steps=40, sim_runs=1),
+                SuiteRun("lift", runs=2),
+                SuiteRun("shifts", runs=1, cases=10, max_steps=40),
+                SuiteRun("camera", runs=1, cases=10, max_steps=40)),
+        sim_plan={"samples": 24, "topk": 6, "iterations": 2},
+    ),
+    "paper": StudyPreset(
+        name="paper", episodes=3000, steps=60, image_size=224,
+        models=(ModelEntry("DUET", "paper-duet-dino", 120_000),
+                ModelEntry("noxattn", "paper-duet-dino-noxattn", 120_000),
+                ModelEntry("side", "paper-single-side-dino", 120_000),
+                ModelEntry("wrist", "paper-single-wrist-dino", 120_000)),
+        suites=(SuiteRun("reach", runs=10, sim_runs=1), SuiteRun("angled_reach", runs=10, sim_runs=1),
+                SuiteRun("lift", runs=5), SuiteRun("shifts", runs=1), SuiteRun("camera", runs=1)),
+        sim_plan={"samples": 64, "topk": 8, "iterations": 2},
+    ),
+}
+
+
+def quick(preset: StudyPreset) -> StudyPreset:
+    """A smoke-test size of any preset: a few episodes, a few steps, one run of a few cases."""
+    return replace(preset, episodes=4, steps=16,
+                   models=tuple(replace(m, steps=30) for m in preset.models[:2]),
+                   independent=False, baselines=tuple(b for b in preset.baselines if b != "oracle"),
+                   suites=(SuiteRun("reach", runs=1, cases=2, max_steps=8, sim_runs=1 if preset.sim_plan else 0),),
+                   sim_plan={**preset.sim_plan, "samples": 4, "topk": 2, "iterations": 1})
+
+
+def evenly_spaced(items: list, n: int | None) -> list:
+    """``n`` items spread over ``items`` (all of them for ``None`` or ``n >= len``)."""
+    if n is None or n >= len(items):
+        return list(items)
+    step = len(items) / n
+    return [items[int(i * step)] for i in range(n)]
+
+
+# --------------------------------------------------------------------------------------------- stages
+
+
+def model_config(preset: str, data_dir: Path, steps: int):
+    """A model preset pointed at the study's data, trained for ``steps`` (schedule scaled to them)."""
+    from duetwm.config import load_config
+
+    return load_config(preset, overrides={
+        "data": {"sources": [{"format": "lerobot", "root": str(data_dir)}]},
+        "train": {"steps": steps, "warmup_steps": max(1, steps // 20), "anneal_steps": max(1, steps // 4),
+                  "val_every": max(10, steps // 4), "ckpt_every": max(10, steps // 4),
+                  "log_every": max(5, steps // 20)},
+    })
+
+
+def train_stage(preset: str, data_dir: Path, cache_dir: Path, run_dir: Path, steps: int) -> dict:
+    """Train (or resume, or skip when its ``summary.json`` has ``steps``) one entry; returns its summary."""
+    from duetwm.train import latest_checkpoint, train
+
+    summary_path = run_dir / "summary.json"
+    if summary_path.is_file():
+        s = json.loads(summary_path.read_text())
+        if int(s.get("steps", -1)) >= steps:
+            return {**s, "skipped": True}
+    cfg = model_config(preset, data_dir, steps)
+    s = train(cfg, run_dir, cache_dir=cache_dir, resume=latest_checkpoint(run_dir) is not None, device="cpu",
+              progress=False)
+    return {**s, "skipped": False}
+
+
+def study_entries(preset: StudyPreset, train_dir: Path, suite: SuiteRun) -> list:
+    """The evaluation entries of one suite: learned models, the independent join, cem-sim, baselines."""
+    from duetwm.encoders import EncoderConfig
+    from duetwm.eval.runner import Entry
+    from duetwm.train import load_world_model
+
+    entries, cfgs = [], {}
+    for m in preset.models:
+        _, cfg = load_world_model(train_dir / m.name, with_encoder=False)
+        cfgs[m.name] = cfg
+        entries.append(Entry(name=m.name, planner="cem", checkpoints=[str(train_dir / m.name)], plan=cfg.plan,
+                             views=list(cfg.model.views), image_size=cfg.encoder.image_size))
+    ref = cfgs[preset.models[0].name]
+    if preset.independent and {"side", "wrist"} <= set(cfgs):
+        entries.append(Entry(name="independent", planner="cem",
+                             checkpoints=[str(train_dir / "side"), str(train_dir / "wrist")],
+                             plan=cfgs["side"].plan, views=["side", "wrist"], image_size=ref.encoder.image_size))
+    if suite.sim_runs:
+        entries.append(Entry(name="cem-sim", planner="cem-sim", plan=replace(ref.plan, **preset.sim_plan),
+                             views=["side", "wrist"], image_size=ref.encoder.image_size,
+                             encoder=EncoderConfig(**asdict(ref.encoder))))
+    for b in preset.baselines:
+        entries.append(Entry(name=b, planner=b, plan=ref.plan, image_size=ref.encoder.image_size))
+    return entries
+
+
+def eval_stage(preset: StudyPreset, suite: SuiteRun, train_dir: Path, out: Path, seed: int, workers: int,
+               shard: tuple[int, int], progress: bool) -> dict:
+    """Evaluate every entry on one suite (cem-sim on its own, smaller run count); returns results.json."""
+    from duetwm.eval.runner import evaluate, suite_tasks, write_results
+
+    cases = evenly_spaced(suite_tasks(suite.suite), suite.cases)
+    entries = study_entries(preset, train_dir, suite)
+    main = [e for e in entries if e.planner != "cem-sim"]
+    sim = [e for e in entries if e.planner == "cem-sim"]
+    kw = dict(shard=shard, workers=workers, progress=progress, max_steps=suite.max_steps)
+    evaluate(main, cases, suite.runs, seed, out, title=f"{suite.suite} ({preset.name} study)", **kw)
+    if sim:
+        evaluate(sim, cases, min(suite.sim_runs, suite.runs), seed, out, title=f"{suite.suite} (cem-sim)", **kw)
+    # one table for all entries: the cem-sim row over its runs, every other row over suite.runs
+    return write_results(out, entries, cases, suite.runs, title=f"{suite.suite} ({preset.name} study)")
+
+
+# --------------------------------------------------------------------------------------------- tables
+
+
+def paired_tables(out: Path, entries: list[str], cases: list[str], runs: int, reference: str) -> dict:
+    """Paired per-seed comparisons of ``reference`` against every other entry on one suite."""
+    from duetwm.eval.runner import load_records
+    from duetwm.eval.stats import paired_comparison
+
+    def by_key(name):
+        return {(r["task"], r["run"]): r for r in load_records(out, name, cases, runs)}
+
+    ref = by_key(reference)
+    return {name: paired_comparison(ref, by_key(name)) for name in entries if name != reference}
+
+
+def proxy_row(summary: dict) -> dict:
+    """The validation proxy of a trained entry (``{view/error_over_copy, view/action_over_world}``)."""
+    val = summary.get("val") or {}
+    return {k: v for k, v in val.items() if k.endswith(("error_over_copy", "action_over_world"))}
+
+
+def _fmt_p(p: float) -> str:
+    return "n/a" if p is None or math.isnan(p) else (f"{p:.3f}" if p >= 0.001 else "<0.001")
+
+
+def study_markdown(study: dict) -> str:
+    """``study.md``: data, proxies, every suite's table and its paired comparisons, stage times."""
+    lines = [f"# Study `{study['preset']}`", ""]
+    d = study.get("data") or {}
+    lines += [f"Data: {d.get('episodes')} goal-free episodes, {d.get('frames')} frames at 4 FPS "
+              f"({d.get('minutes', float('nan')):.1f} min to collect); seed {study['seed']}.", ""]
+    if study.get("proxy"):
+        lines += ["## Validation proxy (held-out episodes)", "",
+                  "| Entry | side error/copy ↓ | side action/world ↑ | wrist error/copy ↓ | wrist action/world ↑ |",
+                  "|:--|:-:|:-:|:-:|:-:|"]
+        for name, p in study["proxy"].items():
+            cells = [f"{p[k]:.3f}" if k in p else "--" for k in
+                     ("side/error_over_copy", "side/action_over_world", "wrist/error_over_copy",
+                      "wrist/action_over_world")]
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        lines.append("")
+    for suite, s in study["suites"].items():
+        lines += [s["table"].split("\n### ")[0].rstrip(), ""]
+        if s.get("paired"):
+            ref = study["reference"]
+            lines += [f"Paired per seed, {ref} against each entry (same scenes, same CEM noise): success "
+                      f"only-{ref} / only-other (exact McNemar p), and FPE wins / losses / ties (ties < 0.5 cm; "
+                      "exact sign-test p).", "",
+                      f"| {ref} vs | pairs | only {ref} | only other | McNemar p | FPE W / L / T | sign p |",
+                      "|:--|:-:|:-:|:-:|:-:|:-:|:-:|"]
+            for name, c in s["paired"].items():
+                lines.append(f"| {name} | {c['pairs']} | {c['only_a']} | {c['only_b']} | {_fmt_p(c['mcnemar_p'])} | "
+                             f"{c['fpe_wins']} / {c['fpe_losses']} / {c['fpe_ties']} | {_fmt_p(c['fpe_sign_p'])} |")
+            lines.append("")
+    lines += ["## Stage times", "", "| stage | minutes |", "|:--|--:|"]
+    lines += [f"| {k} | {v / 60:.1f} |" for k, v in study["timings"].items()]
+    return "\n".join(lines) + "\n"
+
+
+def headline(study: dict) -> dict:
+    """``{suite: {entry: {runs, sr, sr_lo, sr_hi, fpe_mean, fpe_std, fae_mean, fae_std, stage_sr, unstable}}}``."""
+    return {suite: {n: e["overall"] for n, e in s["results"]["entries"].items()} for suite, s in study["suites"].items()}
+
+
+def plot_study(study: dict, path: Path) -> None:
+    """One panel per suite: every entry's SR with its 95% Wilson interval (PNG, written atomically)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    suites = headline(study)
+    if not suites:
+        return
+    fig, axes = plt.subplots(1, len(suites), figsize=(3.2 * len(suites) + 1, 3.6), squeeze=False)
+    for ax, (suite, rows) in zip(axes[0], suites.items()):
+        names = list(rows)
+        sr = np.array([rows[n]["sr"] for n in names])
+        lo = np.array([rows[n].get("sr_lo", np.nan) for n in names])
+        hi = np.array([rows[n].get("sr_hi", np.nan) for n in names])
+        x = np.arange(len(names))
+        ax.bar(x, sr, color=["tab:blue" if n == study["reference"] else "tab:gray" for n in names])
+        ax.errorbar(x, sr, yerr=[sr - lo, hi - sr], fmt="none", ecolor="black", capsize=3)
+        ax.set_xticks(x)
+        ax.set_xticklabels(names, rotation=45, ha="right", fontsize=8)
+        ax.set_ylim(0, 100)
+        ax.set_title(suite, fontsize=10)
+    axes[0][0].set_ylabel("SR (%), 95% Wilson interval")
+    fig.tight_layout()
+    tmp = path.with_name(path.name + ".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+# ----------------------------------------------------------------------------------------------- run
+
+
+def run_study(preset: str | StudyPreset, out: str | Path, *, seed: int = 0, workers: int = 1,
+              shard: tuple[int, int] = (0, 1), smoke: bool = False, force: bool = False,
+              as_json: bool = False) -> dict:
+    """Run (or resume) a study; writes ``OUT/study.{json,md}`` and returns the study record."""
+    from duetwm.eval.goal_free import collect_goal_free
+    from duetwm.eval.runner import suite_tasks
+    from duetwm.plan.mpc import write_json
+    from duetwm.train import encode_dataset
+
+    if isinstance(preset, str):
+        if preset not in PRESETS:
+            raise ConfigError(f"--preset {preset!r}: unknown study preset (known: {sorted(PRESETS)})")
+        preset = PRESETS[preset]
+    if smoke:
+        preset = quick(preset)
+    if workers < 1:
+        raise ConfigError(f"--workers {workers}: must be >= 1")
+    out = Path(out)
+    if force and out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    data_dir, cache_dir, train_dir = out / "data", out / "cache", out / "train"
+    progress = not as_json
+    log = (lambda *a: print(*a, file=sys.stderr)) if as_json else print
+    timings: dict[str, float] = {}
+
+    def timed(name, fn):
+        t0 = time.perf_counter()
+        r = fn()
+        timings[name] = time.perf_counter() - t0
+        return r
+
+    log(f"[study {preset.name}] 1 collect {preset.episodes} goal-free episodes x {preset.steps} steps -> {data_dir}")
+    data = timed("collect", lambda: collect_goal_free(data_dir, preset.episodes, preset.steps, preset.image_size,
+                                                      seed=0, workers=workers, progress=progress))
+    if data["failed"]:
+        log(f"[study] {len(data['failed'])} episode(s) not written (unstable simulation): {data['failed']}")
+    data["minutes"] = timings["collect"] / 60
+    prev = out / "study.json"
+    if prev.is_file():  # a resumed study keeps the collection time it measured the first time
+        old = json.loads(prev.read_text())
+        data["minutes"] = max(data["minutes"], (old.get("data") or {}).get("minutes", 0.0))
+        timings.update({k: max(v, timings.get(k, 0.0)) for k, v in old.get("timings", {}).items()})
+
+    log(f"[study {preset.name}] 2 encode -> {cache_dir}")
+    timed("encode", lambda: encode_dataset(model_config(preset.models[0].config, data_dir, 100), cache_dir,
+                                           device="cpu", progress=progress))
+    summaries = {}
+    for m in preset.models:
+        log(f"[study {preset.name}] 3 train {m.name} ({m.config}, {m.steps} steps) -> {train_dir / m.name}")
+        summaries[m.name] = timed(f"train_{m.name}", lambda m=m: train_stage(m.config, data_dir, cache_dir,
+                                                                           train_dir / m.name, m.steps))
+    suites = {}
+    for s in preset.suites:
+        log(f"[study {preset.name}] 4 evaluate {s.suite}: {s.runs} run(s) x "
+            f"{len(evenly_spaced(suite_tasks(s.suite), s.cases))} case(s)")
+        res = timed(f"eval_{s.suite}", lambda s=s: eval_stage(preset, s, train_dir, out / "eval" / s.suite, seed,
+                                                              workers, shard, progress))
+        cases = evenly_spaced(suite_tasks(s.suite), s.cases)
+        names = list(res["entries"])
+        suites[s.suite] = {
+            "results": res, "table": (out / "eval" / s.suite / "results.md").read_text(),
+            "paired": paired_tables(out / "eval" / s.suite, names, cases, s.runs, preset.reference)
+            if preset.reference in names else {},
+        }
+    study = {"preset": preset.name, "seed": seed, "smoke": smoke, "reference": preset.reference,
+             "data": data, "train": {n: {k: s.get(k) for k in ("steps", "wall_s", "params_trainable", "skipped")}
+                                     for n, s in summaries.items()},
+             "proxy": {n: proxy_row(s) for n, s in summaries.items()}, "suites": suites, "timings": timings,
+             "preset_settings": asdict(preset)}
+    write_json(out / "study.json", study)
+    plot_study(study, out / "study.png")
+    md = study_markdown(study)
+    (out / "study.md.tmp").write_text(md)
+    (out / "study.md.tmp").replace(out / "study.md")
+    if as_json:
+        print(json.dumps({"preset": preset.name, "seed": seed, "tables": headline(study), "proxy": study["proxy"],
+                          "paired": {k: v["paired"] for k, v in suites.items()}, "timings": timings,
+                          "study": str(out / "study.json")}, indent=1))
+    else:
+        print(md)
+        print(f"[study] {out / 'study.md'}, {out / 'study.json'}, {out / 'study.png'}")
+    return study

@@ -1,0 +1,105 @@
+"""`duet study`: presets, stage logic and the paired tables; a `--quick` study end to end (slow)."""
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from duetwm.errors import ConfigError
+from duetwm.eval import study as S
+
+
+def test_presets_meet_the_run_counts_they_promise():
+    cpu = S.PRESETS["cpu"]
+    runs = {s.suite: s for s in cpu.suites}
+    assert set(runs) == {"reach", "angled_reach", "lift", "shifts", "camera"}
+    from duetwm.eval.runner import suite_tasks
+
+    def total(s):
+        return s.runs * len(S.evenly_spaced(suite_tasks(s.suite), s.cases))
+
+    assert total(runs["reach"]) >= 30 and total(runs["angled_reach"]) >= 20
+    assert {m.name for m in cpu.models} == {"DUET", "noxattn", "side", "wrist"} and cpu.independent
+    assert set(cpu.baselines) == {"random", "zero", "oracle"} and cpu.sim_plan
+    demo = S.PRESETS["demo"]
+    reach = next(s for s in demo.suites if s.suite == "reach")
+    assert total(reach) >= 20
+    paper = S.PRESETS["paper"]
+    assert all(m.steps == 120_000 and m.config.startswith("paper-") for m in paper.models)
+
+
+def test_every_preset_config_loads():
+    from duetwm.config import load_config
+
+    for p in S.PRESETS.values():
+        for m in p.models:
+            cfg = load_config(m.config)
+            assert cfg.model.variant in ("duet", "noxattn", "single")
+
+
+def test_evenly_spaced_subsets():
+    items = list(range(10))
+    assert S.evenly_spaced(items, None) == items and S.evenly_spaced(items, 20) == items
+    assert S.evenly_spaced(items, 5) == [0, 2, 4, 6, 8]
+    assert S.evenly_spaced(list(range(100)), 10) == list(range(0, 100, 10))
+
+
+def test_unknown_preset_is_a_clear_error(tmp_path):
+    with pytest.raises(ConfigError, match="unknown study preset"):
+        S.run_study("huge", tmp_path / "s")
+
+
+def test_paired_tables_read_the_per_run_files(tmp_path):
+    from duetwm.eval.runner import run_path
+    from duetwm.plan.mpc import write_json
+
+    def put(entry, run, ok, fpe):
+        write_json(run_path(tmp_path, entry, "reach_apple", run),
+                   {"task": "reach_apple", "run": run, "success": ok, "final_position_error": fpe})
+
+    for r, (a, b) in enumerate([(True, False), (True, False), (True, True), (False, False)]):
+        put("DUET", r, a, 0.02 if a else 0.3)
+        put("wrist", r, b, 0.03 if b else 0.2)
+    t = S.paired_tables(tmp_path, ["DUET", "wrist"], ["reach_apple"], 4, "DUET")
+    c = t["wrist"]
+    assert list(t) == ["wrist"] and c["pairs"] == 4
+    assert (c["only_a"], c["only_b"], c["both"], c["neither"]) == (2, 0, 1, 1)
+    assert (c["fpe_wins"], c["fpe_losses"], c["fpe_ties"]) == (3, 1, 0)
+
+
+def run_quick(out: Path) -> dict:
+    env = dict(os.environ)
+    proc = subprocess.run([sys.executable, "-m", "duetwm.cli", "study", "--preset", "cpu", "--quick", "--json",
+                           "--out", str(out)], capture_output=True, text=True, env=env, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout)  # --json: stdout holds only the JSON object
+
+
+@pytest.mark.slow
+def test_quick_study_runs_every_stage_and_resumes(tmp_path):
+    out = tmp_path / "study"
+    first = run_quick(out)
+    rows = first["tables"]["reach"]
+    assert {"DUET", "noxattn", "cem-sim", "random", "zero"} <= set(rows)
+    for row in rows.values():
+        assert row["runs"] >= 1 and math.isfinite(row["fpe_mean"])
+        assert row["sr_lo"] <= row["sr"] <= row["sr_hi"]
+    assert set(first["paired"]["reach"]) == set(rows) - {"DUET"}
+    study = json.loads(Path(first["study"]).read_text())
+    assert study["data"]["episodes"] == 4 and not study["data"]["failed"]
+    assert set(study["proxy"]["DUET"]) >= {"side/error_over_copy", "wrist/action_over_world"}
+    for name in ("DUET", "noxattn"):
+        # the loss falls even in a 30-step run: the pipeline learns, not only writes files
+        lines = [json.loads(x) for x in (out / "train" / name / "metrics.jsonl").read_text().splitlines()]
+        train = [x["loss/total"] for x in lines if x["kind"] == "train"]
+        assert train[-1] < train[0]
+    assert (out / "study.md").read_text().count("McNemar") >= 1 and (out / "study.png").is_file()
+
+    again = run_quick(out)  # everything is done: every stage is skipped and the tables are the same
+    assert again["tables"] == first["tables"]
+    study2 = json.loads(Path(again["study"]).read_text())
+    assert all(t["skipped"] for t in study2["train"].values())

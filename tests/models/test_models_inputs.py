@@ -1,0 +1,65 @@
+"""Input normalisation of the predictor heads: ``model.action_scale`` and ``model.state_encoding``."""
+
+import math
+
+import pytest
+import torch
+
+from duetwm.errors import ConfigError
+from duetwm.models import ModelConfig
+from wm_tiny_helpers import tiny_clip, tiny_model
+
+SCALE = (0.06, 0.06, 0.06, 0.3, 0.3, 0.3, 1.0)
+
+
+def test_action_scale_equals_rescaled_action_weights():
+    """Dividing the actions by s is the same function as dividing the action map's columns by s."""
+    z, states, actions = tiny_clip()
+    scaled = tiny_model(action_scale=SCALE)
+    plain = tiny_model()
+    plain.load_state_dict(scaled.state_dict())
+    with torch.no_grad():
+        for v in plain.views:
+            plain.predictors[v].action_embed.weight.div_(torch.tensor(SCALE))
+    a, b = scaled.forward_clip(z, states, actions), plain.forward_clip(z, states, actions)
+    for v in a:
+        torch.testing.assert_close(a[v], b[v], rtol=1e-5, atol=1e-6)
+    # and the scale really changes the function of the same weights
+    plain.load_state_dict(scaled.state_dict())
+    c = plain.forward_clip(z, states, actions)
+    assert any((a[v] - c[v]).abs().max() > 1e-4 for v in a)
+
+
+def test_sincos_state_is_continuous_across_the_roll_wrap():
+    """A pointing-down gripper (roll near +-pi): nearly equal poses give nearly equal predictions."""
+    z, states, actions = tiny_clip()
+    near_pi, near_minus_pi = states.clone(), states.clone()
+    near_pi[..., 3] = math.pi - 1e-4
+    near_minus_pi[..., 3] = -math.pi + 1e-4
+    for enc, continuous in (("sincos", True), ("raw", False)):
+        m = tiny_model(state_encoding=enc)
+        with torch.no_grad():
+            for v in m.views:  # make the state token matter so that the raw encoding's jump shows
+                m.predictors[v].state_embed.weight.mul_(50.0)
+        a, b = m.forward_clip(z, near_pi, actions), m.forward_clip(z, near_minus_pi, actions)
+        gap = max(float((a[v] - b[v]).abs().max()) for v in a)
+        assert (gap < 1e-3) == continuous, (enc, gap)
+
+
+def test_sincos_state_keeps_kv_cached_rollout_exact():
+    z, states, actions = tiny_clip()
+    m = tiny_model(state_encoding="sincos", action_scale=SCALE).eval()
+    z0 = {v: z[v][:, 0] for v in m.views}
+    fast, naive = m.rollout(z0, states[:, 0], actions[:, :3]), m.rollout_naive(z0, states[:, 0], actions[:, :3])
+    for v in fast:
+        torch.testing.assert_close(fast[v], naive[v], rtol=1e-4, atol=1e-5)
+
+
+def test_input_options_are_validated():
+    with pytest.raises(ConfigError, match="model.action_scale"):
+        ModelConfig(action_scale=[0.1, 0.1])
+    with pytest.raises(ConfigError, match="model.action_scale"):
+        ModelConfig(action_scale=[0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.0])
+    with pytest.raises(ConfigError, match="model.state_encoding"):
+        ModelConfig(state_encoding="quaternion")
+    assert ModelConfig(state_encoding="sincos").state_inputs == 10 and ModelConfig().state_inputs == 7
