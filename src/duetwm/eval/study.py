@@ -104,14 +104,14 @@ PRESETS: dict[str, StudyPreset] = {
     ),
     "cpu": StudyPreset(
         name="cpu", episodes=300, steps=40, image_size=128,
-        models=(ModelEntry("DUET", "study-duet", 1500), ModelEntry("noxattn", "study-noxattn", 1500),
-                ModelEntry("side", "study-single-side", 1500), ModelEntry("wrist", "study-single-wrist", 1500)),
+        models=(ModelEntry("DUET", "study-duet", 1200), ModelEntry("noxattn", "study-noxattn", 1200),
+                ModelEntry("side", "study-single-side", 1200), ModelEntry("wrist", "study-single-wrist", 1200)),
         suites=(SuiteRun("reach", runs=3, max_steps=40, sim_runs=1),
                 SuiteRun("angled_reach", runs=5, max_steps=40, sim_runs=1),
                 SuiteRun("lift", runs=2),
                 SuiteRun("shifts", runs=1, cases=10, max_steps=40),
                 SuiteRun("camera", runs=1, cases=10, max_steps=40)),
-        sim_plan={"samples": 24, "topk": 6, "iterations": 2},
+        sim_plan={"samples": 16, "topk": 4, "iterations": 2},
     ),
     "paper": StudyPreset(
         name="paper", episodes=3000, steps=60, image_size=224,
