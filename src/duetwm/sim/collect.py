@@ -155,7 +155,20 @@ def _script(env, rng: np.random.Generator) -> list[tuple[str, np.ndarray, float 
 
 
 def generate_episode(scene: str, seed: int, steps: int, image_size: int) -> dict:
-    """Run one scripted episode; returns frames / states at 15 Hz and its metadata (``extra``)."""
+    """Run one scripted episode; returns frames / states at 15 Hz and its metadata (``extra``).
+
+    An episode whose simulation became unstable (not expected: docs/benchmark.md) comes back as
+    ``{"failed": True, "extra", "reason"}`` and is reported by :func:`collect`, not written.
+    """
+    from duetwm.sim.env import SimulationUnstable
+
+    try:
+        return _run_script(scene, seed, steps, image_size)
+    except SimulationUnstable as e:
+        return {"failed": True, "extra": dict(scene_for_seed(scene, seed), seed=int(seed)), "reason": str(e)}
+
+
+def _run_script(scene: str, seed: int, steps: int, image_size: int) -> dict:
     global _CACHE
     from duetwm.sim.oracle import move_towards
 
@@ -190,9 +203,6 @@ def generate_episode(scene: str, seed: int, steps: int, image_size: int) -> dict
             hold += 1
             done = hold >= 3
         _, step_info = env.step(a)
-        if step_info["sim_unstable"]:
-            env.pop_recording()
-            return {"failed": True, "extra": dict(info, seed=int(seed)), "reason": f"simulation unstable at step {n}"}
         track.append(step_info["tracking_pos_error"])
         grasp_steps += int(bool(free_target) and env.is_holding(free_target))
         n += 1

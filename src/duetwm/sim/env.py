@@ -32,7 +32,7 @@ import mujoco
 import numpy as np
 
 from duetwm import geometry as G
-from duetwm.errors import ConfigError
+from duetwm.errors import ConfigError, DuetError
 from duetwm.sim import tasks as T
 from duetwm.sim.kinematics import PandaKinematics
 from duetwm.sim.metrics import StageTracker, pose_errors
@@ -42,14 +42,18 @@ from duetwm.sim.shifts import get_background, perturb_camera
 VIEWS = ("side", "wrist")
 CAMERAS = {"side": "side", "wrist": "robot0_eye_in_hand"}
 PHYSICS_HZ = 300
-CONTROL_EVERY = 1  # physics steps per OSC torque update (holding torques for 5 steps went unstable in contact)
 CONTROL_HZ = 60
 RECORD_HZ = 15
 STEP_SECONDS = 0.25
 TICKS_PER_STEP = int(round(STEP_SECONDS * CONTROL_HZ))  # 15
 RAMP_SECONDS = 0.1  # the reference reaches the target after 0.1 s; the rest of the step settles
-VELOCITY_FEEDFORWARD = 0.0  # weight of the (kd/kp) x' lead (off: it saturated the wrist torques)
-ACCEL_FEEDFORWARD = 0.0  # weight of the x''/kp lead (off, as above)
+# Reflected inertia (kg m^2) given to the six joints of the Robotiq 2F-85's linkage. Robosuite's model
+# leaves the four-bar open (a soft tendon and the links' own mesh contacts hold it in shape) with bare
+# link inertias down to 1.6e-5 kg m^2 and no armature: under fast wrist motion the passive inner-finger
+# joints rattled in those self-contacts until one spun through the linkage ("Nan, Inf or huge value in
+# QACC"). 0.001 (1/5 of what MuJoCo Menagerie's 2F-85 gives its driver joints) removed every
+# instability in the stress tests of docs/benchmark.md ("Stability"), 0.0003 already did; costs nothing.
+GRIPPER_ARMATURE = 0.001
 OSC_KP = 800.0  # stiffer than robosuite's 150: random 6 cm steps track to ~1 cm instead of ~1.6 cm
 TICKS_PER_RECORD = CONTROL_HZ // RECORD_HZ  # 4
 # Per-step action limits (|a_i| <= limit): 6 cm, 0.3 rad (17 deg) per axis, full gripper range.
@@ -63,6 +67,29 @@ HOLD_LIFT = 0.03  # an object counts as lifted this far above its resting height
 MAX_TILT = math.radians(75.0)  # largest angle between the gripper axis and straight down
 
 _HOME_Q_CACHE: dict[str, np.ndarray] = {}
+_LAST_MUJOCO_WARNING = [""]  # MuJoCo's last warning text (its warning callback is process-wide)
+
+
+class SimulationUnstable(DuetError):
+    """MuJoCo found diverging accelerations ("Nan, Inf or huge value in QACC") and reset the simulation.
+
+    Raised by :meth:`DuetEnv.step` (and :meth:`DuetEnv.reset`); the episode cannot go on and the
+    environment needs a new ``reset``. Attributes: ``step`` (1-based number of the episode's step in which
+    it happened, 0: during reset), ``task``, ``seed`` (the episode's reset seed) and ``detail`` (MuJoCo's
+    message, which names the first bad degree of freedom).
+    """
+
+    def __init__(self, step: int, task: str, seed: int | None, detail: str = ""):
+        self.step, self.task, self.seed, self.detail = int(step), task, seed, detail
+        super().__init__(f"simulation unstable in step {self.step} of {task} (seed {seed}): {detail or 'bad QACC'}")
+
+    def __reduce__(self):  # picklable across worker processes
+        return type(self), (self.step, self.task, self.seed, self.detail)
+
+
+def _on_mujoco_warning(msg: str) -> None:
+    _LAST_MUJOCO_WARNING[0] = msg.strip()
+    logging.getLogger("duetwm.sim").warning("MuJoCo: %s", msg)
 
 
 def _tilt(r: np.ndarray) -> float:
@@ -104,9 +131,9 @@ class DuetEnv:
         from robosuite.controllers import load_composite_controller_config
 
         logging.getLogger("robosuite_logs").setLevel(logging.ERROR)  # robosuite logs every controller config
-        # MuJoCo's warnings (e.g. diverging accelerations) go to Python logging, not to MUJOCO_LOG.TXT in
-        # the working directory; steps that trigger one report info["sim_unstable"].
-        mujoco.set_mju_user_warning(lambda msg: logging.getLogger("duetwm.sim").warning("MuJoCo: %s", msg))
+        # MuJoCo's warnings go to Python logging, not to MUJOCO_LOG.TXT in the working directory; a step
+        # with diverging accelerations raises SimulationUnstable.
+        mujoco.set_mju_user_warning(_on_mujoco_warning)
 
         if not isinstance(image_size, int) or image_size < 16 or image_size > 1024:
             raise ConfigError(f"image_size = {image_size!r}: needs an int in [16, 1024]")
@@ -125,8 +152,6 @@ class DuetEnv:
         cfg = load_composite_controller_config(controller="BASIC", robot="Panda")
         arm = cfg["body_parts"]["right"]
         arm.update(input_type="absolute", input_ref_frame="base", kp=OSC_KP, damping_ratio=1.0)
-        self._kp = OSC_KP
-        self._kd_over_kp = 2.0 / math.sqrt(OSC_KP)  # critically damped: kd = 2 sqrt(kp)
         scene_cls = build_scene_class()
         self._scene = scene_cls(
             objects=list(self.objects), background=get_background(background), side_camera=self.side_camera,
@@ -137,10 +162,12 @@ class DuetEnv:
         self._scene.reset()
         self.model: mujoco.MjModel = self._scene.sim.model._model
         self.data: mujoco.MjData = self._scene.sim.data._data
-        self.model.opt.timestep = 1.0 / PHYSICS_HZ
+        m = self.model
+        m.opt.timestep = 1.0 / PHYSICS_HZ
+        m.dof_armature[[m.jnt_dofadr[j] for j in range(m.njnt) if m.joint(j).name.startswith("gripper0_")]] = (
+            GRIPPER_ARMATURE)
         self._substeps = PHYSICS_HZ // CONTROL_HZ
         self._robot = self._scene.robots[0]
-        m = self.model
         self._arm_qadr = np.array([m.joint(f"robot0_joint{i}").qposadr[0] for i in range(1, 8)])
         self._arm_dadr = np.array([m.joint(f"robot0_joint{i}").dofadr[0] for i in range(1, 8)])
         self._grip_act = np.array([m.actuator("gripper0_right_finger_1").id, m.actuator("gripper0_right_finger_2").id])
@@ -160,7 +187,8 @@ class DuetEnv:
             s.name: [g for g in range(m.ngeom) if m.geom_bodyid[g] == self._obj_body[s.name]] for s in self.objects
         }
         self._state_buf = np.zeros(mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_INTEGRATION))
-        # Warm up robosuite's numba-compiled controller code before any GL context exists (facts §6).
+        # Warm up robosuite's numba-compiled controller code before any GL context exists: on a cold numba
+        # cache the first step compiles for seconds, and renderers created before that can return stale frames.
         self._reset_physics(np.random.default_rng(0))
         self._renderer: mujoco.Renderer | None = None
         if render:
@@ -243,17 +271,17 @@ class DuetEnv:
         """One 60 Hz controller tick towards the base-frame pose (pos, rot matrix)."""
         arm = np.concatenate([pos, G.matrix_to_axis_angle(rot), [0.0]])
         m, d = self.model, self.data
-        for k in range(self._substeps):
+        for k in range(self._substeps):  # OSC torques recomputed at every physics step
             mujoco.mj_step1(m, d)
-            if k % CONTROL_EVERY == 0:  # OSC torques, held (zero-order) for CONTROL_EVERY physics steps
-                self._robot.control(arm, policy_step=(k == 0))
-                d.ctrl[self._grip_act] = self._grip_cmd * GRIPPER_CLOSED_QPOS
+            self._robot.control(arm, policy_step=(k == 0))
+            d.ctrl[self._grip_act] = self._grip_cmd * GRIPPER_CLOSED_QPOS
             mujoco.mj_step2(m, d)
         self._ticks += 1
 
     def _reset_physics(self, rng: np.random.Generator) -> None:
         self._scene.reset()  # soft reset: robot at home_q, controllers reset
         m, d = self.model, self.data
+        bad_before = self._bad_qacc_count()
         self._grip_cmd = 0.0
         for spec in self.objects:
             dxy = rng.uniform(-OBJECT_JITTER, OBJECT_JITTER, 2)
@@ -276,6 +304,7 @@ class DuetEnv:
         for _ in range(20):  # let free objects settle and the controller take hold (1/3 s)
             self._tick(p, r)
         mujoco.mj_forward(m, d)
+        self._check_stable(bad_before, 0)
         self._ticks = 0
         self._rest_z = {n: float(self.object_position(n)[2]) for n in self._obj_joint}
 
@@ -341,34 +370,38 @@ class DuetEnv:
                 obs[v] = self.render_view(v)
         return obs
 
+    def _clear_recording(self) -> None:
+        self._rec_states: list[np.ndarray] = []
+        self._rec_frames: dict[str, list[np.ndarray]] = {v: [] for v in VIEWS}
+
     def _record_frame(self) -> None:
         if not self.record:
             return
         self._rec_states.append(self.state())
         if self._renderer is not None:
-            self._rec_side.append(self.render_view("side"))
-            self._rec_wrist.append(self.render_view("wrist"))
+            for v in VIEWS:
+                self._rec_frames[v].append(self.render_view(v))
 
     def pop_recording(self) -> dict:
         """The 15 Hz frames recorded since the last call / reset: ``{"side": [N,S,S,3], "wrist", "states": [N,7]}``."""
         out = {"states": np.array(self._rec_states, dtype=np.float64).reshape(-1, 7)}
         if self._renderer is not None:
             s = self.image_size
-            out["side"] = np.array(self._rec_side, dtype=np.uint8).reshape(-1, s, s, 3)
-            out["wrist"] = np.array(self._rec_wrist, dtype=np.uint8).reshape(-1, s, s, 3)
-        self._rec_states, self._rec_side, self._rec_wrist = [], [], []
+            for v in VIEWS:
+                out[v] = np.array(self._rec_frames[v], dtype=np.uint8).reshape(-1, s, s, 3)
+        self._clear_recording()
         return out
 
     # ------------------------------------------------------------------ API
     def reset(self, seed: int = 0) -> dict:
         """Place objects (seeded jitter), put the robot at home; returns the first observation."""
-        self._reset_physics(np.random.default_rng([int(seed), 0xD0E7]))
         self._seed = int(seed)
+        self._reset_physics(np.random.default_rng([int(seed), 0xD0E7]))
         self._goals = self._compute_goals()
         self._stage_idx = 0
         self._trackers = [StageTracker(s.name, s.steps, s.pos_tol, s.ori_tol, s.needs_grasp) for s in self.task.stages]
         self._steps = 0
-        self._rec_states, self._rec_side, self._rec_wrist = [], [], []
+        self._clear_recording()
         self._record_frame()
         self._started = True
         return self._observation()
@@ -412,7 +445,7 @@ class DuetEnv:
         if not self._started:
             raise ConfigError("call reset() before step()")
         tgt = self.target_state(action)
-        bad_before = int(self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number)
+        bad_before = self._bad_qacc_count()
         p0, r0 = self.eef_pose()
         r1 = G.euler_to_matrix(tgt[3:6])
         rel = G.matrix_to_axis_angle(r1 @ r0.T)
@@ -422,18 +455,12 @@ class DuetEnv:
         dt = 1.0 / CONTROL_HZ
         for k in range(1, TICKS_PER_STEP + 1):
             # Reference: a cubic Hermite curve from the measured pose and velocity to the target at
-            # rest over RAMP_SECONDS. The goal sent to the OSC leads it by the feed-forward terms
-            # (kd/kp) x' + x''/kp of the controller's spring-damper dynamics, so the hand follows the
-            # curve instead of lagging behind it.
+            # rest over RAMP_SECONDS; the OSC follows it point by point.
             tau = min(1.0, k * dt / T_)
-            if tau < 1.0:
-                h = np.array([2 * tau**3 - 3 * tau**2 + 1, tau**3 - 2 * tau**2 + tau, -2 * tau**3 + 3 * tau**2])
-                dh = np.array([6 * tau**2 - 6 * tau, 3 * tau**2 - 4 * tau + 1, -6 * tau**2 + 6 * tau]) / T_
-                ddh = np.array([12 * tau - 6, 6 * tau - 4, -12 * tau + 6]) / T_**2
+            if tau < 1.0:  # Hermite basis: weights of (start, start velocity * T, end)
+                c = np.array([2 * tau**3 - 3 * tau**2 + 1, tau**3 - 2 * tau**2 + tau, -2 * tau**3 + 3 * tau**2])
             else:
-                h, dh, ddh = np.array([0.0, 0.0, 1.0]), np.zeros(3), np.zeros(3)
-            lead = VELOCITY_FEEDFORWARD * self._kd_over_kp * dh + ACCEL_FEEDFORWARD * ddh / self._kp
-            c = h + lead  # weights of (start, start velocity * T, end)
+                c = np.array([0.0, 0.0, 1.0])
             pos = c[0] * p0 + c[1] * T_ * v0 + c[2] * tgt[:3]
             theta = c[1] * T_ * w0 + c[2] * rel  # axis-angle from r0 (small-angle blend)
             self._tick(pos, G.axis_angle_to_matrix(theta) @ r0)
@@ -442,10 +469,20 @@ class DuetEnv:
                 self._record_frame()
         mujoco.mj_forward(self.model, self.data)
         self._steps += 1
-        info = self._evaluate(tgt)
-        # MuJoCo resets the simulation when accelerations blow up; flag it rather than hide it.
-        info["sim_unstable"] = int(self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number) > bad_before
-        return self._observation(), info
+        self._check_stable(bad_before, self._steps)
+        return self._observation(), self._evaluate(tgt)
+
+    def _bad_qacc_count(self) -> int:
+        return int(self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number)
+
+    def _check_stable(self, bad_before: int, step: int) -> None:
+        """Raise :class:`SimulationUnstable` if MuJoCo reported diverging accelerations since ``bad_before``.
+
+        MuJoCo then resets the simulation data, so the episode cannot continue.
+        """
+        if self._bad_qacc_count() > bad_before:
+            self._started = False
+            raise SimulationUnstable(step, self.task.name, getattr(self, "_seed", None), _LAST_MUJOCO_WARNING[0])
 
     def _evaluate(self, tgt: np.ndarray) -> dict:
         s = self.state()
@@ -473,7 +510,6 @@ class DuetEnv:
             "tracking_pos_error": tpe,
             "tracking_ori_error": toe,
             "done": done,
-            "sim_unstable": False,
         }
 
     def episode_summary(self) -> dict:
