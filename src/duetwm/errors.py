@@ -21,6 +21,23 @@ class CheckpointError(DuetError, ValueError):
     """A checkpoint or feature cache is missing, corrupt or does not match the config."""
 
 
+class SimulationUnstable(DuetError):
+    """MuJoCo found diverging accelerations ("Nan, Inf or huge value in QACC") and reset the simulation.
+
+    Raised by :meth:`duetwm.sim.env.DuetEnv.step` (and ``reset``); the episode cannot go on and the
+    environment needs a new ``reset``. Attributes: ``step`` (1-based number of the episode's step in which
+    it happened, 0: during reset), ``task``, ``seed`` (the episode's reset seed) and ``detail`` (MuJoCo's
+    message, which names the first bad degree of freedom).
+    """
+
+    def __init__(self, step: int, task: str, seed: int | None, detail: str = ""):
+        self.step, self.task, self.seed, self.detail = int(step), task, seed, detail
+        super().__init__(f"simulation unstable in step {self.step} of {task} (seed {seed}): {detail or 'bad QACC'}")
+
+    def __reduce__(self):  # picklable across worker processes
+        return type(self), (self.step, self.task, self.seed, self.detail)
+
+
 def check(cond: bool, field: str, value: Any, why: str) -> None:
     """Raise :class:`ConfigError` naming ``field`` and ``value`` unless ``cond`` holds."""
     if not cond:

@@ -65,6 +65,7 @@ def random_target(rng: np.random.Generator) -> np.ndarray:
 def goal_free_episode(seed: int, steps: int, image_size: int, env_cache: dict | None = None) -> dict:
     """Run one episode; returns ``{"side", "wrist", "states", "task", "extra"}`` (or ``failed``)."""
     from duetwm import geometry as G
+    from duetwm.errors import SimulationUnstable
     from duetwm.sim.env import ACTION_LIMITS, make_env
     from duetwm.sim.oracle import move_towards
 
@@ -91,9 +92,10 @@ def goal_free_episode(seed: int, steps: int, image_size: int, env_cache: dict | 
             a = move_towards(s, target, max_pos=speed, max_rot=turn, gripper=target[6] - env.target_state(
                 np.zeros(7))[6])
             a[:6] += rng.normal(0.0, [0.005, 0.005, 0.005, 0.03, 0.03, 0.03])
-        obs, info = env.step(a)
-        if info.get("sim_unstable"):
-            return {"failed": True, "seed": int(seed), "reason": f"simulation unstable at step {n}"}
+        try:
+            obs, _ = env.step(a)
+        except SimulationUnstable as e:  # reported by the collection, not written
+            return {"failed": True, "seed": int(seed), "reason": str(e)}
         side.append(obs["side"])
         wrist.append(obs["wrist"])
         states.append(obs["state"])

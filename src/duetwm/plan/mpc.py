@@ -32,6 +32,7 @@ import numpy as np
 import torch
 
 from duetwm import geometry
+from duetwm.errors import SimulationUnstable
 from duetwm.plan.cem import CEMPlanner, build_planner, shift_plan
 from duetwm.plan.config import PlanConfig
 
@@ -218,8 +219,9 @@ def run_episode(env, policy: Policy, seed: int, max_steps: int | None = None, vi
     Returns:
         ``{"success", "unstable_step", "steps", "final_position_error" (m), "final_orientation_error" (deg),
         "stages", "seconds", "log": [per-step dicts]}``; ``stages`` maps each stage of the task to its
-        success; ``unstable_step`` is the first step the simulator reported unstable (``None``: none),
-        and such a run counts as a failure.
+        success; ``unstable_step`` is the step in which the environment raised
+        :class:`~duetwm.errors.SimulationUnstable` (``None``: none): the episode ends there and counts as
+        a failure.
     """
     t0 = time.perf_counter()
     budget = int(max_steps if max_steps is not None else getattr(env, "episode_steps", None) or env.max_steps)
@@ -237,19 +239,21 @@ def run_episode(env, policy: Policy, seed: int, max_steps: int | None = None, vi
 
         bar = tqdm(total=budget, desc=f"{policy.name} seed {seed}", leave=False)
     try:
-        while steps < budget and not (stop_on_success and success):
+        while steps < budget and not (stop_on_success and success) and unstable is None:
             actions, pinfo = policy.act(obs)
             for action in actions:
                 if steps >= budget:
                     break
-                obs, info = env.step(np.asarray(action, dtype=np.float64))
+                try:
+                    obs, info = env.step(np.asarray(action, dtype=np.float64))
+                except SimulationUnstable:
+                    unstable = steps + 1  # the physics blew up: the run ends as a failure
+                    break
                 steps += 1
                 if bar:
                     bar.update(1)
                 pos, ang = pose_errors(obs["state"], goal["state"])
                 success = bool(info.get("episode_success", success or info.get("success", False)))
-                if info.get("sim_unstable") and unstable is None:
-                    unstable = steps  # the physics blew up: the run is a failure whatever follows
                 entry = {"step": steps, "action": [float(a) for a in action], "position_error": pos,
                          "orientation_error": ang, "success": success}
                 entry.update(pinfo)
@@ -270,9 +274,9 @@ def run_episode(env, policy: Policy, seed: int, max_steps: int | None = None, vi
             writer.close()
         if bar:
             bar.close()
-    pos, ang = pose_errors(obs["state"], goal["state"])
+    pos, ang = pose_errors(obs["state"], goal["state"])  # after an instability: the last good observation
     stages = {}
-    if hasattr(env, "episode_summary"):
+    if hasattr(env, "episode_summary") and unstable is None:
         summary = env.episode_summary()
         stages = {s["stage"]: bool(s["success"]) for s in summary["stages"]}
         success = bool(summary["success"])

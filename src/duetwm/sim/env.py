@@ -32,7 +32,7 @@ import mujoco
 import numpy as np
 
 from duetwm import geometry as G
-from duetwm.errors import ConfigError, DuetError
+from duetwm.errors import ConfigError, SimulationUnstable
 from duetwm.sim import tasks as T
 from duetwm.sim.kinematics import PandaKinematics
 from duetwm.sim.metrics import StageTracker, pose_errors
@@ -68,23 +68,6 @@ MAX_TILT = math.radians(75.0)  # largest angle between the gripper axis and stra
 
 _HOME_Q_CACHE: dict[str, np.ndarray] = {}
 _LAST_MUJOCO_WARNING = [""]  # MuJoCo's last warning text (its warning callback is process-wide)
-
-
-class SimulationUnstable(DuetError):
-    """MuJoCo found diverging accelerations ("Nan, Inf or huge value in QACC") and reset the simulation.
-
-    Raised by :meth:`DuetEnv.step` (and :meth:`DuetEnv.reset`); the episode cannot go on and the
-    environment needs a new ``reset``. Attributes: ``step`` (1-based number of the episode's step in which
-    it happened, 0: during reset), ``task``, ``seed`` (the episode's reset seed) and ``detail`` (MuJoCo's
-    message, which names the first bad degree of freedom).
-    """
-
-    def __init__(self, step: int, task: str, seed: int | None, detail: str = ""):
-        self.step, self.task, self.seed, self.detail = int(step), task, seed, detail
-        super().__init__(f"simulation unstable in step {self.step} of {task} (seed {seed}): {detail or 'bad QACC'}")
-
-    def __reduce__(self):  # picklable across worker processes
-        return type(self), (self.step, self.task, self.seed, self.detail)
 
 
 def _on_mujoco_warning(msg: str) -> None:
