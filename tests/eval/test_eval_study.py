@@ -103,3 +103,8 @@ def test_quick_study_runs_every_stage_and_resumes(tmp_path):
     assert again["tables"] == first["tables"]
     study2 = json.loads(Path(again["study"]).read_text())
     assert all(t["skipped"] for t in study2["train"].values())
+
+
+def test_eval_shards_need_trained_models(tmp_path):
+    with pytest.raises(ConfigError, match="not trained"):
+        S.run_study("cpu", tmp_path / "s", shard=(1, 4))

@@ -119,7 +119,7 @@ def test_rollout_states_follow_apply_action():
 def test_independent_dual_view_combines_two_single_view_models():
     side, wrist = tiny_model("single", ("side",), seed=1), tiny_model("single", ("wrist",), seed=2)
     both = IndependentDualView({"wrist": wrist, "side": side}).eval()
-    assert both.views == ("side", "wrist") and both.cost_normalization == "per_view"
+    assert both.views == ("side", "wrist") and both.cost_normalization == "joint"  # paper eq. 7
     z, s, a = tiny_clip()
     z0 = {v: z[v][:, 0] for v in both.views}
     with torch.no_grad():

@@ -63,3 +63,21 @@ def test_input_options_are_validated():
     with pytest.raises(ConfigError, match="model.state_encoding"):
         ModelConfig(state_encoding="quaternion")
     assert ModelConfig(state_encoding="sincos").state_inputs == 10 and ModelConfig().state_inputs == 7
+
+
+def test_predictions_live_in_the_targets_normalised_space():
+    """normalize_predictions: every predicted patch has zero mean and unit variance over channels,
+    in teacher forcing and in the KV-cached rollout (which feeds predictions back)."""
+    z, states, actions = tiny_clip()
+    for on in (True, False):
+        m = tiny_model(normalize_predictions=on).eval()
+        tf = m.forward_clip(z, states, actions)
+        z0 = {v: z[v][:, 0] for v in m.views}
+        ro = m.rollout(z0, states[:, 0], actions[:, :3])
+        for out in (tf, ro):
+            for v in m.views:
+                mean, std = out[v].mean(-1), out[v].std(-1, unbiased=False)
+                normed = bool(mean.abs().max() < 1e-4 and (std - 1).abs().max() < 1e-2)
+                assert normed == on, (on, float(mean.abs().max()), float(std.mean()))
+    raw = tiny_model(normalize_targets=False).eval().forward_clip(z, states, actions)  # raw targets: raw outputs
+    assert all(float(raw[v].std(-1).mean()) < 0.5 for v in raw)

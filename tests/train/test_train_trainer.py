@@ -148,4 +148,4 @@ def test_grad_accum_reaches_the_same_global_batch(tiny_data, tiny_cache, tmp_pat
     assert two["train"]["loss/total"] == pytest.approx(one["train"]["loss/total"], rel=1e-5)
     a, b = _weights(tmp_path / "one"), _weights(tmp_path / "two")
     for k in a:
-        torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-6)
+        torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-5)  # summation order (Adam scales tiny grads up)

@@ -347,26 +347,32 @@ def run_study(preset: str | StudyPreset, out: str | Path, *, seed: int = 0, work
         timings[name] = time.perf_counter() - t0
         return r
 
-    log(f"[study {preset.name}] 1 collect {preset.episodes} goal-free episodes x {preset.steps} steps -> {data_dir}")
-    data = timed("collect", lambda: collect_goal_free(data_dir, preset.episodes, preset.steps, preset.image_size,
-                                                      seed=0, workers=workers, progress=progress))
-    if data["failed"]:
-        log(f"[study] {len(data['failed'])} episode(s) not written (unstable simulation): {data['failed']}")
-    data["minutes"] = timings["collect"] / 60
+    if shard[1] > 1:  # a job array shares one --out: only the evaluation is split, on trained models
+        missing = [m.name for m in preset.models if not (train_dir / m.name / "summary.json").is_file()]
+        if missing:
+            raise ConfigError(f"--shard {shard[0]}/{shard[1]}: entries {missing} are not trained in {train_dir}; "
+                              f"run `duet study --preset {preset.name} --out {out}` once without --shard "
+                              "(it collects, encodes and trains, then evaluates), or train first, then start the shards")
     prev = out / "study.json"
-    if prev.is_file():  # a resumed study keeps the collection time it measured the first time
-        old = json.loads(prev.read_text())
-        data["minutes"] = max(data["minutes"], (old.get("data") or {}).get("minutes", 0.0))
-        timings.update({k: max(v, timings.get(k, 0.0)) for k, v in old.get("timings", {}).items()})
-
-    log(f"[study {preset.name}] 2 encode -> {cache_dir}")
-    timed("encode", lambda: encode_dataset(model_config(preset.models[0].config, data_dir, 100), cache_dir,
-                                           device="cpu", progress=progress))
-    summaries = {}
-    for m in preset.models:
-        log(f"[study {preset.name}] 3 train {m.name} ({m.config}, {m.steps} steps) -> {train_dir / m.name}")
-        summaries[m.name] = timed(f"train_{m.name}", lambda m=m: train_stage(m.config, data_dir, cache_dir,
-                                                                           train_dir / m.name, m.steps))
+    old = json.loads(prev.read_text()) if prev.is_file() else {}
+    if shard[1] == 1:
+        log(f"[study {preset.name}] 1 collect {preset.episodes} goal-free episodes x {preset.steps} steps -> {data_dir}")
+        data = timed("collect", lambda: collect_goal_free(data_dir, preset.episodes, preset.steps, preset.image_size,
+                                                          seed=0, workers=workers, progress=progress))
+        if data["failed"]:
+            log(f"[study] {len(data['failed'])} episode(s) not written (unstable simulation): {data['failed']}")
+        log(f"[study {preset.name}] 2 encode -> {cache_dir}")
+        timed("encode", lambda: encode_dataset(model_config(preset.models[0].config, data_dir, 100), cache_dir,
+                                               device="cpu", progress=progress))
+        summaries = {}
+        for m in preset.models:
+            log(f"[study {preset.name}] 3 train {m.name} ({m.config}, {m.steps} steps) -> {train_dir / m.name}")
+            summaries[m.name] = timed(f"train_{m.name}", lambda m=m: train_stage(
+                m.config, data_dir, cache_dir, train_dir / m.name, m.steps))
+    else:  # an evaluation shard: the data and models are finished and shared
+        data = dict(old.get("data") or {"episodes": None, "frames": None, "failed": []})
+        summaries = {m.name: {**json.loads((train_dir / m.name / "summary.json").read_text()), "skipped": True}
+                     for m in preset.models}
     suites = {}
     for s in preset.suites:
         log(f"[study {preset.name}] 4 evaluate {s.suite}: {s.runs} run(s) x "
@@ -380,6 +386,9 @@ def run_study(preset: str | StudyPreset, out: str | Path, *, seed: int = 0, work
             "paired": paired_tables(out / "eval" / s.suite, names, cases, s.runs, preset.reference)
             if preset.reference in names else {},
         }
+    for k, v in old.get("timings", {}).items():  # a resumed study adds the time its earlier runs took
+        timings[k] = timings.get(k, 0.0) + v
+    data["minutes"] = timings.get("collect", 0.0) / 60
     study = {"preset": preset.name, "seed": seed, "smoke": smoke, "reference": preset.reference,
              "data": data, "train": {n: {k: s.get(k) for k in ("steps", "wall_s", "params_trainable", "skipped")}
                                      for n, s in summaries.items()},

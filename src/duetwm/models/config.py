@@ -36,6 +36,10 @@ class ModelConfig:
         ar_steps: K, the autoregressive rollout length of the loss (paper 2).
         normalize_targets: layer-normalise encoder features (no affine; inputs and targets) as
             V-JEPA 2 does, so the L1 loss and planning costs are on a per-patch unit scale.
+        normalize_predictions: layer-normalise every predicted frame the same way (V-JEPA 2-AC's
+            ``normalize_reps``), so predictions live in the targets' space in teacher forcing, in the
+            autoregressive steps (which feed them back) and in planning rollouts. Applies only with
+            ``normalize_targets`` (raw targets have no normalised space to match).
         action_dim / state_dim: 7 (xyz, roll-pitch-yaw, gripper).
         action_scale: per-dimension divisor applied to the actions before the action token's linear
             map (``None``: raw actions, as V-JEPA 2-AC). Raw end-effector deltas of a few centimetres
@@ -60,6 +64,7 @@ class ModelConfig:
     max_frames: int = 64
     ar_steps: int = 2
     normalize_targets: bool = True
+    normalize_predictions: bool = True
     action_dim: int = 7
     state_dim: int = 7
     action_scale: tuple[float, ...] | None = None

@@ -173,6 +173,7 @@ class ActionConditionedPredictor(nn.Module):
         self.blocks = nn.ModuleList(Block(cfg.width, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.depth))
         self.norm = nn.LayerNorm(cfg.width, eps=LN_EPS)
         self.out = nn.Linear(cfg.width, enc_dim)
+        self.normalize_output = cfg.normalize_predictions and cfg.normalize_targets
         spatial, time = rope_angles(cfg.width // cfg.heads, self.patch_grid, cfg.rope_theta)
         self.register_buffer("rope_spatial", spatial, persistent=False)  # [N, hd/2]
         self.register_buffer("rope_time", time, persistent=False)  # [N, hd/2]
@@ -240,6 +241,8 @@ class ActionConditionedPredictor(nn.Module):
             new_v.append(v)
         x = x.view(B, T, self.tokens_per_frame, self.width)[:, :, 2:]  # [B, T, P, W] patch tokens only
         out = self.out(self.norm(x))  # [B, T, P, D]
+        if self.normalize_output:  # into the layer-normalised space of the targets (no affine)
+            out = F.layer_norm(out, (out.shape[-1],))
         if use_cache or cache is not None:
             return out, KVCache(new_k, new_v, past + T)
         return out

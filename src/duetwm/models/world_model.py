@@ -272,11 +272,12 @@ class WorldModel(nn.Module):
 class IndependentDualView(nn.Module):
     """Two separately trained single-view models used together (``{"side": m1, "wrist": m2}``).
 
-    Same interface as :class:`WorldModel`; each view is predicted by its own model only, and the planner
-    normalises each view's cost on its own (``cost_normalization = "per_view"``).
+    Same interface as :class:`WorldModel`; each view is predicted by its own model only. The planner
+    normalises the summed cost jointly (paper eq. 7, ``cost_normalization="joint"``, the default) or
+    each view's cost on its own and sums them (``"per_view"``, an option of ours).
     """
 
-    def __init__(self, models: dict[str, nn.Module]):
+    def __init__(self, models: dict[str, nn.Module], cost_normalization: str = "joint"):
         super().__init__()
         if not isinstance(models, dict) or not models or any(v not in VIEWS for v in models):
             raise ConfigError(f"IndependentDualView needs a dict {{view: model}} with views from {VIEWS}, "
@@ -286,7 +287,10 @@ class IndependentDualView(nn.Module):
                 raise ConfigError(f"IndependentDualView: the model given for view {v!r} predicts {m.views}")
         self.views = tuple(v for v in VIEWS if v in models)
         self.models = nn.ModuleDict({v: models[v] for v in self.views})
-        self.cost_normalization = "per_view"
+        if cost_normalization not in ("joint", "per_view"):
+            raise ConfigError(f"IndependentDualView: cost_normalization {cost_normalization!r} must be "
+                              "'joint' or 'per_view'")
+        self.cost_normalization = cost_normalization
         first = self.models[self.views[0]]
         self.enc_dim, self.patch_grid = first.enc_dim, first.patch_grid
         self.num_patches, self.tokens_per_frame = first.num_patches, first.tokens_per_frame
