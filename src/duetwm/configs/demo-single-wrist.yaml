@@ -20,6 +20,9 @@ model:
   xattn_heads: 4
   xattn_mlp_ratio: 1.0
   max_frames: 8
+  action_scale: [0.06, 0.06, 0.06, 0.3, 0.3, 0.3, 1.0]   # inputs in [-1, 1] (see docs/results.md)
+  state_encoding: sincos   # continuous where the pointing-down roll wraps at +-pi
+  residual: true           # the head predicts the change of its input latents (ours)
 data:
   sources:
     - {format: lerobot, root: runs/demo/data}   # what `duet demo` collects
@@ -44,7 +47,7 @@ plan:
   iterations: 2
   horizon: 1
   temperature: 0.1
-  # full 7-DoF sampling; small rotation steps (the reach goals keep the home orientation), gripper fixed
-  init_std: [0.03, 0.03, 0.03, 0.02, 0.02, 0.02, 0.0]
+  # full 7-DoF sampling, as the study presets
+  init_std: [0.03, 0.03, 0.03, 0.1, 0.1, 0.1, 0.2]
   max_action: [0.06, 0.06, 0.06, 0.3, 0.3, 0.3, 1.0]   # the simulator's per-step limits
   chunk_size: 256

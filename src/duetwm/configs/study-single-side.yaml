@@ -5,7 +5,7 @@
 # per frame); depth-3 width-96 heads (`duet info --config study-single-side` prints parameters and FLOPs).
 # Inputs are normalised (model.action_scale: the simulator's per-step limits; model.state_encoding:
 # sincos, continuous where the pointing-down gripper's roll wraps at +-pi): see docs/results.md for
-# the ablation. Planning: CEM 64 samples, top-8, 2 iterations, horizon 1, full 7-DoF sampling.
+# the ablation; model.residual: the head predicts the change of its input latents. Planning: CEM 64 samples, top-8, 2 iterations, horizon 1, full 7-DoF sampling.
 name: study-single-side
 encoder:
   name: efficientnet-lite0
@@ -24,6 +24,7 @@ model:
   max_frames: 8
   action_scale: [0.06, 0.06, 0.06, 0.3, 0.3, 0.3, 1.0]
   state_encoding: sincos
+  residual: true          # the head predicts the change (ours; see docs/results.md)
 data:
   sources:
     - {format: lerobot, root: runs/study/data}   # what `duet study` collects

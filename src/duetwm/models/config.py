@@ -40,6 +40,10 @@ class ModelConfig:
             ``normalize_reps``), so predictions live in the targets' space in teacher forcing, in the
             autoregressive steps (which feed them back) and in planning rollouts. Applies only with
             ``normalize_targets`` (raw targets have no normalised space to match).
+        residual: predict the change instead of the frame: the head's output is added to its input
+            latents (``z_t + f(...)``, the output map zero-initialised, so an untrained head predicts "no
+            change"). Ours, not the paper's: a head narrower than the encoder (``width < enc_dim``)
+            cannot even pass the latents through, and most patches do not change between frames.
         action_dim / state_dim: 7 (xyz, roll-pitch-yaw, gripper).
         action_scale: per-dimension divisor applied to the actions before the action token's linear
             map (``None``: raw actions, as V-JEPA 2-AC). Raw end-effector deltas of a few centimetres
@@ -65,6 +69,7 @@ class ModelConfig:
     ar_steps: int = 2
     normalize_targets: bool = True
     normalize_predictions: bool = True
+    residual: bool = False
     action_dim: int = 7
     state_dim: int = 7
     action_scale: tuple[float, ...] | None = None

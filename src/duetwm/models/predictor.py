@@ -174,6 +174,7 @@ class ActionConditionedPredictor(nn.Module):
         self.norm = nn.LayerNorm(cfg.width, eps=LN_EPS)
         self.out = nn.Linear(cfg.width, enc_dim)
         self.normalize_output = cfg.normalize_predictions and cfg.normalize_targets
+        self.residual = cfg.residual
         spatial, time = rope_angles(cfg.width // cfg.heads, self.patch_grid, cfg.rope_theta)
         self.register_buffer("rope_spatial", spatial, persistent=False)  # [N, hd/2]
         self.register_buffer("rope_time", time, persistent=False)  # [N, hd/2]
@@ -181,6 +182,8 @@ class ActionConditionedPredictor(nn.Module):
 
     def _init_weights(self):
         init_weights(self, [self.blocks])
+        if self.residual:  # an untrained residual head predicts exactly "no change"
+            nn.init.zeros_(self.out.weight)
 
     def _state_inputs(self, states: torch.Tensor) -> torch.Tensor:
         """``[B, T, 7]`` states -> the state token's inputs (``[B, T, 10]`` with ``sincos``)."""
@@ -241,6 +244,8 @@ class ActionConditionedPredictor(nn.Module):
             new_v.append(v)
         x = x.view(B, T, self.tokens_per_frame, self.width)[:, :, 2:]  # [B, T, P, W] patch tokens only
         out = self.out(self.norm(x))  # [B, T, P, D]
+        if self.residual:
+            out = out + z  # the head predicts the change of its input latents
         if self.normalize_output:  # into the layer-normalised space of the targets (no affine)
             out = F.layer_norm(out, (out.shape[-1],))
         if use_cache or cache is not None:
