@@ -81,3 +81,20 @@ def test_predictions_live_in_the_targets_normalised_space():
                 assert normed == on, (on, float(mean.abs().max()), float(std.mean()))
     raw = tiny_model(normalize_targets=False).eval().forward_clip(z, states, actions)  # raw targets: raw outputs
     assert all(float(raw[v].std(-1).mean()) < 0.5 for v in raw)
+
+
+def test_residual_head_starts_as_copy_and_keeps_the_cache_exact():
+    z, states, actions = tiny_clip()
+    m = tiny_model(residual=True, normalize_predictions=False).eval()
+    tf = m.forward_clip(z, states, actions)
+    zc = m.condition({v: z[v][:, :-1] for v in m.views})
+    for v in m.views:  # zero-initialised output map: the untrained head predicts "no change"
+        torch.testing.assert_close(tf[v], zc[v])
+    with torch.no_grad():
+        for v in m.views:
+            torch.nn.init.normal_(m.predictors[v].out.weight, std=0.05)
+    z0 = {v: z[v][:, 0] for v in m.views}
+    fast, naive = m.rollout(z0, states[:, 0], actions[:, :3]), m.rollout_naive(z0, states[:, 0], actions[:, :3])
+    for v in fast:
+        torch.testing.assert_close(fast[v], naive[v], rtol=1e-4, atol=1e-5)
+        assert (fast[v][:, 0] - z0[v]).abs().mean() > 1e-3  # and it does predict a change once trained
