@@ -203,13 +203,19 @@ def run_job(entry: Entry, job: dict, out: Path, video: bool = False, max_steps: 
     import torch
 
     from duetwm.plan.mpc import run_episode
+    from duetwm.sim.env import SimulationUnstable
 
     torch.set_num_threads(max(1, torch.get_num_threads()))
     env = get_env(job["case"], entry.image_size, render=entry.planner == "cem" or video)
     policy = make_policy(entry, job["seed"], env)
     path = run_path(out, entry.name, job["task"], job["run"])
     vid = path.with_suffix(".mp4") if video and job["run"] == 0 else None
-    rec = run_episode(env, policy, job["seed"], max_steps=max_steps, video=vid, stop_on_success=stop_on_success)
+    try:
+        rec = run_episode(env, policy, job["seed"], max_steps=max_steps, video=vid, stop_on_success=stop_on_success)
+    except SimulationUnstable as e:  # a failed run; it has no final errors (never an FPE / FAE sample)
+        rec = {"policy": policy.name, "seed": int(job["seed"]), "success": False, "steps": e.step,
+               "final_position_error": None, "final_orientation_error": None, "stages": {},
+               "sim_unstable": {"step": e.step, "detail": e.detail}, "seconds": None, "log": []}
     rec.update({"entry": entry.name, "task": job["task"], "run": job["run"], "views": entry.views})
     write_json(path, rec)
     return {k: v for k, v in rec.items() if k != "log"}

@@ -81,8 +81,8 @@ def scene_for_seed(scene: str, seed: int) -> dict:
 class _EnvCache:
     """A few environments per worker, keyed by scene (building one takes ~1-3 s)."""
 
-    def __init__(self, image_size: int, size: int = 3):
-        self.image_size, self.size, self.envs = image_size, size, {}
+    def __init__(self, image_size: int, render: bool = True, size: int = 3):
+        self.image_size, self.render, self.size, self.envs = image_size, render, size, {}
 
     def get(self, task: str, background: str, layout: str | None):
         from duetwm.sim.env import make_env
@@ -93,7 +93,7 @@ class _EnvCache:
                 old = next(iter(self.envs))
                 self.envs.pop(old).close()
             self.envs[key] = make_env(task, image_size=self.image_size, background=background, layout=layout,
-                                      render=True, record=True)
+                                      render=self.render, record=True)
         env = self.envs.pop(key)
         self.envs[key] = env  # most recently used last
         return env
@@ -154,27 +154,29 @@ def _script(env, rng: np.random.Generator) -> list[tuple[str, np.ndarray, float 
     return segs
 
 
-def generate_episode(scene: str, seed: int, steps: int, image_size: int) -> dict:
+def generate_episode(scene: str, seed: int, steps: int, image_size: int, render: bool = True) -> dict:
     """Run one scripted episode; returns frames / states at 15 Hz and its metadata (``extra``).
 
+    ``render=False`` runs the same physics without images (no ``side`` / ``wrist``; tests, stability checks).
     An episode whose simulation became unstable (not expected: docs/benchmark.md) comes back as
     ``{"failed": True, "extra", "reason"}`` and is reported by :func:`collect`, not written.
     """
     from duetwm.sim.env import SimulationUnstable
 
     try:
-        return _run_script(scene, seed, steps, image_size)
+        return _run_script(scene, seed, steps, image_size, render)
     except SimulationUnstable as e:
         return {"failed": True, "extra": dict(scene_for_seed(scene, seed), seed=int(seed)), "reason": str(e)}
 
 
-def _run_script(scene: str, seed: int, steps: int, image_size: int) -> dict:
+def _run_script(scene: str, seed: int, steps: int, image_size: int, render: bool) -> dict:
     global _CACHE
     from duetwm.sim.oracle import move_towards
 
     info = scene_for_seed(scene, seed)
-    if _CACHE is None or _CACHE.image_size != image_size:
-        _CACHE = _EnvCache(image_size)
+    if _CACHE is None or (_CACHE.image_size, _CACHE.render) != (image_size, render):
+        close_cached_envs()
+        _CACHE = _EnvCache(image_size, render)
     env = _CACHE.get(info["task"], info["background"], info["layout"])
     env.observe_images = False  # the 15 Hz recording renders what is written; skip per-step images
     rng = np.random.default_rng([int(seed), 0x5C12])
@@ -213,7 +215,7 @@ def _run_script(scene: str, seed: int, steps: int, image_size: int) -> dict:
     extra = dict(info, seed=int(seed), steps=int(steps), rate_hz=15.0,
                  tracking_pos_error_mean=float(np.mean(track)), tracking_pos_error_max=float(np.max(track)),
                  holding_steps=int(grasp_steps))
-    return {"side": rec["side"], "wrist": rec["wrist"], "states": rec["states"],
+    return {**{v: rec[v] for v in env.views if v in rec}, "states": rec["states"],
             "task": env.task.instruction, "extra": extra}
 
 

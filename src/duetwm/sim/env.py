@@ -16,6 +16,11 @@ ticks (new OSC targets), DROID's 15 Hz recording clock (every 4th
 tick) and the 4 FPS step (15 ticks) all line up. With ``record=True`` each step also keeps the frames
 and states at 15 Hz (:meth:`DuetEnv.pop_recording`), which is what data collection writes.
 
+Stability. The gripper's linkage joints get an armature (``GRIPPER_ARMATURE``; without it fast wrist
+motion made robosuite's open-chain Robotiq linkage diverge). Should MuJoCo still find a diverging state,
+``step`` raises :class:`SimulationUnstable` (the step, task, seed and MuJoCo's message) instead of
+running on from the state MuJoCo reset to.
+
 Rendering. MuJoCo's own offscreen ``Renderer`` (correctly oriented, top row first), shadows, reflections
 and multi-sampling off; robosuite's renderer is not used. The side camera is placed like DROID's right
 exterior camera; the wrist camera is robosuite's ``robot0_eye_in_hand``.
@@ -52,7 +57,7 @@ RAMP_SECONDS = 0.1  # the reference reaches the target after 0.1 s; the rest of 
 # link inertias down to 1.6e-5 kg m^2 and no armature: under fast wrist motion the passive inner-finger
 # joints rattled in those self-contacts until one spun through the linkage ("Nan, Inf or huge value in
 # QACC"). 0.001 (1/5 of what MuJoCo Menagerie's 2F-85 gives its driver joints) removed every
-# instability in the stress tests of docs/benchmark.md ("Stability"), 0.0003 already did; costs nothing.
+# instability in the stress tests of docs/benchmark.md ("Stability") and costs no time.
 GRIPPER_ARMATURE = 0.001
 OSC_KP = 800.0  # stiffer than robosuite's 150: random 6 cm steps track to ~1 cm instead of ~1.6 cm
 TICKS_PER_RECORD = CONTROL_HZ // RECORD_HZ  # 4
@@ -67,11 +72,12 @@ HOLD_LIFT = 0.03  # an object counts as lifted this far above its resting height
 MAX_TILT = math.radians(75.0)  # largest angle between the gripper axis and straight down
 
 _HOME_Q_CACHE: dict[str, np.ndarray] = {}
+_BAD_STATE_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQACC)
 _LAST_MUJOCO_WARNING = [""]  # MuJoCo's last warning text (its warning callback is process-wide)
 
 
 class SimulationUnstable(DuetError):
-    """MuJoCo found diverging accelerations ("Nan, Inf or huge value in QACC") and reset the simulation.
+    """MuJoCo found a diverging state (e.g. "Nan, Inf or huge value in QACC") and reset the simulation.
 
     Raised by :meth:`DuetEnv.step` (and :meth:`DuetEnv.reset`); the episode cannot go on and the
     environment needs a new ``reset``. Attributes: ``step`` (1-based number of the episode's step in which
@@ -81,7 +87,7 @@ class SimulationUnstable(DuetError):
 
     def __init__(self, step: int, task: str, seed: int | None, detail: str = ""):
         self.step, self.task, self.seed, self.detail = int(step), task, seed, detail
-        super().__init__(f"simulation unstable in step {self.step} of {task} (seed {seed}): {detail or 'bad QACC'}")
+        super().__init__(f"simulation unstable in step {self.step} of {task} (seed {seed}): {detail or 'diverging state'}")
 
     def __reduce__(self):  # picklable across worker processes
         return type(self), (self.step, self.task, self.seed, self.detail)
@@ -164,8 +170,8 @@ class DuetEnv:
         self.data: mujoco.MjData = self._scene.sim.data._data
         m = self.model
         m.opt.timestep = 1.0 / PHYSICS_HZ
-        m.dof_armature[[m.jnt_dofadr[j] for j in range(m.njnt) if m.joint(j).name.startswith("gripper0_")]] = (
-            GRIPPER_ARMATURE)
+        gripper_dofs = [m.jnt_dofadr[j] for j in range(m.njnt) if m.joint(j).name.startswith("gripper0_")]
+        m.dof_armature[gripper_dofs] = GRIPPER_ARMATURE
         self._substeps = PHYSICS_HZ // CONTROL_HZ
         self._robot = self._scene.robots[0]
         self._arm_qadr = np.array([m.joint(f"robot0_joint{i}").qposadr[0] for i in range(1, 8)])
@@ -281,7 +287,7 @@ class DuetEnv:
     def _reset_physics(self, rng: np.random.Generator) -> None:
         self._scene.reset()  # soft reset: robot at home_q, controllers reset
         m, d = self.model, self.data
-        bad_before = self._bad_qacc_count()
+        bad_before = self._bad_state_count()
         self._grip_cmd = 0.0
         for spec in self.objects:
             dxy = rng.uniform(-OBJECT_JITTER, OBJECT_JITTER, 2)
@@ -445,7 +451,7 @@ class DuetEnv:
         if not self._started:
             raise ConfigError("call reset() before step()")
         tgt = self.target_state(action)
-        bad_before = self._bad_qacc_count()
+        bad_before = self._bad_state_count()
         p0, r0 = self.eef_pose()
         r1 = G.euler_to_matrix(tgt[3:6])
         rel = G.matrix_to_axis_angle(r1 @ r0.T)
@@ -472,15 +478,16 @@ class DuetEnv:
         self._check_stable(bad_before, self._steps)
         return self._observation(), self._evaluate(tgt)
 
-    def _bad_qacc_count(self) -> int:
-        return int(self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number)
+    def _bad_state_count(self) -> int:
+        """How often MuJoCo found NaN / Inf / huge positions, velocities or accelerations (and reset)."""
+        return sum(int(self.data.warning[w].number) for w in _BAD_STATE_WARNINGS)
 
     def _check_stable(self, bad_before: int, step: int) -> None:
-        """Raise :class:`SimulationUnstable` if MuJoCo reported diverging accelerations since ``bad_before``.
+        """Raise :class:`SimulationUnstable` if MuJoCo reported a diverging state since ``bad_before``.
 
         MuJoCo then resets the simulation data, so the episode cannot continue.
         """
-        if self._bad_qacc_count() > bad_before:
+        if self._bad_state_count() > bad_before:
             self._started = False
             raise SimulationUnstable(step, self.task.name, getattr(self, "_seed", None), _LAST_MUJOCO_WARNING[0])
 
