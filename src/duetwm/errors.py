@@ -22,7 +22,7 @@ class CheckpointError(DuetError, ValueError):
 
 
 class SimulationUnstable(DuetError):
-    """MuJoCo found diverging accelerations ("Nan, Inf or huge value in QACC") and reset the simulation.
+    """MuJoCo found a diverging state (e.g. "Nan, Inf or huge value in QACC") and reset the simulation.
 
     Raised by :meth:`duetwm.sim.env.DuetEnv.step` (and ``reset``); the episode cannot go on and the
     environment needs a new ``reset``. Attributes: ``step`` (1-based number of the episode's step in which
@@ -32,7 +32,7 @@ class SimulationUnstable(DuetError):
 
     def __init__(self, step: int, task: str, seed: int | None, detail: str = ""):
         self.step, self.task, self.seed, self.detail = int(step), task, seed, detail
-        super().__init__(f"simulation unstable in step {self.step} of {task} (seed {seed}): {detail or 'bad QACC'}")
+        super().__init__(f"simulation unstable in step {self.step} of {task} (seed {seed}): {detail or 'diverging state'}")
 
     def __reduce__(self):  # picklable across worker processes
         return type(self), (self.step, self.task, self.seed, self.detail)
