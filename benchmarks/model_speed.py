@@ -37,8 +37,8 @@ def main() -> None:
     args = ap.parse_args()
 
     from duetwm.config import load_config
-    from duetwm.encoders import describe_encoder
-    from duetwm.models import build_world_model
+    from duetwm.encoders.build import describe_encoder
+    from duetwm.models.world_model import build_world_model
 
     cfg = load_config(args.config)
     enc = describe_encoder(cfg.encoder)
@@ -54,8 +54,8 @@ def main() -> None:
     for H in args.horizons:
         actions = torch.randn(N, H, 7, generator=g) * 0.02
         with torch.inference_mode():
-            fast = best_of(lambda: model.rollout(z0, s0, actions), args.repeats)
-            slow = best_of(lambda: model.rollout_naive(z0, s0, actions), args.repeats)
+            fast = best_of(lambda a=actions: model.rollout(z0, s0, a), args.repeats)
+            slow = best_of(lambda a=actions: model.rollout_naive(z0, s0, a), args.repeats)
         flops = model.flops_per_rollout(H) * N
         row = {"horizon": H, "cached_s": fast, "naive_s": slow, "speedup_vs_naive": slow / fast,
                "gflop": flops / 1e9, "cached_gflops_per_s": flops / fast / 1e9}

@@ -53,7 +53,7 @@ def build_policy(model_kind: str, samples: int, threads: int, image: int, tmp: P
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "serve"))
     from serve_helpers import write_tiny_checkpoint
 
-    from duetwm.train import load_world_model
+    from duetwm.train.checkpoint import load_world_model
 
     model, _ = load_world_model(write_tiny_checkpoint(tmp / "run"))
     return Policy(model, plan, cfg, goal=Goal(imgs), name="tiny")

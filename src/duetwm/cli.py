@@ -2,14 +2,13 @@
 
 Each stage module exposes ``add_parser(subparsers)``, which adds its sub-command and sets
 ``func(args) -> int | None`` on the parsed namespace. Heavy imports stay inside ``func`` so that
-``duet --help`` is quick.
+``duet --help`` is quick. A command module that cannot be imported is an error, never a missing command.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.util
 import sys
 
 from duetwm.errors import DuetError
@@ -33,8 +32,6 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name in COMMAND_MODULES:
-        if importlib.util.find_spec(name) is None:
-            continue
         importlib.import_module(name).add_parser(sub)
     return parser
 

@@ -18,8 +18,8 @@ from typing import Any, Literal, get_args, get_origin
 import yaml
 
 from duetwm.data.config import DataConfig
-from duetwm.errors import ConfigError, check  # noqa: F401  (re-exported)
 from duetwm.encoders.config import EncoderConfig
+from duetwm.errors import ConfigError, check  # noqa: F401  (re-exported)
 from duetwm.models.config import ModelConfig
 from duetwm.plan.config import PlanConfig
 from duetwm.train.config import TrainConfig

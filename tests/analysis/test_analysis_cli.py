@@ -36,8 +36,10 @@ def _write_clip(path, shift_at, seed):
 def workdir(tmp_path_factory):
     """Two clips with a change at a known frame and a tiny DUET checkpoint on EfficientNet-Lite0 at 64 px."""
     from duetwm.config import Config
-    from duetwm.encoders import EncoderConfig, build_encoder
-    from duetwm.models import ModelConfig, build_world_model
+    from duetwm.encoders.build import build_encoder
+    from duetwm.encoders.config import EncoderConfig
+    from duetwm.models.config import ModelConfig
+    from duetwm.models.world_model import build_world_model
     from duetwm.train.checkpoint import save_checkpoint, trainable_state_dict
 
     d = tmp_path_factory.mktemp("analysis")

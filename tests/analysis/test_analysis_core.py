@@ -4,12 +4,21 @@ import numpy as np
 import pytest
 import torch
 
-from duetwm.analysis.core import (aggregate_curves, check_patch, consecutive_l1, layer_norm_features,
-                                  one_step_predictions, patch_distance_map, patch_maps, pixel_to_patch,
-                                  prediction_l1, sample_rows)
+from duetwm.analysis.core import (
+    aggregate_curves,
+    check_patch,
+    consecutive_l1,
+    one_step_predictions,
+    patch_distance_map,
+    patch_maps,
+    pixel_to_patch,
+    prediction_l1,
+    sample_rows,
+)
 from duetwm.analysis.episodes import AnalysisEpisode, check_view
 from duetwm.analysis.patches import check_time
 from duetwm.errors import DataError
+from duetwm.models.world_model import layer_norm_features
 
 
 def test_consecutive_l1_known_change():
@@ -109,7 +118,8 @@ def test_one_step_predictions_context_windows():
 
 
 def test_one_step_predictions_match_real_rollout():
-    from duetwm.models import ModelConfig, build_world_model
+    from duetwm.models.config import ModelConfig
+    from duetwm.models.world_model import build_world_model
 
     torch.manual_seed(0)
     cfg = ModelConfig(variant="duet", depth=1, width=16, heads=2, xattn_depth=1, xattn_heads=2, max_frames=8)

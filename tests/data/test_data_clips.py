@@ -6,10 +6,11 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from duetwm.data import testing as T
-from duetwm.data.clips import ClipDataset, resize_frames, sample_clip, split_of
+from duetwm.data.clips import ClipDataset, sample_clip, split_of
 from duetwm.data.config import DataConfig, IndexConfig, SourceConfig
 from duetwm.data.index import build_index
 from duetwm.data.readers import read_episode
+from duetwm.data.video import resize_frames
 from duetwm.errors import ConfigError, DataError
 
 CFG = IndexConfig(frames=4, fps=4.0)
@@ -61,13 +62,15 @@ def test_clip_rows_frames_and_wrap_safe_actions(data):
 def test_resize_squash_and_crop():
     f = np.zeros((1, 20, 40, 3), np.uint8)
     f[:, :, :10] = 200  # left quarter bright
-    sq = resize_frames(f, 10, "squash")
-    cr = resize_frames(f, 10, "crop")
+    sq = resize_frames(f, 10, channels="first", mode="squash")
+    cr = resize_frames(f, 10, channels="first", mode="crop")
     assert sq.shape == cr.shape == (1, 3, 10, 10) and sq.dtype == torch.uint8
+    last = resize_frames(f, (5, 10), channels="last")
+    assert last.shape == (1, 5, 10, 3) and torch.equal(last.permute(0, 3, 1, 2), resize_frames(f, (5, 10), channels="first"))
     assert sq[0, 0, :, :2].float().mean() > 150  # squash keeps the left quarter (2.5 of 10 columns)
     assert cr.float().max() == 0  # the centre square (columns 10..30) is dark
     with pytest.raises(DataError):
-        resize_frames(f, 10, "pad")
+        resize_frames(f, 10, channels="first", mode="pad")
 
 
 def test_dataset_items_match_index_and_grid(data):

@@ -4,8 +4,9 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from duetwm.encoders import EncoderConfig, build_encoder, describe_encoder
 from duetwm.encoders.base import IMAGENET_MEAN, IMAGENET_STD
+from duetwm.encoders.build import build_encoder, describe_encoder
+from duetwm.encoders.config import EncoderConfig
 from duetwm.errors import CheckpointError, ConfigError, DataError
 
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from duetwm import geometry
-from duetwm.data import read_episode
+from duetwm.data.readers import read_episode
 from duetwm.eval.demo import FULL, QUICK, collect_reach_data
 
 pytestmark = pytest.mark.slow

@@ -1,6 +1,7 @@
 """``duet eval`` job bookkeeping: shared seeds, sharding, resumability, result files."""
 
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -16,6 +17,7 @@ class PointEnv:
     """A tiny stand-in environment with the simulator's interface: the state integrates the actions."""
 
     episode_steps = 6
+    stage = SimpleNamespace(name="point")
     action_limits = np.array([0.05] * 3 + [0.5] * 3 + [1.0])
     resets: list = []
 
@@ -27,6 +29,7 @@ class PointEnv:
         rng = np.random.default_rng(seed)
         self.state = np.array([0.5, 0.0, 0.3, np.pi, 0.0, 0.0, 0.0]) + np.r_[rng.uniform(-0.1, 0.1, 3), 0, 0, 0, 0]
         self.goal = np.array([0.5, 0.0, 0.3, np.pi, 0.0, 0.0, 0.0])
+        self.succeeded = False
         return self._obs(self.state)
 
     def _obs(self, s):
@@ -39,7 +42,11 @@ class PointEnv:
     def step(self, action):
         self.state = geometry.apply_action(self.state, np.clip(action, -self.action_limits, self.action_limits))
         err = geometry.position_error(self.state[:3], self.goal[:3])
+        self.succeeded |= bool(err <= 0.05)
         return self._obs(self.state), {"success": bool(err <= 0.05)}
+
+    def episode_summary(self):
+        return {"success": self.succeeded, "stages": [{"stage": "point", "success": self.succeeded}]}
 
 
 @pytest.fixture
@@ -125,11 +132,11 @@ def test_resume_with_different_settings_is_refused(point_env, tmp_path):
 
 
 def test_joining_two_models_of_one_view_is_refused(monkeypatch):
-    import duetwm.train
+    import duetwm.train.checkpoint
 
     class Wrist:
         views = ("wrist",)
 
-    monkeypatch.setattr(duetwm.train, "load_world_model", lambda *a, **k: (Wrist(), None))
+    monkeypatch.setattr(duetwm.train.checkpoint, "load_world_model", lambda *a, **k: (Wrist(), None))
     with pytest.raises(ConfigError, match="two 'wrist' models"):
         runner.load_entry_model(Entry("w+w", "cem", checkpoints=["a", "b"]))

@@ -2,10 +2,10 @@
 
 import pytest
 import torch
+from wm_tiny_helpers import tiny_clip, tiny_model
 
 from duetwm import geometry
-from duetwm.models import IndependentDualView
-from wm_tiny_helpers import tiny_clip, tiny_model
+from duetwm.models.world_model import join_single_view
 
 VARIANTS = [("duet", ("side", "wrist")), ("noxattn", ("side", "wrist")),
             ("independent", ("side", "wrist")), ("single", ("wrist",)), ("single", ("side",))]
@@ -118,7 +118,7 @@ def test_rollout_states_follow_apply_action():
 
 def test_independent_dual_view_combines_two_single_view_models():
     side, wrist = tiny_model("single", ("side",), seed=1), tiny_model("single", ("wrist",), seed=2)
-    both = IndependentDualView({"wrist": wrist, "side": side}).eval()
+    both = join_single_view({"wrist": wrist, "side": side}).eval()
     assert both.views == ("side", "wrist") and both.cost_normalization == "per_view"
     z, s, a = tiny_clip()
     z0 = {v: z[v][:, 0] for v in both.views}

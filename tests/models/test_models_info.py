@@ -7,7 +7,8 @@ import pytest
 from duetwm import cli
 from duetwm.config import CONFIG_DIR, load_config
 from duetwm.errors import ConfigError
-from duetwm.models import ModelConfig, build_world_model
+from duetwm.models.config import ModelConfig
+from duetwm.models.world_model import build_world_model
 
 HEAD_PARAMS_DINO = 24 * 12_596_224 + (1280 * 1024 + 1024) + 2 * (7 * 1024 + 1024) + 2 * 1024 + (1024 * 1280 + 1280)
 
@@ -50,7 +51,7 @@ def test_info_table_for_cpu_preset(capsys):
 def test_every_preset_loads_and_builds_on_meta():
     import torch
 
-    from duetwm.encoders import describe_encoder
+    from duetwm.encoders.build import describe_encoder
 
     presets = sorted(CONFIG_DIR.glob("*.yaml"))
     names = {p.stem for p in presets}

@@ -2,8 +2,8 @@
 
 import torch
 
-from duetwm.models import ActionConditionedPredictor, ModelConfig
-from duetwm.models.predictor import apply_rope, rope_angles
+from duetwm.models.config import ModelConfig
+from duetwm.models.predictor import ActionConditionedPredictor, apply_rope, rope_angles
 
 CFG = ModelConfig(variant="single", views=("side",), depth=2, width=36, heads=3, max_frames=16)
 GRID, D = (3, 4), 10

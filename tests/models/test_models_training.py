@@ -6,11 +6,12 @@ import types
 import pytest
 import torch
 import torch.nn as nn
+from wm_tiny_helpers import ENC_DIM, GRID, P, tiny_clip, tiny_model
 
 from duetwm.errors import DataError, DuetError
-from duetwm.models import build_world_model, prediction_loss
 from duetwm.models.config import ModelConfig
-from wm_tiny_helpers import ENC_DIM, GRID, P, tiny_clip, tiny_model
+from duetwm.models.loss import prediction_loss
+from duetwm.models.world_model import build_world_model
 
 
 class CopyLastFrame:

@@ -2,7 +2,8 @@
 
 import torch
 
-from duetwm.models import ModelConfig, build_world_model
+from duetwm.models.config import ModelConfig
+from duetwm.models.world_model import build_world_model
 
 ENC_DIM, GRID = 16, (2, 3)
 P = GRID[0] * GRID[1]

@@ -6,7 +6,7 @@ import torch
 from duetwm import geometry
 from duetwm.errors import ConfigError
 from duetwm.plan.analytic import AnalyticWorldModel
-from duetwm.plan.cem import CEMPlanner, MPPIPlanner, shift_plan, topk_weights
+from duetwm.plan.cem import CEMPlanner, shift_plan, topk_weights
 from duetwm.plan.config import PlanConfig, plan_preset
 from duetwm.plan.costs import PlanningCost
 
@@ -47,8 +47,8 @@ def test_cem_finds_known_minimum():
 
 def test_mppi_improves_on_zero_plan():
     cfg = PlanConfig(optimizer="mppi", samples=400, iterations=8, horizon=2, temperature=0.1)
-    res = MPPIPlanner(cfg).plan(SequenceModel(), {"side": torch.zeros(2, 7)}, torch.zeros(7),
-                                {"side": TARGET / SequenceModel.scale}, torch.Generator().manual_seed(0))
+    res = CEMPlanner(cfg).plan(SequenceModel(), {"side": torch.zeros(2, 7)}, torch.zeros(7),
+                               {"side": TARGET / SequenceModel.scale}, torch.Generator().manual_seed(0))
     assert res.cost < 0.5
 
 

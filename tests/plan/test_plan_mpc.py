@@ -9,7 +9,7 @@ import numpy as np
 from duetwm import geometry
 from duetwm.plan.analytic import AnalyticWorldModel
 from duetwm.plan.config import PlanConfig
-from duetwm.plan.mpc import Policy, PlannerPolicy, RandomPolicy, run_episode
+from duetwm.plan.mpc import MPCPolicy, PlannerPolicy, RandomPolicy, run_episode
 
 
 class TwoStageEnv:
@@ -43,7 +43,7 @@ class TwoStageEnv:
         return {"success": False, "stages": [{"stage": "a", "success": True}, {"stage": "b", "success": False}]}
 
 
-class Recorder(Policy):
+class Recorder(MPCPolicy):
     name = "rec"
 
     def __init__(self):

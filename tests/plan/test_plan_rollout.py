@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from duetwm.models.config import ModelConfig
-from duetwm.models.world_model import IndependentDualView, build_world_model
+from duetwm.models.world_model import build_world_model, join_single_view
 from duetwm.plan.cem import CEMPlanner
 from duetwm.plan.config import PlanConfig
 
@@ -27,7 +27,7 @@ class Naive:
 @pytest.mark.parametrize("kind", ["duet", "noxattn", "independent"])
 def test_cached_rollout_matches_naive_and_plans_agree(kind):
     if kind == "independent":
-        model = IndependentDualView({"side": _duet("single", ("side",), 1), "wrist": _duet("single", ("wrist",), 2)})
+        model = join_single_view({"side": _duet("single", ("side",), 1), "wrist": _duet("single", ("wrist",), 2)})
     else:
         model = _duet(kind)
     g = torch.Generator().manual_seed(0)

@@ -25,8 +25,8 @@ def write_tiny_checkpoint(run_dir: Path) -> Path:
     import torch
 
     from duetwm.config import load_config
-    from duetwm.encoders import build_encoder
-    from duetwm.models import build_world_model
+    from duetwm.encoders.build import build_encoder
+    from duetwm.models.world_model import build_world_model
     from duetwm.train.checkpoint import save_checkpoint, trainable_state_dict
 
     cfg = load_config({

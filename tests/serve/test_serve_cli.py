@@ -6,8 +6,8 @@ from serve_helpers import home_state, write_goal_dir
 
 from duetwm.cli import build_parser
 from duetwm.errors import ConfigError, DuetError
-from duetwm.serve.cli import _serve_config, build_policy
-from duetwm.serve.policy import load_goal
+from duetwm.serve.cli import _serve_config
+from duetwm.serve.policy import build_policy, load_goal
 
 
 def test_parser_defaults_and_choices():

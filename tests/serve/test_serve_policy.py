@@ -41,15 +41,15 @@ def test_eef_deltas_chain_to_the_targets():
 
 
 def test_learned_model_encodes_the_goal_once(tmp_path):
-    from duetwm.train import load_world_model
+    from duetwm.train.checkpoint import load_world_model
 
     model, cfg = load_world_model(write_tiny_checkpoint(tmp_path / "run"))
     calls = []
     encode = model.encode
 
-    def counting_encode(images):
+    def counting_encode(images, states=None):
         calls.append({v: tuple(x.shape) for v, x in images.items()})
-        return encode(images)
+        return encode(images, states)
 
     model.encode = counting_encode
     rng = np.random.default_rng(0)

@@ -25,7 +25,7 @@ def test_config_validation():
 
 @pytest.mark.slow
 def test_collect_writes_readable_dataset_and_resumes(tmp_path):
-    from duetwm.data import read_episode
+    from duetwm.data.readers import read_episode
     from duetwm.sim.env import RECORD_HZ
 
     out = tmp_path / "sim"

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from duetwm import geometry as G
-from duetwm.sim.metrics import StageTracker, aggregate, pose_errors, within
+from duetwm.core import pose_errors
+from duetwm.sim.metrics import StageTracker, aggregate, within
 
 
 def _state(p, euler, g=0.0):

@@ -8,10 +8,10 @@ import pytest
 import torch
 from _train_helpers import tiny_config
 
-from duetwm.data import ClipDataset
-from duetwm.encoders import build_encoder
+from duetwm.data.clips import ClipDataset
+from duetwm.encoders.build import build_encoder
 from duetwm.errors import CheckpointError
-from duetwm.models import build_world_model
+from duetwm.models.world_model import build_world_model
 from duetwm.train.batches import CachedClips, clip_features, collate_clips
 from duetwm.train.cache import FeatureCache, encode_dataset, shard_path
 from duetwm.train.trainer import LossModule, train

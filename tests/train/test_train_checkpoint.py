@@ -8,10 +8,18 @@ import torch
 
 from duetwm.config import load_config
 from duetwm.errors import CheckpointError
-from duetwm.models import build_world_model
+from duetwm.models.world_model import build_world_model
 from duetwm.train import checkpoint as ckpt_mod
-from duetwm.train.checkpoint import (capture_rng, latest_checkpoint, list_checkpoints, load_world_model, read_checkpoint,
-                                     restore_rng, save_checkpoint, trainable_state_dict)
+from duetwm.train.checkpoint import (
+    capture_rng,
+    latest_checkpoint,
+    list_checkpoints,
+    load_world_model,
+    read_checkpoint,
+    restore_rng,
+    save_checkpoint,
+    trainable_state_dict,
+)
 
 CFG = {"model": {"variant": "duet", "depth": 1, "width": 16, "heads": 2, "xattn_depth": 1, "xattn_heads": 2,
                  "max_frames": 8}}

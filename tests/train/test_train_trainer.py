@@ -7,9 +7,8 @@ import torch
 from _train_helpers import tiny_config
 from safetensors.torch import load_file
 
-from duetwm.data import ClipDataset
-from duetwm.train import load_world_model
-from duetwm.train.checkpoint import latest_checkpoint, list_checkpoints
+from duetwm.data.clips import ClipDataset
+from duetwm.train.checkpoint import latest_checkpoint, list_checkpoints, load_world_model
 from duetwm.train.trainer import LossModule, NonFiniteLossError, train
 
 

@@ -3,7 +3,6 @@ by ``duetwm.data.cli.detect_format`` unless given), or through a ``duet data ind
 
 from __future__ import annotations
 
-
 from duetwm.errors import DataError
 
 

@@ -11,19 +11,13 @@ encoders with different widths and grids are on comparable scales:
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
+from duetwm.core import atomic_path
 from duetwm.errors import DataError
-
-
-def layer_norm_features(z: torch.Tensor) -> torch.Tensor:
-    """Layer-normalise features over the channel dim (no affine), as V-JEPA 2 targets are: ``[..., D]``."""
-    return F.layer_norm(z.float(), z.shape[-1:])
 
 
 def consecutive_l1(z: torch.Tensor) -> torch.Tensor:
@@ -175,9 +169,8 @@ def save_figure(fig, out_base: Path) -> list[Path]:
     paths = []
     for ext in ("png", "pdf"):
         path = Path(out_base).with_suffix(f".{ext}")
-        tmp = path.with_name(f"{path.stem}.tmp.{ext}")
-        fig.savefig(tmp, dpi=150)
-        os.replace(tmp, path)
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=150)
         paths.append(path)
     plt.close(fig)
     return paths

@@ -13,12 +13,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from duetwm.analysis.core import sample_rows
+from duetwm.core import VIEWS
 from duetwm.errors import DataError
-
-VIEWS = ("side", "wrist")
 
 
 @dataclass
@@ -151,13 +149,6 @@ def load_episode(spec: str, fps: float | None = 4.0, fmt: str | None = None,
         return sample_episode(ep, fps, name=name)
     finally:
         ep.close()
-
-
-def resize_frames(frames: np.ndarray, size: int) -> np.ndarray:
-    """Squash ``uint8 [T, H, W, 3]`` frames to ``[T, size, size, 3]`` as the encoders do (for display)."""
-    x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float()
-    x = F.interpolate(x, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
-    return x.round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).numpy()
 
 
 def to_encoder_batch(frames: np.ndarray) -> torch.Tensor:

@@ -16,23 +16,24 @@ from __future__ import annotations
 import csv
 import io
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from duetwm.analysis.core import (save_figure, aggregate_curves, consecutive_l1, ensure_out_dir, layer_norm_features,
-                                  one_step_predictions, prediction_l1)
-from duetwm.analysis.episodes import VIEWS, AnalysisEpisode, to_encoder_batch
-from duetwm.analysis.sources import FeatureCache, FeatureSource
-
-
-def _write_text_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+from duetwm.analysis.core import (
+    aggregate_curves,
+    consecutive_l1,
+    ensure_out_dir,
+    one_step_predictions,
+    prediction_l1,
+    save_figure,
+)
+from duetwm.analysis.episodes import AnalysisEpisode, to_encoder_batch
+from duetwm.analysis.sources import FeatureMemo, FeatureSource
+from duetwm.core import VIEWS, write_text
+from duetwm.models.world_model import layer_norm_features
 
 
 def _agg(curves: list[np.ndarray]) -> dict:
@@ -45,7 +46,7 @@ def latent_curves(episodes: list[AnalysisEpisode], encoders: list[FeatureSource]
                   predictors: list[FeatureSource], normalize: bool = True, context: int = 1,
                   device: str = "cpu", progress: bool = True) -> dict:
     """Compute every curve of the analysis; returns the JSON-able result (see :func:`run_latents`)."""
-    cache = FeatureCache()
+    cache = FeatureMemo()
     enc_curves = {s.label: {v: [] for v in VIEWS} for s in encoders}
     gt_curves = {s.label: {v: [] for v in s.views} for s in predictors}
     pred_curves = {s.label: {v: [] for v in s.views} for s in predictors}
@@ -186,10 +187,10 @@ def run_latents(episodes: list[AnalysisEpisode], encoders: list[FeatureSource], 
     out = ensure_out_dir(out_dir)
     result = latent_curves(episodes, encoders, predictors, normalize=normalize, context=context, device=device,
                            progress=progress)
-    _write_text_atomic(out / "latents.json", json.dumps(result, indent=1))
-    _write_text_atomic(out / "latents.csv", _to_csv(
+    write_text(out / "latents.json", json.dumps(result, indent=1))
+    write_text(out / "latents.csv", _to_csv(
         ("kind", "label", "encoder", "view", "series", "step", "mean", "std", "n"), _csv_rows(result)))
-    _write_text_atomic(out / "latents_episodes.csv", _to_csv(
+    write_text(out / "latents_episodes.csv", _to_csv(
         ("kind", "label", "encoder", "view", "series", "episode", "step", "value"), _episode_rows(result)))
     result["files"] = [str(p) for p in plot_latents(result, out / "latents")] + [
         str(out / n) for n in ("latents.json", "latents.csv", "latents_episodes.csv")]

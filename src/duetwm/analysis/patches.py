@@ -9,18 +9,25 @@ encoder's input, whatever its grid (14x14 for DINOv3 at 224 px, 16x16 for V-JEPA
 
 from __future__ import annotations
 
-import json
-import os
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from duetwm.analysis.core import (save_figure, check_patch, ensure_out_dir, layer_norm_features, one_step_predictions, patch_maps,
-                                  pixel_to_patch)
-from duetwm.analysis.episodes import AnalysisEpisode, check_view, resize_frames, to_encoder_batch
+from duetwm.analysis.core import (
+    check_patch,
+    ensure_out_dir,
+    one_step_predictions,
+    patch_maps,
+    pixel_to_patch,
+    save_figure,
+)
+from duetwm.analysis.episodes import AnalysisEpisode, check_view, to_encoder_batch
 from duetwm.analysis.sources import FeatureSource
+from duetwm.core import atomic_path, write_json
+from duetwm.data.video import resize_frames
 from duetwm.errors import DataError
+from duetwm.models.world_model import layer_norm_features
 
 
 def check_time(t: int, ep: AnalysisEpisode) -> int:
@@ -75,7 +82,7 @@ def patch_analysis(ep: AnalysisEpisode, t: int, view: str, sources: list[Feature
         size = src.encoder.image_size
         results.append({"label": src.label, "encoder": src.encoder.name, "checkpoint": src.checkpoint,
                         "grid": grid, "patch": cell, "image_size": size,
-                        "frames": resize_frames(frames[t:t + 2], size),
+                        "frames": resize_frames(frames[t:t + 2], size, channels="last").numpy(),
                         "maps": {k: m.numpy() for k, m in maps.items()}})
     return results
 
@@ -136,9 +143,8 @@ def run_patches(ep: AnalysisEpisode, t: int, view: str, sources: list[FeatureSou
             arrays[f"{res['label']}/{k}"] = m.astype(np.float32)
         arrays[f"{res['label']}/frames"] = res["frames"]
         arrays[f"{res['label']}/patch"] = np.asarray(res["patch"], dtype=np.int64)
-    tmp = out / "patches.tmp.npz"
-    np.savez_compressed(tmp, **arrays)
-    os.replace(tmp, out / "patches.npz")
+    with atomic_path(out / "patches.npz") as tmp:
+        np.savez_compressed(tmp, **arrays)
     files = [str(p) for p in plot_patches(results, ep.name, t, view, out / "patches")]
     summary = {
         "episode": ep.name, "t": t, "view": view, "frames": ep.length, "fps": ep.fps,
@@ -153,9 +159,7 @@ def run_patches(ep: AnalysisEpisode, t: int, view: str, sources: list[FeatureSou
                      for k, m in r["maps"].items()}} for r in results],
         "files": files + [str(out / "patches.npz"), str(out / "patches.json")],
     }
-    jtmp = out / "patches.json.tmp"
-    jtmp.write_text(json.dumps(summary, indent=1))
-    os.replace(jtmp, out / "patches.json")
+    write_json(out / "patches.json", summary, indent=1)
     return summary
 
 

@@ -12,7 +12,9 @@ from pathlib import Path
 
 import torch
 
-from duetwm.encoders import ENCODER_NAMES, EncoderConfig, FrozenEncoder, build_encoder
+from duetwm.encoders.base import FrozenEncoder
+from duetwm.encoders.build import build_encoder
+from duetwm.encoders.config import ENCODER_NAMES, EncoderConfig
 from duetwm.errors import ConfigError, DuetError
 
 DEFAULT_SIZES = {"dinov3": 224, "vjepa2": 256, "efficientnet-lite0": 224}
@@ -81,24 +83,15 @@ def unique_encoder_labels(encoders: list[FeatureSource], predictors: list[Featur
         src.encoder_label = by_fp.get(src.encoder.fingerprint(), src.encoder_label)
 
 
-def model_encoder(model) -> FrozenEncoder | None:
-    """The frozen encoder attached to a world model (or to the sub-models of an independent dual view)."""
-    enc = getattr(model, "encoder", None)
-    if enc is None and hasattr(model, "models"):
-        subs = [getattr(m, "encoder", None) for m in dict(model.models).values()]
-        enc = next((e for e in subs if e is not None), None)
-    return enc
-
-
 def checkpoint_sources(paths: list[str], device: str = "cpu") -> list[FeatureSource]:
-    """Load each run directory / checkpoint with its encoder through ``duetwm.train.load_world_model``."""
-    from duetwm.train import load_world_model
+    """Load each run directory / checkpoint with its encoder through ``duetwm.train.checkpoint.load_world_model``."""
+    from duetwm.train.checkpoint import load_world_model
 
     out, labels = [], set()
     for path in paths:
         model, _cfg = load_world_model(path, device=device, with_encoder=True)
         model.eval()
-        enc = model_encoder(model)
+        enc = model.encoder
         if enc is None:
             raise DuetError(f"checkpoint {path}: the loaded world model has no encoder attached")
         p = Path(path)
@@ -111,7 +104,7 @@ def checkpoint_sources(paths: list[str], device: str = "cpu") -> list[FeatureSou
     return out
 
 
-class FeatureCache:
+class FeatureMemo:
     """Encoded features per (encoder fingerprint, episode, view), so each encoder runs once per frame set."""
 
     def __init__(self):

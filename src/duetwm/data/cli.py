@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 from pathlib import Path
 
-FORMATS = ("droid-raw", "droid-rlds", "lerobot", "roboarena")
+from duetwm.core import atomic_path, write_json
+from duetwm.data.config import FORMATS
 
 
 def detect_format(path: str) -> str:
@@ -98,12 +98,6 @@ def add_parser(subparsers) -> None:
     q.set_defaults(func=_clip)
 
 
-def _write_json(path: Path, obj) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2, default=str))
-    os.replace(tmp, path)
-
-
 def _index(args) -> int:
     from duetwm.data.config import IndexConfig
     from duetwm.data.index import build_index, summary
@@ -122,7 +116,7 @@ def _index(args) -> int:
                              progress=not args.quiet)
     s = summary(rows)
     s.update(index=str(out), root=args.root, format=args.format)
-    _write_json(out.with_suffix(".json"), s)
+    write_json(out.with_suffix(".json"), s, default=str)
     print(f"{s['episodes']} episodes, {s['usable']} usable ({s['usable_rows']} rows) -> {out}")
     print(f"{'status':<16}{'episodes':>10}")
     for k, v in s["counts"].items():
@@ -205,10 +199,8 @@ def _clip(args) -> int:
         meta = {k: v for k, v in ep.meta.items() if isinstance(v, (str, int, float, bool, type(None)))}
         rate = ep.rate
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp.npz")
-    np.savez(tmp, side=clip["side"], wrist=clip["wrist"], states=clip["states"], actions=clip["actions"],
-             rows=clip["rows"], rate=np.float64(rate), meta=json.dumps(meta))
-    os.replace(tmp, out)
+    with atomic_path(out) as tmp:
+        np.savez(tmp, side=clip["side"], wrist=clip["wrist"], states=clip["states"], actions=clip["actions"],
+                 rows=clip["rows"], rate=np.float64(rate), meta=json.dumps(meta))
     print(f"clip of {args.frames} frames (rows {clip['rows'].tolist()}) -> {out}")
     return 0

@@ -26,34 +26,17 @@ import numpy as np
 import torch
 
 from duetwm import geometry
-from duetwm.data.config import DataConfig, IndexConfig, SourceConfig
+from duetwm.data.config import RESIZE_MODES, DataConfig, IndexConfig, SourceConfig
 from duetwm.data.episode import Episode
 from duetwm.data.index import build_index, clip_stride, load_index
 from duetwm.data.readers import read_episode
+from duetwm.data.video import resize_frames
 from duetwm.errors import DataError, check
-
-RESIZE_MODES = ("squash", "crop")
 
 
 def clip_rows(start: int, frames: int, stride: int) -> np.ndarray:
     """Rows ``start + stride * arange(frames)`` as int64 ``[T]``."""
     return start + stride * np.arange(frames, dtype=np.int64)
-
-
-def resize_frames(frames: np.ndarray, size: int, mode: str = "squash") -> torch.Tensor:
-    """``uint8 [T, H, W, 3]`` -> ``uint8 [T, 3, size, size]`` (bilinear, antialiased)."""
-    if mode not in RESIZE_MODES:
-        raise DataError(f"resize mode must be one of {RESIZE_MODES}, got {mode!r}")
-    x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2)  # [T, 3, H, W]
-    if mode == "crop":
-        h, w = x.shape[-2:]
-        s = min(h, w)
-        top, left = (h - s) // 2, (w - s) // 2
-        x = x[..., top : top + s, left : left + s]
-    if tuple(x.shape[-2:]) == (size, size):
-        return x.contiguous()
-    y = torch.nn.functional.interpolate(x.float(), size=(size, size), mode="bilinear", antialias=True, align_corners=False)
-    return y.round_().clamp_(0, 255).to(torch.uint8)
 
 
 def sample_clip(
@@ -302,8 +285,8 @@ class ClipDataset(torch.utils.data.Dataset):
             "rows": torch.from_numpy(rows),
         }
         if self.load_images:
-            item["side"] = resize_frames(clip["side"], self.image_size, self.resize)
-            item["wrist"] = resize_frames(clip["wrist"], self.image_size, self.resize)
+            item["side"] = resize_frames(clip["side"], self.image_size, channels="first", mode=self.resize)
+            item["wrist"] = resize_frames(clip["wrist"], self.image_size, channels="first", mode=self.resize)
         return item
 
     # -- for feature caches -------------------------------------------------------------------
@@ -332,8 +315,8 @@ class ClipDataset(torch.utils.data.Dataset):
         rows = np.asarray(rows, dtype=np.int64)
         size = (self.image_size, self.image_size) if self.resize == "squash" else None
         return {
-            "side": resize_frames(ep.side_frames(rows, size), self.image_size, self.resize),
-            "wrist": resize_frames(ep.wrist_frames(rows, size), self.image_size, self.resize),
+            "side": resize_frames(ep.side_frames(rows, size), self.image_size, channels="first", mode=self.resize),
+            "wrist": resize_frames(ep.wrist_frames(rows, size), self.image_size, channels="first", mode=self.resize),
         }
 
     def close(self) -> None:

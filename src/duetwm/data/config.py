@@ -8,6 +8,7 @@ from typing import Literal
 from duetwm.errors import check
 
 FORMATS = ("droid-raw", "droid-rlds", "lerobot", "roboarena")
+RESIZE_MODES = ("squash", "crop")
 
 
 @dataclass

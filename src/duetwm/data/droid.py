@@ -15,7 +15,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from duetwm.data.episode import Episode, MissingCameraError, JpegFrames, VideoFrames, check_frame_count
+from duetwm.data.episode import Episode, JpegFrames, MissingCameraError, VideoFrames, check_frame_count
 from duetwm.errors import DataError
 
 DROID_RATE = 15.0

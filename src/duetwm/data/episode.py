@@ -12,10 +12,9 @@ from typing import Any, Protocol, Sequence
 
 import numpy as np
 
-from duetwm.data.video import VideoReader, decode_jpeg
+from duetwm.core import VIEWS
+from duetwm.data.video import VideoReader, decode_jpeg, resize_frames
 from duetwm.errors import DataError
-
-VIEWS = ("side", "wrist")
 
 
 class MissingCameraError(DataError):
@@ -95,11 +94,7 @@ class ArrayFrames:
         out = self.frames[np.asarray(rows, dtype=np.int64)]
         if size is None or out.shape[1:3] == tuple(size):
             return out
-        import torch
-
-        x = torch.from_numpy(np.ascontiguousarray(out)).permute(0, 3, 1, 2).float()
-        y = torch.nn.functional.interpolate(x, size=tuple(size), mode="bilinear", antialias=True, align_corners=False)
-        return y.round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).numpy()
+        return resize_frames(out, tuple(size), channels="last").numpy()
 
     def close(self) -> None:
         pass

@@ -20,6 +20,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from duetwm import geometry
+from duetwm.core import atomic_path
 from duetwm.data.config import IndexConfig
 from duetwm.data.droid import find_rlds_shards, iter_tfrecord, parse_example, rlds_episode_from_example
 from duetwm.data.episode import Episode, MissingCameraError, VideoFrames
@@ -151,10 +152,8 @@ def _write_table(rows: list[dict], meta: dict, path: Path) -> None:
     }
     cols = {c: pa.array([r[c] for r in rows], type=types.get(c, pa.string())) for c in COLUMNS}
     table = pa.table(cols).replace_schema_metadata({b"duetwm_index": json.dumps(meta).encode()})
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    pq.write_table(table, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp)
 
 
 def load_index(path: str | os.PathLike) -> tuple[list[dict], dict]:

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from duetwm import geometry
+from duetwm.core import atomic_path, write_json
 from duetwm.data.episode import Episode, MissingCameraError, VideoFrames, check_frame_count
 from duetwm.data.video import encode_video
 from duetwm.errors import DataError
@@ -51,18 +52,10 @@ def _json_default(o: Any) -> Any:
     raise TypeError(f"{type(o).__name__} is not JSON-serialisable")
 
 
-def _write_json(path: Path, obj: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2))
-    os.replace(tmp, path)
-
-
 def _write_parquet(path: Path, table) -> None:
     _, pq = _pa()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    pq.write_table(table, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp)
 
 
 def _stats(x: np.ndarray) -> dict[str, np.ndarray]:
@@ -363,7 +356,7 @@ class LeRobotWriter:
                 parts.append({n: np.asarray(e[f"stats/{key}/{n}"]).reshape(shape) if n != "count" else np.asarray(e[f"stats/{key}/{n}"]) for n in ("min", "max", "mean", "std", "count")})
             if parts:
                 stats[key] = _merge_stats(parts)
-        _write_json(meta / "stats.json", stats)
+        write_json(meta / "stats.json", stats)
         total_frames = self.num_frames
         info = {
             "codebase_version": CODEBASE_VERSION,
@@ -380,7 +373,7 @@ class LeRobotWriter:
             "video_path": VIDEO_PATH,
             "features": self._features(),
         }
-        _write_json(meta / "info.json", info)
+        write_json(meta / "info.json", info)
 
 
 # ---------------------------------------------------------------------------------------------

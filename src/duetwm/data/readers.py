@@ -12,7 +12,14 @@ import os
 from pathlib import Path
 
 from duetwm.data.config import FORMATS
-from duetwm.data.droid import SIDE_CAMERAS, find_droid_raw, find_rlds_shards, iter_tfrecord, read_droid_raw, read_droid_rlds
+from duetwm.data.droid import (
+    SIDE_CAMERAS,
+    find_droid_raw,
+    find_rlds_shards,
+    iter_tfrecord,
+    read_droid_raw,
+    read_droid_rlds,
+)
 from duetwm.data.episode import Episode
 from duetwm.data.lerobot import LeRobotDataset
 from duetwm.data.roboarena import find_roboarena, read_roboarena

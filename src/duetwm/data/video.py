@@ -1,4 +1,4 @@
-"""Video files through PyAV: atomic MP4 writing and lazy, seek-aware frame reading.
+"""Video files through PyAV: atomic MP4 writing, lazy seek-aware frame reading, and the one frame resize.
 
 Frames are addressed by their position in presentation order (frame 0 is the first frame shown),
 never by the container's frame-rate tag: DROID's and RoboArena's tags are unreliable (RoboArena writes
@@ -9,13 +9,17 @@ the keyframe before the first wanted frame and decodes forward only as far as ne
 
 from __future__ import annotations
 
+import contextlib
 import io
 import os
 from fractions import Fraction
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
+from duetwm.core import atomic_path
+from duetwm.data.config import RESIZE_MODES
 from duetwm.errors import DataError
 
 
@@ -25,51 +29,101 @@ def _av():
     return av
 
 
-def encode_video(
-    path: str | os.PathLike,
-    frames: np.ndarray,
-    fps: float,
-    codec: str = "libx264",
-    pix_fmt: str = "yuv420p",
-    crf: int | None = 18,
-    gop: int = 8,
-) -> None:
-    """Write ``frames`` ``uint8 [N, H, W, 3]`` (RGB) to an MP4 at ``path`` atomically (tmp + replace).
+class VideoWriter:
+    """An MP4 written frame by frame (``uint8 [H, W, 3]`` RGB); it appears at ``path`` whole on :meth:`close`.
 
-    ``gop`` is the keyframe interval: small values make random access cheap (a clip of 8 frames
-    4 rows apart decodes at most ``gop`` frames per wanted frame). ``codec="libx264rgb"`` with
-    ``pix_fmt="rgb24"`` and ``crf=0`` is lossless. yuv420p needs even height and width.
+    The stream takes the size of the first frame. ``gop`` is the keyframe interval: small values make
+    random access cheap (a clip of 8 frames 4 rows apart decodes at most ``gop`` frames per wanted
+    frame). ``codec="libx264rgb"`` with ``pix_fmt="rgb24"`` and ``crf=0`` is lossless. yuv420p needs
+    even height and width. Used as a context manager, an exception discards the file.
     """
-    av = _av()
+
+    def __init__(self, path: str | os.PathLike, fps: float, codec: str = "libx264", pix_fmt: str = "yuv420p",
+                 crf: int | None = 18, gop: int = 8):
+        self.path = Path(path)
+        self.rate = Fraction(fps).limit_denominator(1001)
+        self.codec, self.pix_fmt = codec, pix_fmt
+        self.options = {"g": str(gop), **({"crf": str(crf)} if crf is not None else {})}
+        self._stack = contextlib.ExitStack()
+        tmp = self._stack.enter_context(atomic_path(self.path))
+        self._out = self._stack.enter_context(_av().open(str(tmp), mode="w", format="mp4"))
+        self._stream = None
+        self.frames = 0
+
+    def add(self, frame: np.ndarray) -> None:
+        av = _av()
+        frame = np.asarray(frame)
+        if frame.ndim != 3 or frame.shape[-1] != 3 or frame.dtype != np.uint8:
+            raise DataError(f"{self.path}: frames must be uint8 [H, W, 3], got {frame.dtype} {list(frame.shape)}")
+        if self._stream is None:
+            h, w = frame.shape[:2]
+            if self.pix_fmt.startswith("yuv420") and (h % 2 or w % 2):
+                raise DataError(f"{self.path}: {self.pix_fmt} needs even frame sizes, got {h}x{w}")
+            self._stream = self._out.add_stream(self.codec, rate=self.rate, options=self.options)
+            self._stream.width, self._stream.height, self._stream.pix_fmt = w, h, self.pix_fmt
+            self._stream.codec_context.time_base = 1 / self.rate
+        vf = av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")
+        if self.pix_fmt != "rgb24":  # convert here, single-threaded (swscale's thread pool is not fork-safe)
+            vf = vf.reformat(format=self.pix_fmt, threads=1)
+        vf.pts = self.frames
+        for packet in self._stream.encode(vf):
+            self._out.mux(packet)
+        self.frames += 1
+
+    def close(self) -> None:
+        """Flush the encoder and move the file into place (a video needs at least one frame)."""
+        if self._stream is None:
+            self._stack.__exit__(DataError, None, None)
+            raise DataError(f"{self.path}: cannot write a video with no frames")
+        for packet in self._stream.encode(None):
+            self._out.mux(packet)
+        self._stack.close()
+
+    def __enter__(self) -> VideoWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self._stack.__exit__(exc_type, exc, tb)
+
+
+def encode_video(path: str | os.PathLike, frames: np.ndarray, fps: float, codec: str = "libx264",
+                 pix_fmt: str = "yuv420p", crf: int | None = 18, gop: int = 8) -> None:
+    """Write ``frames`` ``uint8 [N, H, W, 3]`` (RGB) to an MP4 at ``path`` atomically (see :class:`VideoWriter`)."""
     frames = np.asarray(frames)
     if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
         raise DataError(f"{path}: frames must be uint8 [N, H, W, 3], got {frames.dtype} {list(frames.shape)}")
     if len(frames) == 0:
         raise DataError(f"{path}: cannot write a video with no frames")
-    n, h, w, _ = frames.shape
-    if pix_fmt.startswith("yuv420") and (h % 2 or w % 2):
-        raise DataError(f"{path}: {pix_fmt} needs even frame sizes, got {h}x{w}")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    rate = Fraction(fps).limit_denominator(1001)
-    options = {"g": str(gop)}
-    if crf is not None:
-        options["crf"] = str(crf)
-    with av.open(str(tmp), mode="w", format="mp4") as out:
-        stream = out.add_stream(codec, rate=rate, options=options)
-        stream.width, stream.height, stream.pix_fmt = w, h, pix_fmt
-        stream.codec_context.time_base = 1 / rate
-        for i in range(n):
-            frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(frames[i]), format="rgb24")
-            if pix_fmt != "rgb24":  # convert here, single-threaded (swscale's thread pool is not fork-safe)
-                frame = frame.reformat(format=pix_fmt, threads=1)
-            frame.pts = i
-            for packet in stream.encode(frame):
-                out.mux(packet)
-        for packet in stream.encode(None):
-            out.mux(packet)
-    os.replace(tmp, path)
+    with VideoWriter(path, fps, codec=codec, pix_fmt=pix_fmt, crf=crf, gop=gop) as writer:
+        for frame in frames:
+            writer.add(frame)
+
+
+def resize_frames(frames: np.ndarray, size: int | tuple[int, int], *, channels: Literal["first", "last"],
+                  mode: str = "squash"):
+    """``uint8 [T, H, W, 3]`` frames -> ``uint8`` torch tensor ``[T, 3, h, w]`` (``channels="first"``,
+    the encoders' layout) or ``[T, h, w, 3]`` (``"last"``, the images' layout); bilinear, antialiased.
+
+    ``size`` is ``(h, w)`` or one side of a square. ``mode="crop"`` first cuts the largest centred
+    square; ``"squash"`` scales the whole frame.
+    """
+    import torch
+
+    if mode not in RESIZE_MODES:
+        raise DataError(f"resize mode must be one of {RESIZE_MODES}, got {mode!r}")
+    h, w = (size, size) if isinstance(size, int) else (int(size[0]), int(size[1]))
+    x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2)  # [T, 3, H, W]
+    if mode == "crop":
+        s = min(x.shape[-2:])
+        top, left = (x.shape[-2] - s) // 2, (x.shape[-1] - s) // 2
+        x = x[..., top : top + s, left : left + s]
+    if tuple(x.shape[-2:]) != (h, w):
+        y = torch.nn.functional.interpolate(x.float(), size=(h, w), mode="bilinear", antialias=True, align_corners=False)
+        x = y.round_().clamp_(0, 255).to(torch.uint8)
+    return (x if channels == "first" else x.permute(0, 2, 3, 1)).contiguous()
 
 
 class VideoReader:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
@@ -62,11 +61,11 @@ def _plan_config(args, base):
     from dataclasses import replace
 
     from duetwm.config import load_config
-    from duetwm.plan.config import PLAN_PRESETS, PlanConfig, plan_preset
+    from duetwm.plan.config import PlanConfig, plan_preset, plan_presets
 
     if args.plan is None:
         cfg = base if base is not None else PlanConfig()
-    elif args.plan in PLAN_PRESETS:
+    elif args.plan in plan_presets():
         cfg = plan_preset(args.plan)
     else:
         cfg = load_config(args.plan).plan
@@ -85,7 +84,7 @@ def build_entries(args) -> list:
 
     from duetwm.errors import ConfigError
     from duetwm.eval.runner import Entry
-    from duetwm.train import load_world_model
+    from duetwm.train.checkpoint import load_world_model
 
     planners = list(dict.fromkeys(args.planner or (["cem"] if args.checkpoint else [])))
     if not planners:

@@ -96,7 +96,7 @@ def collect_reach_data(out: str | Path, tasks: list[str], episodes: int, steps: 
     from tqdm import tqdm
 
     from duetwm import geometry as G
-    from duetwm.data import LeRobotWriter
+    from duetwm.data.lerobot import LeRobotWriter
     from duetwm.sim.env import make_env
     from duetwm.sim.oracle import move_towards
 
@@ -161,7 +161,8 @@ def _config(preset: str, data_dir: Path, steps: int):
 
 
 def _train_stage(preset: str, data_dir: Path, cache_dir: Path, run_dir: Path, steps: int, force: bool) -> dict:
-    from duetwm.train import latest_checkpoint, train
+    from duetwm.train.checkpoint import latest_checkpoint
+    from duetwm.train.trainer import train
 
     summary_path = run_dir / "summary.json"
     if summary_path.is_file() and not force:
@@ -181,7 +182,7 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False, seed: int = 0, 
     import shutil
 
     from duetwm.eval.runner import Entry, evaluate, suite_cases
-    from duetwm.train import encode_dataset
+    from duetwm.train.cache import encode_dataset
 
     size = QUICK if quick else FULL
     out = Path(out)
@@ -215,7 +216,7 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False, seed: int = 0, 
         runs[key] = _train_stage(preset, data_dir, cache_dir, out / "train" / key, steps, force)
         timings[f"train_{key}_s"] = time.perf_counter() - t0
 
-    from duetwm.train import load_world_model
+    from duetwm.train.checkpoint import load_world_model
 
     entries = []
     for key, name in (("duet", "DUET"), ("wrist", "Wrist single-view")):

@@ -20,10 +20,10 @@ import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from duetwm.core import write_json, write_text
 from duetwm.errors import ConfigError, DataError
 from duetwm.eval import tables
 from duetwm.plan.config import PlanConfig
-from duetwm.plan.mpc import write_json
 
 BASELINES = ("oracle", "random", "zero")
 ENV_CACHE_SIZE = 4  # environments kept per process
@@ -127,16 +127,16 @@ _ENVS: dict[tuple, object] = {}
 
 
 def load_entry_model(entry: Entry):
-    """The entry's world model (cached per process): one run, or ``IndependentDualView`` of two."""
+    """The entry's world model (cached per process): one run, or two single-view runs joined (``join_single_view``)."""
     if entry.name in _MODELS:
         return _MODELS[entry.name]
-    from duetwm.train import load_world_model
+    from duetwm.train.checkpoint import load_world_model
 
     models = [load_world_model(c, device="cpu", with_encoder=True)[0] for c in entry.checkpoints]
     if len(models) == 1:
         model = models[0]
     else:
-        from duetwm.models import IndependentDualView
+        from duetwm.models.world_model import join_single_view
 
         by_view = {}
         for c, m in zip(entry.checkpoints, models):
@@ -147,7 +147,7 @@ def load_entry_model(entry: Entry):
                 raise ConfigError(f"--checkpoint {'+'.join(entry.checkpoints)}: two {m.views[0]!r} models; the "
                                   f"independent baseline joins one side and one wrist run")
             by_view[m.views[0]] = m
-        model = IndependentDualView(by_view)
+        model = join_single_view(by_view)
     model.eval()
     _MODELS[entry.name] = model
     return model
@@ -166,8 +166,7 @@ def get_env(case: dict, image_size: int | None, render: bool = True):
         while len(_ENVS) >= ENV_CACHE_SIZE:  # bound memory: close the least recently used one
             old = next(iter(_ENVS))
             env = _ENVS.pop(old)
-            if hasattr(env, "close"):
-                env.close()
+            env.close()
         kwargs = {k: v for k, v in case.items() if k != "task" and v is not None}
         if image_size:
             kwargs["image_size"] = image_size
@@ -211,7 +210,7 @@ def run_job(entry: Entry, job: dict, out: Path, video: bool = False, max_steps: 
     vid = path.with_suffix(".mp4") if video and job["run"] == 0 else None
     rec = run_episode(env, policy, job["seed"], max_steps=max_steps, video=vid, stop_on_success=stop_on_success)
     rec.update({"entry": entry.name, "task": job["task"], "run": job["run"], "views": entry.views})
-    write_json(path, rec)
+    write_json(path, rec, indent=1)
     return {k: v for k, v in rec.items() if k != "log"}
 
 
@@ -240,7 +239,7 @@ def evaluate(entries: list[Entry], tasks: list[str], runs: int, seed: int, out: 
     config = {"entries": [_entry_dict(e) for e in entries], "tasks": names, "runs": runs, "seed": seed,
               "shard": list(shard), "max_steps": max_steps, "stop_on_success": stop_on_success}
     config["entries"] = _check_resume(out / "eval_config.json", json.loads(json.dumps(config)))
-    write_json(out / "eval_config.json", config)
+    write_json(out / "eval_config.json", config, indent=1)
     bar = tqdm(total=len(todo), desc="eval", disable=not progress)
     if workers <= 1 or len(todo) <= 1:
         for j in todo:
@@ -321,12 +320,10 @@ def write_results(out: Path, entries: list[Entry], tasks: list[str], runs: int, 
     expected = len(tasks) * runs
     results.update({"tasks": tasks, "runs_per_task": runs, "expected_runs_per_entry": expected,
                     "complete": all(len(r) == expected for r in recs.values())})
-    write_json(out / "results.json", results)
+    write_json(out / "results.json", results, indent=1)
     md = tables.markdown_tables(results, title=title)
     if not results["complete"]:
         md = f"_Incomplete: {sum(len(r) for r in recs.values())} of {expected * len(entries)} runs finished._\n\n" + md
-    tmp = out / "results.md.tmp"
-    tmp.write_text(md)
-    os.replace(tmp, out / "results.md")
+    write_text(out / "results.md", md)
     tables.plot(results, out / "results.png", title=title)
     return results

@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from duetwm.core import atomic_path
+
 CHECK, DASH = "✓", "--"
 
 
@@ -97,8 +99,6 @@ def markdown_tables(results: dict, title: str = "") -> str:
 
 def plot(results: dict, path: str | Path, title: str = "") -> None:
     """Bar plots of SR and FPE (+- std) per task for every entry, saved as PNG (atomically)."""
-    import os
-
     import matplotlib
 
     matplotlib.use("Agg")
@@ -126,7 +126,6 @@ def plot(results: dict, path: str | Path, title: str = "") -> None:
         axes[0].set_title(title)
     fig.tight_layout()
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp.png")
-    fig.savefig(tmp, dpi=100)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=100)
     plt.close(fig)
-    os.replace(tmp, path)

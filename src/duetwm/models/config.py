@@ -5,9 +5,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+from duetwm.core import VIEWS
 from duetwm.errors import check
 
-VIEWS = ("side", "wrist")
 VARIANTS = ("duet", "single", "noxattn", "independent")
 
 

@@ -11,7 +11,6 @@ Cross-view attention works per frame: it mixes the two views of the same time st
 
 from __future__ import annotations
 
-
 import torch
 import torch.nn as nn
 import torch.nn.functional as F

@@ -15,7 +15,7 @@ def model_info(cfg) -> dict:
     """The numbers ``duet info`` prints, for a loaded :class:`duetwm.config.Config`."""
     import torch
 
-    from duetwm.encoders import describe_encoder
+    from duetwm.encoders.build import describe_encoder
     from duetwm.models.world_model import build_world_model
 
     enc = describe_encoder(cfg.encoder)

@@ -16,6 +16,7 @@ same interface (each view's cost normalised on its own by the planner).
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 
 import torch
@@ -23,8 +24,9 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from duetwm import geometry
+from duetwm.core import VIEWS
 from duetwm.errors import ConfigError, DataError, DuetError, check
-from duetwm.models.config import VIEWS, ModelConfig
+from duetwm.models.config import ModelConfig
 from duetwm.models.crossview import CrossView
 from duetwm.models.loss import prediction_loss
 from duetwm.models.predictor import ActionConditionedPredictor
@@ -46,13 +48,23 @@ def _check_latents(z: dict, views, num_patches: int, dim: int, frame_axis: bool,
                             f"P={num_patches}, D={dim}")
 
 
+def layer_norm_features(z: torch.Tensor) -> torch.Tensor:
+    """Layer-normalise features ``[..., D]`` over the channel dim in float32 (no affine), as V-JEPA 2's targets."""
+    return F.layer_norm(z.float(), z.shape[-1:])
+
+
 def _check_vec(x: torch.Tensor, name: str, shape: tuple, where: str) -> None:
     if tuple(x.shape) != tuple(shape):
         raise DataError(f"{where}: {name} has shape {tuple(x.shape)}, expected {tuple(shape)}")
 
 
 class WorldModel(nn.Module):
-    """DUET / single-view / no-cross-attention / independent world model (``cfg.variant``)."""
+    """DUET / single-view / no-cross-attention / independent world model (``cfg.variant``).
+
+    Implements :class:`duetwm.core.WorldModel` (``views``, ``cost_normalization``, ``encode``, ``rollout``).
+    """
+
+    needs_state = False  # latents come from the images
 
     def __init__(self, cfg: ModelConfig, enc_dim: int, patch_grid: tuple[int, int]):
         super().__init__()
@@ -95,11 +107,12 @@ class WorldModel(nn.Module):
         """Raw encoder features ``{view: [..., P, D]}`` -> model space (layer norm without affine)."""
         if not self.cfg.normalize_targets:
             return {v: feats[v] for v in self.views}
-        return {v: F.layer_norm(feats[v], (feats[v].shape[-1],)) for v in self.views}
+        return {v: layer_norm_features(feats[v]) for v in self.views}
 
     @torch.no_grad()
-    def encode(self, images: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """Images ``{view: [B, 3, H, W]}`` -> model-space latents ``{view: [B, P, D]}`` via the frozen encoder."""
+    def encode(self, images: dict[str, torch.Tensor], states: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """Images ``{view: [B, 3, H, W]}`` -> model-space latents ``{view: [B, P, D]}`` via the frozen encoder
+        (``states`` are not used)."""
         enc = self.encoder
         if enc is None:
             raise DuetError("this world model has no encoder attached: build it with "
@@ -269,64 +282,6 @@ class WorldModel(nn.Module):
         return total + self.flops_per_rollout(self.cfg.ar_steps)
 
 
-class IndependentDualView(nn.Module):
-    """Two separately trained single-view models used together (``{"side": m1, "wrist": m2}``).
-
-    Same interface as :class:`WorldModel`; each view is predicted by its own model only, and the planner
-    normalises each view's cost on its own (``cost_normalization = "per_view"``).
-    """
-
-    def __init__(self, models: dict[str, nn.Module]):
-        super().__init__()
-        if not isinstance(models, dict) or not models or any(v not in VIEWS for v in models):
-            raise ConfigError(f"IndependentDualView needs a dict {{view: model}} with views from {VIEWS}, "
-                              f"got {list(models) if isinstance(models, dict) else type(models).__name__}")
-        for v, m in models.items():
-            if v not in m.views:
-                raise ConfigError(f"IndependentDualView: the model given for view {v!r} predicts {m.views}")
-        self.views = tuple(v for v in VIEWS if v in models)
-        self.models = nn.ModuleDict({v: models[v] for v in self.views})
-        self.cost_normalization = "per_view"
-        first = self.models[self.views[0]]
-        self.enc_dim, self.patch_grid = first.enc_dim, first.patch_grid
-        self.num_patches, self.tokens_per_frame = first.num_patches, first.tokens_per_frame
-
-    def latents(self, feats):
-        return {v: self.models[v].latents({v: feats[v]})[v] for v in self.views}
-
-    def encode(self, images):
-        return {v: self.models[v].encode({v: images[v]})[v] for v in self.views}
-
-    def forward_clip(self, z, states, actions):
-        return {v: self.models[v].forward_clip({v: z[v]}, states, actions)[v] for v in self.views}
-
-    def rollout(self, z0, s0, actions):
-        return {v: self.models[v].rollout({v: z0[v]}, s0, actions)[v] for v in self.views}
-
-    def rollout_naive(self, z0, s0, actions):
-        return {v: self.models[v].rollout_naive({v: z0[v]}, s0, actions)[v] for v in self.views}
-
-    def loss(self, z, states, actions, detach_terms: bool = True):
-        total, terms = 0.0, {}
-        for v in self.views:
-            t, tm = self.models[v].loss({v: z[v]}, states, actions, detach_terms=detach_terms)
-            total = total + t
-            terms.update(tm)
-        return total, terms
-
-    def flops_per_step(self, context_frames: int = 1) -> dict[str, int]:
-        return {v: self.models[v].flops_per_step(context_frames)[v] for v in self.views}
-
-    def flops_per_rollout(self, horizon: int) -> int:
-        return sum(self.models[v].flops_per_rollout(horizon) for v in self.views)
-
-    def flops_per_clip(self, frames: int) -> int:
-        return sum(self.models[v].flops_per_clip(frames) for v in self.views)
-
-    def param_counts(self) -> dict[str, int]:
-        return {k: n for v in self.views for k, n in self.models[v].param_counts().items()}
-
-
 def build_world_model(cfg: ModelConfig, enc_dim: int, patch_grid: tuple[int, int], encoder=None) -> WorldModel:
     """Build the world model of ``cfg`` for an encoder of width ``enc_dim`` and grid ``patch_grid`` (h, w).
 
@@ -345,3 +300,34 @@ def build_world_model(cfg: ModelConfig, enc_dim: int, patch_grid: tuple[int, int
     if encoder is not None:
         model.attach_encoder(encoder)
     return model
+
+
+def join_single_view(models: dict[str, WorldModel]) -> WorldModel:
+    """The independent dual-view baseline from two separately trained single-view models ``{"side": m1, "wrist": m2}``.
+
+    The result is the ``independent`` variant holding the given models' heads (shared, not copied) and
+    the side model's encoder: each view is predicted by its own head only and the planner normalises
+    each view's cost on its own. The heads must have the same sizes and the same encoder.
+    """
+    if not isinstance(models, dict) or sorted(models) != sorted(VIEWS):
+        raise ConfigError(f"join_single_view needs a dict {{view: model}} with the views {VIEWS}, "
+                          f"got {list(models) if isinstance(models, dict) else type(models).__name__}")
+    for v, m in models.items():
+        if tuple(m.views) != (v,):
+            raise ConfigError(f"join_single_view: the model given for view {v!r} predicts {m.views}")
+    side, wrist = models["side"], models["wrist"]
+    cfg = dataclasses.replace(side.cfg, variant="independent", views=VIEWS)
+    other = dataclasses.replace(wrist.cfg, variant="independent", views=VIEWS)
+    diff = [f"model.{k} (side {getattr(cfg, k)!r}, wrist {getattr(other, k)!r})"
+            for k in cfg.__dict__ if getattr(cfg, k) != getattr(other, k)]
+    if diff or (side.enc_dim, side.patch_grid) != (wrist.enc_dim, wrist.patch_grid):
+        raise ConfigError(f"join_single_view: the single-view models differ: "
+                          f"{', '.join(diff) or f'encoder dim/grid {side.enc_dim}/{side.patch_grid} vs {wrist.enc_dim}/{wrist.patch_grid}'}")
+    encoders = [m.encoder for m in (side, wrist) if m.encoder is not None]
+    if len({e.fingerprint() for e in encoders}) > 1:
+        raise ConfigError("join_single_view: the single-view models were trained on different encoders")
+    with torch.device("meta"):  # the heads are replaced by the given ones: allocate nothing
+        joined = WorldModel(cfg, side.enc_dim, side.patch_grid)
+    joined.predictors = nn.ModuleDict({v: models[v].predictors[v] for v in VIEWS})
+    joined.attach_encoder(encoders[0] if encoders else None)
+    return joined.train(side.training)

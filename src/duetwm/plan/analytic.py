@@ -1,7 +1,7 @@
 """An analytic "world model": latents computed from the end-effector pose instead of images.
 
-It implements the planner-facing interface of the learned models (``views``, ``rollout``,
-``cost_normalization``) with exact dynamics: states are propagated with
+It implements the planner-facing interface of the learned models (:class:`duetwm.core.WorldModel`)
+with exact dynamics: states are propagated with
 :func:`duetwm.geometry.rollout_states` and each view's latent is a fixed random projection of pose
 features into ``[P, D]``. Because the projection is linear and of full column rank, the L1 goal
 cost is a norm of the pose difference: it is zero exactly at the goal and grows with the error,
@@ -13,18 +13,17 @@ Pose features per view: position (divided by ``pos_scale`` metres), the rotation
 the gripper (times ``grip_weight``). The ``side`` view weights orientation by ``side_rot_weight``
 (a static camera sees orientation poorly, as measured with real encoders), the ``wrist`` view fully.
 
-Observations: ``encode_observation(obs)`` reads ``obs["state"]`` (privileged) and returns the
-latents ``{view: [P, D]}``; the MPC controller uses it when a model provides it instead of encoding
-images. ``rollout`` ignores ``z0`` and uses ``s0``, which is consistent because the latents are a
-function of the state.
+Observations: ``encode(images, states)`` reads the states (privileged, ``needs_state = True``) and
+ignores the images. ``rollout`` ignores ``z0`` and uses ``s0``, which is consistent because the
+latents are a function of the state.
 """
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 
 from duetwm import geometry
+from duetwm.errors import DataError
 
 FEATURES = 3 + 9 + 1  # position, rotation matrix, gripper
 
@@ -73,9 +72,13 @@ class AnalyticWorldModel:
             out[v] = flat.reshape(*f.shape[:-1], self.num_patches, self.dim)
         return out
 
-    def encode_observation(self, obs: dict) -> dict[str, torch.Tensor]:
-        """A simulator/robot observation (uses ``obs["state"] [7]``) -> ``{view: [P, D]}``."""
-        return self.latents_from_states(torch.as_tensor(np.asarray(obs["state"], dtype=np.float32)))
+    needs_state = True
+
+    def encode(self, images: dict, states: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """States ``[B, 7]`` -> ``{view: [B, P, D]}``; the images are not looked at."""
+        if states is None:
+            raise DataError("the analytic world model computes latents from the robot state: pass states [B, 7]")
+        return self.latents_from_states(torch.as_tensor(states, dtype=torch.float32))
 
     def rollout(self, z0: dict, s0: torch.Tensor, actions: torch.Tensor) -> dict[str, torch.Tensor]:
         """``s0 [B, 7]``, ``actions [B, H, 7]`` -> ``{view: [B, H, P, D]}`` (``z0`` is implied by ``s0``)."""

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from duetwm.core import WorldModel
 from duetwm.errors import ConfigError
 from duetwm.plan.config import PlanConfig
 from duetwm.plan.costs import PlanningCost
@@ -59,7 +60,7 @@ def mppi_weights(costs: torch.Tensor, temperature: float) -> torch.Tensor:
 
 
 class CEMPlanner:
-    """CEM / MPPI over action sequences of horizon H in a world model (see the module docstring).
+    """CEM / MPPI (``cfg.optimizer``) over action sequences of horizon H in a world model (see the module docstring).
 
     ``planner.plan(model, z, state, goal, generator)`` plans one step; the planner holds no state
     between calls (warm starts are passed in explicitly as ``init_mean``).
@@ -80,12 +81,12 @@ class CEMPlanner:
         return self.clip(mean + std * noise)
 
     @torch.no_grad()
-    def plan(self, model, z: dict, state, goal: dict, generator: torch.Generator | None = None,
+    def plan(self, model: WorldModel, z: dict, state, goal: dict, generator: torch.Generator | None = None,
              init_mean: torch.Tensor | None = None) -> PlanResult:
         """Plan one step.
 
         Args:
-            model: world model (``views``, ``rollout``, optional ``cost_normalization``).
+            model: the world model (:class:`duetwm.core.WorldModel`).
             z: current latents ``{view: [P, D]}`` (model space).
             state: current state ``[7]``.
             goal: goal latents ``{view: [P, D]}`` (model space).
@@ -144,23 +145,6 @@ class CEMPlanner:
                 "rollouts": cost.rollouts + 1,  # + the zero-action baseline
             },
         )
-
-
-class MPPIPlanner(CEMPlanner):
-    """MPPI: :class:`CEMPlanner` with ``optimizer="mppi"`` (all samples weighted, std kept fixed)."""
-
-    def __init__(self, cfg: PlanConfig | None = None):
-        cfg = cfg or PlanConfig(optimizer="mppi")
-        if cfg.optimizer != "mppi":
-            from dataclasses import replace
-
-            cfg = replace(cfg, optimizer="mppi")
-        super().__init__(cfg)
-
-
-def build_planner(cfg: PlanConfig) -> CEMPlanner:
-    """The planner ``cfg.optimizer`` names."""
-    return MPPIPlanner(cfg) if cfg.optimizer == "mppi" else CEMPlanner(cfg)
 
 
 def shift_plan(actions: torch.Tensor, executed: int) -> torch.Tensor:

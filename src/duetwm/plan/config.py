@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import Literal
 
 from duetwm.errors import ConfigError, check
@@ -71,17 +72,23 @@ class PlanConfig:
         check(self.dtype in ("float32", "bfloat16"), "plan.dtype", self.dtype, "must be 'float32' or 'bfloat16'")
 
 
-# Named planner settings. ``paper-sim`` is the default above; ``paper-hardware`` is the paper's real-robot
-# budget (1 iteration, 500 samples); ``cpu`` fits the 2-core CPU demo (tiny predictor, seconds per step).
-PLAN_PRESETS: dict[str, dict] = {
-    "paper-sim": {},
-    "paper-hardware": {"samples": 500, "iterations": 1},
-    "cpu": {"samples": 128, "topk": 16, "iterations": 2, "temperature": 0.1, "chunk_size": 256},
-}
+# Named planner settings, one YAML file each (``configs/plan/NAME.yaml``, PlanConfig fields): ``paper-sim``
+# (the defaults above), ``paper-hardware`` (the paper's real-robot budget) and ``cpu`` (the CPU demo).
+PLAN_PRESET_DIR = Path(__file__).resolve().parent.parent / "configs" / "plan"
+
+
+def plan_presets() -> list[str]:
+    """Names of the planner presets."""
+    return sorted(p.stem for p in PLAN_PRESET_DIR.glob("*.yaml"))
 
 
 def plan_preset(name: str, **overrides) -> PlanConfig:
-    """A :class:`PlanConfig` from a preset name in :data:`PLAN_PRESETS`, with field overrides."""
-    if name not in PLAN_PRESETS:
-        raise ConfigError(f"config field 'plan' = {name!r}: unknown planner preset (known: {sorted(PLAN_PRESETS)})")
-    return replace(PlanConfig(**PLAN_PRESETS[name]), **overrides)
+    """A :class:`PlanConfig` from the preset ``configs/plan/NAME.yaml``, with field overrides."""
+    import yaml
+
+    from duetwm.config import from_dict  # the loader composes this module's PlanConfig
+
+    path = PLAN_PRESET_DIR / f"{name}.yaml"
+    if name not in plan_presets():
+        raise ConfigError(f"config field 'plan' = {name!r}: unknown planner preset (known: {plan_presets()})")
+    return replace(from_dict(PlanConfig, yaml.safe_load(path.read_text()) or {}, "plan"), **overrides)

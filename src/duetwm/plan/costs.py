@@ -20,6 +20,7 @@ import contextlib
 
 import torch
 
+from duetwm.core import WorldModel
 from duetwm.errors import ConfigError, DataError
 
 _EPS = 1e-12
@@ -41,11 +42,6 @@ def combine(costs: dict[str, torch.Tensor], baseline: dict[str, torch.Tensor], n
     raise ConfigError(f"cost normalisation {normalization!r}: must be 'joint' or 'per_view'")
 
 
-def model_normalization(model) -> str:
-    """The model's cost rule: its ``cost_normalization`` attribute, ``joint`` if it has none."""
-    return getattr(model, "cost_normalization", "joint")
-
-
 def autocast(dtype: str, device: torch.device):
     """Autocast context for the rollouts on ``device`` (``bfloat16``) or a no-op (``float32``)."""
     if dtype == "bfloat16":
@@ -60,7 +56,7 @@ class PlanningCost:
     sample) to get the normaliser, then scores candidate batches with :meth:`__call__`.
 
     Args:
-        model: world model with ``views`` and ``rollout(z0 {v: [B, P, D]}, s0 [B, 7], actions [B, H, 7])``.
+        model: the world model (:class:`duetwm.core.WorldModel`: ``views``, ``cost_normalization``, ``rollout``).
         z: current latents ``{view: [P, D]}`` in model space.
         state: current end-effector state ``[7]``.
         goal: goal latents ``{view: [P, D]}`` in model space.
@@ -69,7 +65,7 @@ class PlanningCost:
         dtype: ``float32`` or ``bfloat16`` autocast of the rollouts.
     """
 
-    def __init__(self, model, z: dict, state: torch.Tensor, goal: dict, horizon: int,
+    def __init__(self, model: WorldModel, z: dict, state: torch.Tensor, goal: dict, horizon: int,
                  chunk_size: int = 1024, dtype: str = "float32"):
         self.model = model
         self.views = tuple(model.views)
@@ -92,7 +88,7 @@ class PlanningCost:
         self.horizon = horizon
         self.chunk_size = chunk_size
         self.dtype = dtype
-        self.normalization = model_normalization(model)
+        self.normalization = model.cost_normalization
         zero = torch.zeros(1, horizon, 7, dtype=torch.float32)
         self.baseline = {v: c[0] for v, c in self.raw(zero).items()}  # {v: scalar}
         self.rollouts = 0  # number of sampled sequences scored (for FLOP accounting)

@@ -42,50 +42,11 @@ def _serve_config(path: str | None, action_space: str | None, no_safety: bool):
     return cfg
 
 
-def build_policy(checkpoint: str | None = None, goal: list[str] | None = None, *, demo: bool = False,
-                 serve_cfg=None, plan_overrides: dict | None = None, device: str = "cpu",
-                 log_path: str | None = None):
-    """The :class:`~duetwm.serve.policy.Policy` ``duet serve`` runs.
-
-    Args:
-        checkpoint: run or checkpoint directory (``duetwm.train.load_world_model``).
-        goal: goal folder or ``[side, wrist]`` image files (``None``: clients send goals with reset).
-        demo: use the analytic world model (privileged state, no images) instead of a checkpoint.
-            For testing clients and the protocol only; it cannot see the scene.
-        serve_cfg: :class:`~duetwm.serve.config.ServeConfig` (default: defaults).
-        plan_overrides: fields replaced in the planner config (``samples``, ``iterations``, ...).
-        device: torch device.
-        log_path: JSON-lines decision log.
-    """
-    from duetwm.errors import DuetError
-    from duetwm.plan.config import PlanConfig
-    from duetwm.serve.config import ServeConfig
-    from duetwm.serve.policy import Policy, load_goal
-    from duetwm.serve.safety import DecisionLog
-
-    serve_cfg = serve_cfg or ServeConfig()
-    if demo:
-        from duetwm.plan.analytic import AnalyticWorldModel
-
-        model, plan_cfg, name = AnalyticWorldModel(), PlanConfig(samples=128, topk=16, temperature=0.1), "DEMO analytic"
-    else:
-        if checkpoint is None:
-            raise DuetError("--checkpoint RUN is required (or --demo for the analytic test model)")
-        from duetwm.train import load_world_model
-
-        model, cfg = load_world_model(checkpoint, device=device, with_encoder=True)
-        plan_cfg, name = cfg.plan, f"{cfg.name} ({Path(checkpoint).name})"
-    if plan_overrides:
-        plan_cfg = replace(plan_cfg, **{k: v for k, v in plan_overrides.items() if v is not None})
-    goal_obj = load_goal(goal, tuple(model.views)) if goal else None
-    return Policy(model, plan_cfg, serve_cfg, goal=goal_obj, decision_log=DecisionLog(log_path),
-                  device=device, name=name)
-
-
 def run(args: argparse.Namespace) -> int:
     import logging
 
     from duetwm.errors import DuetError
+    from duetwm.serve.policy import build_policy
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     if args.demo:

@@ -66,7 +66,7 @@ def parse_request(req: Any, policy: Policy) -> tuple[str, Observation | Goal | N
         present = [v for v, k in GOAL_KEYS.items() if k in req]
         if not present and GOAL_STATE_KEY not in req:
             return "reset", None
-        for k, v in req.items():
+        for k in req:
             if k.startswith("goal/") and k not in (*GOAL_KEYS.values(), GOAL_STATE_KEY):
                 raise RequestError(f"unknown goal key '{k}' (known: {[*GOAL_KEYS.values(), GOAL_STATE_KEY]}); "
                                    "goals are sent as images, never as paths")

@@ -25,7 +25,7 @@ from __future__ import annotations
 import itertools
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -33,13 +33,13 @@ import numpy as np
 import torch
 
 from duetwm import geometry as G
+from duetwm.core import VIEWS, WorldModel
 from duetwm.errors import DuetError
 from duetwm.serve.config import ServeConfig
 from duetwm.serve.safety import DecisionLog, SafetyFilter
 
 log = logging.getLogger("duetwm.serve")
 
-VIEWS = ("side", "wrist")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".npy")
 
 
@@ -232,19 +232,19 @@ class Policy:
     """Model + planner settings + default goal, shared by all sessions.
 
     Args:
-        model: world model with ``views`` and ``rollout`` and either ``encode(images)`` (learned
-            models) or ``encode_observation(obs)`` (privileged-state models such as the analytic one).
+        model: the world model (:class:`duetwm.core.WorldModel`); one with ``needs_state`` (the
+            analytic one) needs the robot state with every observation and goal.
         plan_cfg: planner settings (``duetwm.plan.config.PlanConfig``).
         cfg: serving settings.
         goal: default goal (``None``: clients must send one with ``reset``).
-        make_planner: planner factory (default: ``duetwm.plan.cem.build_planner(plan_cfg)``).
+        make_planner: planner factory (default: ``duetwm.plan.cem.CEMPlanner(plan_cfg)``).
         make_kinematics: robot-model factory, one per session (default: ``PandaKinematics``).
         decision_log: where decisions go (default: in memory + logger).
         device: torch device of the model.
         name: model description for the metadata.
     """
 
-    def __init__(self, model, plan_cfg, cfg: ServeConfig | None = None, goal: Goal | None = None,
+    def __init__(self, model: WorldModel, plan_cfg, cfg: ServeConfig | None = None, goal: Goal | None = None,
                  make_planner: Callable[[], Any] | None = None,
                  make_kinematics: Callable[[], Any] | None = None,
                  decision_log: DecisionLog | None = None, device: str = "cpu", name: str = "duetwm"):
@@ -255,10 +255,10 @@ class Policy:
         self.device = torch.device(device)
         self.name = name
         if make_planner is None:
-            from duetwm.plan.cem import build_planner
+            from duetwm.plan.cem import CEMPlanner
 
             def make_planner():
-                return build_planner(plan_cfg)
+                return CEMPlanner(plan_cfg)
         if make_kinematics is None:
             from duetwm.sim.kinematics import PandaKinematics
 
@@ -266,7 +266,7 @@ class Policy:
         self.make_planner = make_planner
         self.make_kinematics = make_kinematics
         self.log = decision_log or DecisionLog(None)
-        self.privileged = hasattr(model, "encode_observation") and not hasattr(model, "encode")
+        self.privileged = bool(model.needs_state)
         self._ids = itertools.count()
         self.execute = min(self.cfg.execute or plan_cfg.execute, plan_cfg.horizon)
         sc = self.cfg.safety
@@ -285,18 +285,16 @@ class Policy:
     @torch.no_grad()
     def encode(self, images: dict[str, np.ndarray], state: np.ndarray | None) -> dict[str, torch.Tensor]:
         """Observation -> latents ``{view: [P, D]}`` (model space)."""
-        if self.privileged:
-            if state is None:
-                raise RequestError("this (privileged-state) model needs the robot state to encode an observation")
-            z = self.model.encode_observation({"state": np.asarray(state, dtype=np.float32), **images})
-            return {v: torch.as_tensor(z[v]) for v in self.views}
+        if self.privileged and state is None:
+            raise RequestError("this (privileged-state) model needs the robot state to encode an observation")
         missing = [v for v in self.views if v not in images]
-        if missing:
+        if missing and not self.privileged:
             raise RequestError(f"missing camera image(s) for view(s) {missing}")
         # Request arrays are read-only views of the message; torch wants its own (writable) copy.
         batch = {v: torch.from_numpy(np.array(images[v], dtype=np.uint8)).permute(2, 0, 1)[None].to(self.device)
-                 for v in self.views}  # [1, 3, H, W] uint8
-        z = self.model.encode(batch)
+                 for v in self.views if v in images}  # [1, 3, H, W] uint8
+        states = None if state is None else torch.as_tensor(np.asarray(state, dtype=np.float32))[None].to(self.device)
+        z = self.model.encode(batch, states)
         return {v: z[v][0] for v in self.views}  # [P, D]
 
     def encode_goal(self, goal: Goal) -> dict[str, torch.Tensor]:
@@ -465,3 +463,39 @@ class PolicySession:
             return PolicyStep(hold, "hold", f"{verdict.reason}: {verdict.detail}", hold_targets, np.zeros((0, 7)), info)
         finally:
             self.step += 1
+
+
+def build_policy(checkpoint: str | None = None, goal: list[str] | None = None, *, demo: bool = False,
+                 serve_cfg=None, plan_overrides: dict | None = None, device: str = "cpu",
+                 log_path: str | None = None):
+    """The :class:`Policy` ``duet serve`` runs (and the VLAgents adapter builds from a checkpoint).
+
+    Args:
+        checkpoint: run or checkpoint directory (``duetwm.train.checkpoint.load_world_model``).
+        goal: goal folder or ``[side, wrist]`` image files (``None``: clients send goals with reset).
+        demo: use the analytic world model (privileged state, no images) instead of a checkpoint.
+            For testing clients and the protocol only; it cannot see the scene.
+        serve_cfg: :class:`~duetwm.serve.config.ServeConfig` (default: defaults).
+        plan_overrides: fields replaced in the planner config (``samples``, ``iterations``, ...).
+        device: torch device.
+        log_path: JSON-lines decision log.
+    """
+    from duetwm.plan.config import PlanConfig
+
+    serve_cfg = serve_cfg or ServeConfig()
+    if demo:
+        from duetwm.plan.analytic import AnalyticWorldModel
+
+        model, plan_cfg, name = AnalyticWorldModel(), PlanConfig(samples=128, topk=16, temperature=0.1), "DEMO analytic"
+    else:
+        if checkpoint is None:
+            raise DuetError("--checkpoint RUN is required (or --demo for the analytic test model)")
+        from duetwm.train.checkpoint import load_world_model
+
+        model, cfg = load_world_model(checkpoint, device=device, with_encoder=True)
+        plan_cfg, name = cfg.plan, f"{cfg.name} ({Path(checkpoint).name})"
+    if plan_overrides:
+        plan_cfg = replace(plan_cfg, **{k: v for k, v in plan_overrides.items() if v is not None})
+    goal_obj = load_goal(goal, tuple(model.views)) if goal else None
+    return Policy(model, plan_cfg, serve_cfg, goal=goal_obj, decision_log=DecisionLog(log_path),
+                  device=device, name=name)

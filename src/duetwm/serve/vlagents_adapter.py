@@ -34,7 +34,7 @@ except ImportError as e:  # pragma: no cover - exercised only without the extra
     raise DuetError("the VLAgents adapter needs the optional extra: pip install 'duetwm[vlagents]' "
                     f"(vlagents==0.3.0): {e}") from None
 
-from duetwm.serve.policy import Observation, Policy, RequestError, image_from, vector_from
+from duetwm.serve.policy import Observation, Policy, RequestError, build_policy, image_from, vector_from
 
 log = logging.getLogger("duetwm.serve")
 
@@ -77,8 +77,6 @@ class DuetAgent(Agent):
     def initialize(self) -> None:
         """Heavy set-up (model, encoder, goal latents, robot model); VLAgents calls it in a thread."""
         if self.policy is None:
-            from duetwm.serve.cli import build_policy
-
             goal = [self._goal] if isinstance(self._goal, str) else self._goal
             self.policy = build_policy(checkpoint=self.checkpoint_path, goal=goal, device=self._device)
         want = "joint" if self.action_mode == "joints" else "eef"

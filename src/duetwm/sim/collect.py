@@ -17,7 +17,6 @@ speed, then a short random hold):
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from dataclasses import dataclass
@@ -25,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from duetwm import geometry as G
+from duetwm.core import write_json
 from duetwm.errors import ConfigError
 
 SCENES = ("reach", "lift", "mixed")
@@ -228,18 +228,11 @@ def _worker(job: tuple) -> dict:
     return generate_episode(*job)
 
 
-def _write_json_atomic(path: str, obj) -> None:
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2)
-    os.replace(tmp, path)
-
-
 def collect(cfg: CollectConfig, out: str, progress: bool = True) -> dict:
     """Collect ``cfg.episodes`` episodes into the LeRobot v3 dataset ``out`` (resuming); returns a summary."""
     from tqdm import tqdm
 
-    from duetwm.data import LeRobotWriter
+    from duetwm.data.lerobot import LeRobotWriter
     from duetwm.sim.env import RECORD_HZ
 
     writer = LeRobotWriter(out, fps=RECORD_HZ, image_size=(cfg.image_size, cfg.image_size), robot_type="franka")
@@ -285,5 +278,5 @@ def collect(cfg: CollectConfig, out: str, progress: bool = True) -> dict:
         "tracking_pos_error_mean": float(np.mean([w["tracking_pos_error_mean"] for w in written])) if written else None,
         "episodes": written,
     }
-    _write_json_atomic(os.path.join(str(out), "collect_summary.json"), summary)
+    write_json(os.path.join(str(out), "collect_summary.json"), summary)
     return summary

@@ -32,14 +32,14 @@ import mujoco
 import numpy as np
 
 from duetwm import geometry as G
+from duetwm.core import VIEWS, pose_errors
 from duetwm.errors import ConfigError
 from duetwm.sim import tasks as T
 from duetwm.sim.kinematics import PandaKinematics
-from duetwm.sim.metrics import StageTracker, pose_errors
+from duetwm.sim.metrics import StageTracker
 from duetwm.sim.scene import OBJECT_KINDS, SIDE_CAMERA, TABLE_TOP_Z, build_scene_class
 from duetwm.sim.shifts import get_background, perturb_camera
 
-VIEWS = ("side", "wrist")
 CAMERAS = {"side": "side", "wrist": "robot0_eye_in_hand"}
 PHYSICS_HZ = 300
 CONTROL_EVERY = 1  # physics steps per OSC torque update (holding torques for 5 steps went unstable in contact)

@@ -13,16 +13,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from duetwm import geometry as G
-
-
-def pose_errors(state: np.ndarray, goal: np.ndarray) -> tuple[float, float]:
-    """(position error m, orientation error rad) between states ``[7]`` (position + Euler "xyz")."""
-    state, goal = np.asarray(state, np.float64), np.asarray(goal, np.float64)
-    pe = float(G.position_error(state[:3], goal[:3]))
-    oe = float(G.euler_orientation_error(state[3:6], goal[3:6]))
-    return pe, oe
-
 
 def within(pos_err: float, ori_err: float, pos_tol: float, ori_tol: float | None) -> bool:
     """The success test of one step: position within ``pos_tol`` and, if given, orientation within ``ori_tol``."""

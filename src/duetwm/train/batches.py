@@ -103,7 +103,7 @@ def build_clip_datasets(cfg, image_size: int, load_images: bool = True):
     ``val_ds`` is ``None`` when no held-out episode has a clip. A mixture's weights are applied inside
     the dataset (each item is a weighted draw), so ``weights`` is ``None`` here.
     """
-    from duetwm.data import ClipDataset
+    from duetwm.data.clips import ClipDataset
     from duetwm.errors import DataError
 
     train = ClipDataset.from_config(cfg.data, image_size=image_size, split="train", load_images=load_images)
@@ -123,7 +123,7 @@ def build_frame_reader(cfg, image_size: int):
     The returned dataset has ``usable_rows() -> {episode_id: rows}`` and
     ``read_frames(episode_id, rows) -> {view: uint8 [n, 3, S, S]}``, resized exactly as the clips are.
     """
-    from duetwm.data import ClipDataset
+    from duetwm.data.clips import ClipDataset
 
     return ClipDataset.from_config(cfg.data, image_size=image_size, split="all", load_images=True)
 

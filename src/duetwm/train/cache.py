@@ -22,18 +22,16 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from duetwm.core import VIEWS, atomic_path, write_json
 from duetwm.errors import CheckpointError, DataError
 from duetwm.train import dist
-from duetwm.train.checkpoint import write_json_atomic
 
 CACHE_VERSION = 1
-VIEWS = ("side", "wrist")
 DTYPES = {"float16": torch.float16, "bfloat16": torch.bfloat16, "float32": torch.float32}
 
 
@@ -182,7 +180,7 @@ def encode_dataset(cfg, out_dir: str | Path, *, sources=None, device: str | None
     """
     from tqdm.auto import tqdm
 
-    from duetwm.encoders import build_encoder
+    from duetwm.encoders.build import build_encoder
     from duetwm.train.batches import apply_sources, build_frame_reader
 
     if sources is not None:
@@ -223,10 +221,9 @@ def encode_dataset(cfg, out_dir: str | Path, *, sources=None, device: str | None
         if env.is_main:
             (out / "shards").mkdir(parents=True, exist_ok=True)
             if not mpath.is_file():
-                tmp = out / "index.npz.tmp.npz"
-                np.savez(tmp, **index)
-                os.replace(tmp, out / "index.npz")
-                write_json_atomic(mpath, manifest)
+                with atomic_path(out / "index.npz") as tmp:
+                    np.savez(tmp, **index)
+                write_json(mpath, manifest)
         dist.barrier(env)
 
         mine = [s for s in range(env.rank, n_shards, env.world_size) if not shard_path(out, s).is_file()]
@@ -249,9 +246,8 @@ def encode_dataset(cfg, out_dir: str | Path, *, sources=None, device: str | None
                 bar.update(len(sel))
             tensors = {v: torch.cat(parts[v]).contiguous() for v in VIEWS}
             final = shard_path(out, s)
-            tmp = final.with_name(final.name + ".tmp")
-            save_file(tensors, str(tmp), metadata={"first_frame": str(lo), "rank": str(env.rank)})
-            os.replace(tmp, final)
+            with atomic_path(final) as tmp:
+                save_file(tensors, str(tmp), metadata={"first_frame": str(lo), "rank": str(env.rank)})
         bar.close()
         dist.barrier(env)
         if env.is_main:
@@ -259,7 +255,7 @@ def encode_dataset(cfg, out_dir: str | Path, *, sources=None, device: str | None
             if missing:
                 raise CheckpointError(f"{out}: shards {missing[:5]} are missing after encoding")
             manifest["complete"] = True
-            write_json_atomic(mpath, manifest)
+            write_json(mpath, manifest)
         dist.barrier(env)
         return manifest
     finally:

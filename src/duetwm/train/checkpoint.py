@@ -9,7 +9,7 @@ Layout of a run directory::
         config.yaml         the full experiment config: the checkpoint rebuilds its model on its own
         meta.json           step, encoder fingerprint / dim / patch grid; written last
 
-A checkpoint is written into ``.step_XXXXXXXX.tmp/`` and renamed into place with ``os.replace``, so a
+A checkpoint is written into a hidden temporary directory and renamed into place (``duetwm.core.atomic_path``), so a
 kill during a save leaves the previous checkpoints untouched and the half-written one invisible.
 Only directories named ``step_*`` that contain ``meta.json`` count as checkpoints.
 """
@@ -17,7 +17,6 @@ Only directories named ``step_*`` that contain ``meta.json`` count as checkpoint
 from __future__ import annotations
 
 import json
-import os
 import random
 import re
 import shutil
@@ -28,28 +27,16 @@ import numpy as np
 import torch
 import yaml
 
+from duetwm.core import atomic_path
 from duetwm.errors import CheckpointError, DuetError
 
 CKPT_SUBDIR = "checkpoints"
 _STEP_RE = re.compile(r"^step_(\d{8})$")
 
 
-def _fsync_file(path: Path) -> None:
-    with open(path, "rb") as f:
-        os.fsync(f.fileno())
-
-
 def _torch_save(obj: Any, path: Path) -> None:
     """``torch.save`` (a module-level seam so tests can simulate a crash in the middle of a save)."""
     torch.save(obj, path)
-
-
-def write_json_atomic(path: Path, obj: Any) -> None:
-    """Write ``obj`` as JSON to ``path`` through ``path.tmp`` + ``os.replace``."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n")
-    os.replace(tmp, path)
 
 
 # ---------------------------------------------------------------------------------------------- RNG
@@ -91,25 +78,12 @@ def save_checkpoint(run_dir: str | Path, step: int, *, model_state: dict[str, to
     ckpt_root = Path(run_dir) / CKPT_SUBDIR
     ckpt_root.mkdir(parents=True, exist_ok=True)
     name = f"step_{step:08d}"
-    final, tmp = ckpt_root / name, ckpt_root / f".{name}.tmp"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir()
-    save_file(model_state, str(tmp / "model.safetensors"), metadata={"step": str(step)})
-    _torch_save(state, tmp / "state.pt")
-    (tmp / "config.yaml").write_text(config_yaml)
-    (tmp / "meta.json").write_text(json.dumps({"step": step, **meta}, indent=2) + "\n")
-    for f in ("model.safetensors", "state.pt", "config.yaml", "meta.json"):
-        _fsync_file(tmp / f)
-    if final.exists():  # re-saving a step (e.g. after a resume): swap, then drop the old one
-        old = ckpt_root / f".{name}.old"
-        if old.exists():
-            shutil.rmtree(old)
-        os.replace(final, old)
-        os.replace(tmp, final)
-        shutil.rmtree(old)
-    else:
-        os.replace(tmp, final)
+    final = ckpt_root / name
+    with atomic_path(final, directory=True) as tmp:  # re-saving a step (after a resume) swaps it
+        save_file(model_state, str(tmp / "model.safetensors"), metadata={"step": str(step)})
+        _torch_save(state, tmp / "state.pt")
+        (tmp / "config.yaml").write_text(config_yaml)
+        (tmp / "meta.json").write_text(json.dumps({"step": step, **meta}, indent=2) + "\n")
     for stale in list_checkpoints(run_dir)[:-keep_last]:
         shutil.rmtree(stale, ignore_errors=True)
     return final
@@ -187,6 +161,37 @@ def load_model_weights(model: torch.nn.Module, weights: dict[str, torch.Tensor],
                               f"(missing {missing[:5]}, unexpected {list(unexpected)[:5]})")
 
 
+def resume(run_dir: str | Path, *, model: torch.nn.Module, optimizer, scheduler, sampler, model_cfg,
+           encoder_fingerprint: str, rank: int = 0, world_size: int = 1) -> dict:
+    """Continue from the newest checkpoint of ``run_dir``: restore the weights, optimiser, LR scheduler,
+    data sampler and this rank's RNG states in place.
+
+    Refuses (:class:`CheckpointError`) a checkpoint trained on another encoder or model config. Returns
+    the loop counters ``{"step", "flops_done", "nonfinite_total", "resumed_from"}`` (a fresh start:
+    zeros and ``None``, when the run has no checkpoint yet).
+    """
+    ckpt = latest_checkpoint(run_dir)
+    if ckpt is None:
+        return {"step": 0, "flops_done": 0.0, "nonfinite_total": 0, "resumed_from": None}
+    ck = read_checkpoint(ckpt, with_state=True, device="cpu")
+    if ck["meta"].get("encoder_fingerprint") != encoder_fingerprint:
+        raise CheckpointError(f"cannot resume from {ckpt}: trained with encoder "
+                              f"{ck['meta'].get('encoder_fingerprint')!r}, the config gives {encoder_fingerprint!r}")
+    if ck["config"].model != model_cfg:
+        a, b = ck["config"].model.__dict__, model_cfg.__dict__
+        diff = [f"model.{k} (checkpoint {a[k]!r}, config {b[k]!r})" for k in a if a[k] != b[k]]
+        raise CheckpointError(f"cannot resume from {ckpt}: the model config changed: {', '.join(diff)}")
+    load_model_weights(model, ck["model"], ckpt / "model.safetensors")
+    state = ck["state"]
+    optimizer.load_state_dict(state["optimizer"])
+    scheduler.load_state_dict(state["scheduler"])
+    sampler.check_state(state["sampler"])
+    rngs = state["rng"]
+    restore_rng(rngs[rank] if len(rngs) == world_size else rngs[0])
+    return {"step": int(state["step"]), "flops_done": float(state["flops_done"]),
+            "nonfinite_total": int(state["nonfinite_total"]), "resumed_from": str(ckpt)}
+
+
 # --------------------------------------------------------------------------------------- planning
 def load_world_model(run_dir_or_checkpoint: str | Path, device: str | torch.device = "cpu",
                      with_encoder: bool = True):
@@ -197,8 +202,8 @@ def load_world_model(run_dir_or_checkpoint: str | Path, device: str | torch.devi
     built too (``model.encode(images)`` then works) and must have the fingerprint the model was trained
     with, else :class:`CheckpointError`.
     """
-    from duetwm.encoders import build_encoder
-    from duetwm.models import build_world_model
+    from duetwm.encoders.build import build_encoder
+    from duetwm.models.world_model import build_world_model
 
     ck = read_checkpoint(run_dir_or_checkpoint, with_state=False, device="cpu")
     cfg, meta = ck["config"], ck["meta"]

@@ -4,9 +4,10 @@
 
 1. distributed setup, seeds, datasets (train / held-out episodes), frozen encoder or feature cache;
 2. world model, AdamW with the model's parameter groups (no decay on norms and biases), LR schedule;
-3. optional resume from the newest checkpoint of ``out_dir``;
+3. optional resume from the newest checkpoint of ``out_dir`` (``checkpoint.resume``);
 4. the loop: ``grad_accum`` micro-batches per step (bf16 autocast on CUDA), gradient clipping, a skipped
-   update on a non-finite loss, logging (tqdm, TensorBoard, ``metrics.jsonl``), validation, checkpoints;
+   update on a non-finite loss (:class:`LossWindow` keeps the counts), logging (tqdm, TensorBoard,
+   ``metrics.jsonl``), validation, checkpoints;
 5. ``summary.json`` with losses, validation metrics, throughput and FLOPs.
 
 Only rank 0 writes files. Every rank follows the same deterministic sequence of collectives.
@@ -16,7 +17,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import random
 import resource
 import time
@@ -28,11 +28,12 @@ from torch import nn
 from torch.utils.data import DataLoader
 from tqdm.auto import tqdm
 
-from duetwm.errors import CheckpointError, ConfigError, DuetError
+from duetwm.core import write_json, write_text
+from duetwm.errors import ConfigError, DuetError
 from duetwm.train import dist
 from duetwm.train.batches import CachedClips, EpochItems, build_clip_datasets, clip_features, collate_clips, val_indices
-from duetwm.train.checkpoint import (capture_rng, latest_checkpoint, load_model_weights, read_checkpoint,
-                                     restore_rng, save_checkpoint, trainable_state_dict, write_json_atomic)
+from duetwm.train.checkpoint import capture_rng, latest_checkpoint, save_checkpoint, trainable_state_dict
+from duetwm.train.checkpoint import resume as resume_checkpoint
 from duetwm.train.sampler import StepBatchSampler
 from duetwm.train.schedule import Schedule
 
@@ -198,49 +199,107 @@ def train(cfg, out_dir: str | Path, *, sources=None, cache_dir: str | Path | Non
         dist.teardown(env)
 
 
-def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resume, progress) -> dict:
-    from duetwm.encoders import build_encoder
-    from duetwm.models import build_world_model
+class LossWindow:
+    """Loss / gradient-norm sums over the steps since the last log line, and the non-finite counters.
+
+    ``add`` records a good step (its terms, total and grad norm), ``skip`` a non-finite one; ``flush``
+    averages the window over its good steps and all ranks (a collective) and starts a new one.
+    """
+
+    def __init__(self, term_keys: list[str], nonfinite_total: int = 0):
+        self.term_keys = term_keys
+        self.sums = torch.zeros(len(term_keys) + 2, dtype=torch.float64)  # terms..., total, grad_norm
+        self.good = self.steps = 0
+        self.t0 = time.perf_counter()
+        self.consecutive_nonfinite, self.nonfinite_total = 0, nonfinite_total
+
+    def add(self, step_vals: torch.Tensor) -> None:
+        self.sums += step_vals
+        self.good += 1
+        self.steps += 1
+        self.consecutive_nonfinite = 0
+
+    def skip(self) -> None:
+        self.steps += 1
+        self.consecutive_nonfinite += 1
+        self.nonfinite_total += 1
+
+    def flush(self, env: dist.DistEnv, batch_size: int) -> dict[str, float]:
+        dist.all_reduce_sum(self.sums, env)  # the window is per rank: average over ranks and good steps
+        n = max(self.good * env.world_size, 1)
+        nan = self.good == 0
+        out = {f"loss/{k}": float("nan") if nan else float(self.sums[i]) / n for i, k in enumerate(self.term_keys)}
+        out.update({"loss/total": float("nan") if nan else float(self.sums[-2]) / n,
+                    "grad_norm": float("nan") if nan else float(self.sums[-1]) / n,
+                    "clips_per_s": self.steps * batch_size / max(time.perf_counter() - self.t0, 1e-9)})
+        self.sums.zero_()
+        self.good = self.steps = 0
+        self.t0 = time.perf_counter()
+        return out
+
+
+def _encoder_and_data(cfg, env: dist.DistEnv, cache_dir):
+    """The frozen encoder (``None`` when its features come from ``cache_dir``), its description and FLOPs
+    per image, the feature cache, and the train / held-out clip datasets with the sources' weights."""
+    from duetwm.encoders.build import build_encoder
     from duetwm.train.cache import FeatureCache
 
-    tcfg = cfg.train
-    last_step = tcfg.steps if max_steps is None else min(max_steps, tcfg.steps)
-    world, accum = env.world_size, tcfg.grad_accum
-    if tcfg.batch_size % (accum * world) != 0:
-        raise ConfigError(f"config field 'train.batch_size' = {tcfg.batch_size}: must be divisible by "
-                        f"train.grad_accum ({accum}) x number of processes ({world})")
-    micro_batch = tcfg.batch_size // (accum * world)
-    if env.is_main:
-        run_dir.mkdir(parents=True, exist_ok=True)
-    seed_everything(tcfg.seed)
-
-    # --- frozen encoder (or the cache of its features) ---------------------------------------------
     encoder = build_encoder(cfg.encoder, device=env.device)
     enc_info = {"encoder_fingerprint": encoder.fingerprint(), "enc_dim": int(encoder.dim),
                 "patch_grid": list(encoder.patch_grid), "image_size": int(encoder.image_size)}
-    enc_flops_per_image = encoder_flops_per_image(encoder)
+    enc_flops = encoder_flops_per_image(encoder)
     cache = None
     if cache_dir is not None:
         cache = FeatureCache(cache_dir)
         cache.check_matches(encoder, cfg.data.resize)
-        del encoder  # features come from the cache; free the backbone's memory
-        encoder = None
+        encoder = None  # features come from the cache; free the backbone's memory
         if env.device.type == "cuda":
             torch.cuda.empty_cache()
-
-    # --- data: clips of the training episodes and of the held-out ones -----------------------------
-    train_ds, val_ds, weights = build_clip_datasets(cfg, image_size=enc_info["image_size"],
-                                                    load_images=cache is None)
+    train_ds, val_ds, weights = build_clip_datasets(cfg, image_size=enc_info["image_size"], load_images=cache is None)
     if cache is not None:
         for ds in (train_ds, val_ds):  # fail now, not at the first batch that needs a missing frame
             if ds is not None and hasattr(ds, "usable_rows"):
                 cache.check_covers(sorted(ds.usable_rows().items()))
         train_ds = CachedClips(train_ds, cache, cfg.model.views)
         val_ds = CachedClips(val_ds, cache, cfg.model.views) if val_ds is not None else None
+    return encoder, enc_info, enc_flops, cache, train_ds, val_ds, weights
+
+
+def _backward(ddp_model, loader_iter, encoder, views, term_keys, env: dist.DistEnv, accum: int, amp: str,
+              clip_groups, grad_clip: float) -> torch.Tensor:
+    """Forward/backward over ``accum`` micro-batches (DDP syncs gradients on the last one) and gradient
+    clipping; returns ``[terms..., total, grad_norm]`` on the CPU (one host sync per step)."""
+    micro_terms = torch.zeros(len(term_keys) + 1, device=env.device)  # stays on device: no sync
+    for micro in range(accum):
+        feats, states, actions = clip_features(next(loader_iter), encoder, views, env.device)
+        sync = micro == accum - 1 or not env.distributed
+        with contextlib.nullcontext() if sync else ddp_model.no_sync():
+            with autocast_context(amp, env.device):
+                total, terms = ddp_model(feats, states, actions)
+            (total / accum).backward()
+        micro_terms += torch.stack([terms[k].float() for k in term_keys] + [total.detach().float()]) / accum
+    max_norm = grad_clip if grad_clip > 0 else float("inf")
+    norm = torch.stack([torch.nn.utils.clip_grad_norm_(g, max_norm) for g in clip_groups]).norm()
+    return torch.cat([micro_terms, norm.detach().float().reshape(1)]).double().cpu()
+
+
+def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resume, progress) -> dict:
+    from duetwm.models.world_model import build_world_model
+
+    tcfg, world, accum = cfg.train, env.world_size, cfg.train.grad_accum
+    last_step = tcfg.steps if max_steps is None else min(max_steps, tcfg.steps)
+    if tcfg.batch_size % (accum * world) != 0:
+        raise ConfigError(f"config field 'train.batch_size' = {tcfg.batch_size}: must be divisible by "
+                          f"train.grad_accum ({accum}) x number of processes ({world})")
+    micro_batch = tcfg.batch_size // (accum * world)
+    if env.is_main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    seed_everything(tcfg.seed)
+    encoder, enc_info, enc_flops, cache, train_ds, val_ds, weights = _encoder_and_data(cfg, env, cache_dir)
     val_idx = val_indices(val_ds, tcfg.val_clips, tcfg.seed)
     K_val = min(tcfg.val_rollout_steps or cfg.data.frames - 1, cfg.data.frames - 1)
 
-    # --- model, optimiser, schedule --------------------------------------------------------------------
+    # --- model, optimiser, schedule, sampler (then the state of a resumed run) -----------------------
     torch.manual_seed(tcfg.seed)
     model = build_world_model(cfg.model, enc_dim=enc_info["enc_dim"], patch_grid=tuple(enc_info["patch_grid"]))
     model.to(env.device).train()
@@ -252,38 +311,19 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
     # on its own, so that it trains exactly like two separate single-view runs
     clip_groups = ([[p for p in model.predictors[v].parameters() if p.requires_grad] for v in model.views]
                    if cfg.model.variant == "independent" else [params])
-
     # FLOPs: forward + backward of the world model ~ 3x its forward; the encoder runs forward only,
     # and only when features are not cached.
     model_flops_step = 3 * model_flops_per_clip(model, cfg.data.frames) * tcfg.batch_size
-    enc_flops_step = 0 if cache is not None else enc_flops_per_image * len(model.views) * cfg.data.frames * tcfg.batch_size
+    enc_flops_step = 0 if cache is not None else enc_flops * len(model.views) * cfg.data.frames * tcfg.batch_size
     flops_step = model_flops_step + enc_flops_step
-
-    # --- resume ------------------------------------------------------------------------------------------
-    start_step, flops_done, nonfinite_total, resumed_from = 0, 0.0, 0, None
     sampler = StepBatchSampler(len(train_ds), tcfg.batch_size, accum, rank=env.rank, world_size=world,
                                seed=cfg.data.seed, weights=weights)
+    counters = {"step": 0, "flops_done": 0.0, "nonfinite_total": 0, "resumed_from": None}
     if resume:
-        ckpt = latest_checkpoint(run_dir)
-        if ckpt is not None:
-            ck = read_checkpoint(ckpt, with_state=True, device="cpu")
-            if ck["meta"].get("encoder_fingerprint") != enc_info["encoder_fingerprint"]:
-                raise CheckpointError(f"cannot resume from {ckpt}: trained with encoder "
-                                      f"{ck['meta'].get('encoder_fingerprint')!r}, the config gives "
-                                      f"{enc_info['encoder_fingerprint']!r}")
-            if ck["config"].model != cfg.model:
-                a, b = ck["config"].model.__dict__, cfg.model.__dict__
-                diff = [f"model.{k} (checkpoint {a[k]!r}, config {b[k]!r})" for k in a if a[k] != b[k]]
-                raise CheckpointError(f"cannot resume from {ckpt}: the model config changed: {', '.join(diff)}")
-            load_model_weights(model, ck["model"], ckpt / "model.safetensors")
-            state = ck["state"]
-            optimizer.load_state_dict(state["optimizer"])
-            scheduler.load_state_dict(state["scheduler"])
-            sampler.check_state(state["sampler"])
-            rngs = state["rng"]
-            restore_rng(rngs[env.rank] if len(rngs) == world else rngs[0])
-            start_step, flops_done = int(state["step"]), float(state["flops_done"])
-            nonfinite_total, resumed_from = int(state["nonfinite_total"]), str(ckpt)
+        counters = resume_checkpoint(run_dir, model=model, optimizer=optimizer, scheduler=scheduler, sampler=sampler,
+                                     model_cfg=cfg.model, encoder_fingerprint=enc_info["encoder_fingerprint"],
+                                     rank=env.rank, world_size=world)
+    start_step, flops_done = counters["step"], counters["flops_done"]
     sampler.start_step = start_step
 
     ddp_model: nn.Module = LossModule(model)
@@ -298,15 +338,15 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
     # --- logging --------------------------------------------------------------------------------------
     logger = RunLogger(run_dir, enabled=env.is_main)
     if env.is_main:
-        (run_dir / "config.yaml.tmp").write_text(cfg.to_yaml())
-        os.replace(run_dir / "config.yaml.tmp", run_dir / "config.yaml")
+        write_text(run_dir / "config.yaml", cfg.to_yaml())
         if env.device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(env.device)
-    describe = (f"{n_params / 1e6:.2f}M trainable parameters, {world} process(es), global batch "
-                f"{tcfg.batch_size} = {world} x {accum} x {micro_batch}, {flops_step:.3g} FLOPs/step "
-                f"({'cached features' if cache is not None else 'encoding on the fly'})")
     if env.is_main and progress:
-        tqdm.write(f"duet train: {describe}")
+        tqdm.write(f"duet train: {n_params / 1e6:.2f}M trainable parameters, {world} process(es), global batch "
+                   f"{tcfg.batch_size} = {world} x {accum} x {micro_batch}, {flops_step:.3g} FLOPs/step "
+                   f"({'cached features' if cache is not None else 'encoding on the fly'})")
+    term_keys = [f"{v}/{t}" for v in model.views for t in ("tf", "ar")]
+    stats = LossWindow(term_keys, counters["nonfinite_total"])
 
     def save(step: int) -> Path | None:
         rngs = dist.all_gather_objects(capture_rng(), env)  # collective: every rank calls it
@@ -314,7 +354,7 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
         if env.is_main:
             state = {"step": step, "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
                      "rng": rngs, "sampler": sampler.state_dict(step), "flops_done": flops_done,
-                     "nonfinite_total": nonfinite_total}
+                     "nonfinite_total": stats.nonfinite_total}
             path = save_checkpoint(run_dir, step, model_state=trainable_state_dict(model), state=state,
                                    config_yaml=cfg.to_yaml(), meta={**enc_info, "world_size": world},
                                    keep_last=tcfg.keep_last)
@@ -322,83 +362,35 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
         return path
 
     # --- the loop -----------------------------------------------------------------------------------
-    term_keys = [f"{v}/{t}" for v in model.views for t in ("tf", "ar")]
-    window = torch.zeros(len(term_keys) + 2, dtype=torch.float64)  # terms..., total, grad_norm
-    window_steps, window_all, window_t0 = 0, 0, time.perf_counter()
-    consecutive_nonfinite, last_train, last_val = 0, {}, {}
-    t_start = time.perf_counter()
-    data_iter = iter(loader)
+    last_train, last_val, t_start, data_iter = {}, {}, time.perf_counter(), iter(loader)
     bar = tqdm(total=last_step, initial=start_step, desc="train", unit="step", dynamic_ncols=True,
                disable=not (env.is_main and progress))
     step = start_step
     try:
         while step < last_step:
-            # forward/backward over grad_accum micro-batches; DDP syncs gradients on the last one
-            micro_terms = torch.zeros(len(term_keys) + 1, device=env.device)  # stays on device: no sync
-            for micro in range(accum):
-                batch = next(data_iter)
-                feats, states, actions = clip_features(batch, encoder, model.views, env.device)
-                sync = micro == accum - 1 or not env.distributed
-                with (contextlib.nullcontext() if sync else ddp_model.no_sync()):
-                    with autocast_context(tcfg.amp, env.device):
-                        total, terms = ddp_model(feats, states, actions)
-                    (total / accum).backward()
-                micro_terms += torch.stack([terms[k].float() for k in term_keys] + [total.detach().float()]) / accum
-            max_norm = tcfg.grad_clip if tcfg.grad_clip > 0 else float("inf")
-            norm = torch.stack([torch.nn.utils.clip_grad_norm_(g, max_norm) for g in clip_groups]).norm()
-            # one host sync per step; every rank takes the same decision: skip the update if any rank saw a
-            # non-finite loss or gradient
-            step_vals = torch.cat([micro_terms, norm.detach().float().reshape(1)]).double().cpu()
-            grad_norm = float(step_vals[-1])
+            step_vals = _backward(ddp_model, data_iter, encoder, model.views, term_keys, env, accum, tcfg.amp,
+                                  clip_groups, tcfg.grad_clip)  # [terms..., total, grad_norm]
+            # every rank takes the same decision: skip the update if any rank saw a non-finite loss or gradient
             bad = torch.tensor([0.0 if bool(torch.isfinite(step_vals).all()) else 1.0])
             dist.all_reduce_sum(bad, env)
-            micro_terms = step_vals[:-1]
             lr = scheduler.get_last_lr()[0]
             if bad.item() > 0:
-                optimizer.zero_grad(set_to_none=True)
-                consecutive_nonfinite += 1
-                nonfinite_total += 1
-                logger.log("nonfinite", step + 1, {"loss": float(micro_terms[-1]), "grad_norm": grad_norm,
-                                                   "consecutive": consecutive_nonfinite})
-                if env.is_main:
-                    tqdm.write(f"duet train: step {step + 1}: non-finite loss/gradient "
-                               f"(loss {float(micro_terms[-1])}, grad norm {grad_norm}); update skipped "
-                               f"({consecutive_nonfinite}/{tcfg.max_nonfinite} in a row)")
-                if consecutive_nonfinite >= tcfg.max_nonfinite:
-                    good = latest_checkpoint(run_dir)
-                    raise NonFiniteLossError(
-                        f"{consecutive_nonfinite} consecutive non-finite losses (train.max_nonfinite="
-                        f"{tcfg.max_nonfinite}) at step {step + 1}; stopped. Last good checkpoint: "
-                        f"{good if good is not None else 'none yet'} (lower train.lr, check the data, "
-                        f"or resume with --resume)")
+                stats.skip()
+                _report_nonfinite(stats, step + 1, step_vals, logger, env, tcfg.max_nonfinite, run_dir)
             else:
                 optimizer.step()
-                optimizer.zero_grad(set_to_none=True)
-                consecutive_nonfinite = 0
-                window += torch.cat([micro_terms, torch.tensor([grad_norm], dtype=torch.float64)])
-                window_steps += 1
+                stats.add(step_vals)
+            optimizer.zero_grad(set_to_none=True)
             scheduler.step()
             step += 1
-            window_all += 1
             flops_done += flops_step
             bar.update(1)
-
             if step % tcfg.log_every == 0 or step == last_step:
-                dist.all_reduce_sum(window, env)  # window is per-rank; average over ranks and steps
-                n = max(window_steps * world, 1)
-                elapsed = time.perf_counter() - window_t0
-                last_train = {f"loss/{k}": float(window[i]) / n for i, k in enumerate(term_keys)}
-                last_train.update({"loss/total": float(window[-2]) / n, "grad_norm": float(window[-1]) / n,
-                                   "lr": lr, "clips_per_s": window_all * tcfg.batch_size / max(elapsed, 1e-9),
-                                   "flops/step": flops_step, "flops/total": flops_done,
-                                   "nonfinite_total": nonfinite_total, **peak_memory_gb(env.device)})
-                if window_steps == 0:
-                    for k in [k for k in last_train if k.startswith("loss/")] + ["grad_norm"]:
-                        last_train[k] = float("nan")
+                last_train = {**stats.flush(env, tcfg.batch_size), "lr": lr, "flops/step": flops_step,
+                              "flops/total": flops_done, "nonfinite_total": stats.nonfinite_total,
+                              **peak_memory_gb(env.device)}
                 logger.log("train", step, last_train)
                 bar.set_postfix(loss=f"{last_train['loss/total']:.4f}", lr=f"{lr:.2e}")
-                window.zero_()
-                window_steps, window_all, window_t0 = 0, 0, time.perf_counter()
             if val_idx and (step % tcfg.val_every == 0 or step == last_step):
                 last_val = validate(model, val_ds, val_idx, encoder=encoder, env=env, micro_batch=micro_batch,
                                     rollout_steps=K_val, amp=tcfg.amp)
@@ -412,7 +404,7 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
     wall = time.perf_counter() - t_start
     summary = {
         "name": cfg.name, "run_dir": str(run_dir), "variant": cfg.model.variant, "views": list(model.views),
-        "steps": step, "start_step": start_step, "total_steps": tcfg.steps, "resumed_from": resumed_from,
+        "steps": step, "start_step": start_step, "total_steps": tcfg.steps, "resumed_from": counters["resumed_from"],
         "world_size": world, "global_batch": tcfg.batch_size, "grad_accum": accum, "micro_batch": micro_batch,
         "device": str(env.device), "cache": str(cache_dir) if cache_dir is not None else None,
         "params_trainable": n_params, "train_clips": len(train_ds), "val_clips": len(val_idx),
@@ -420,10 +412,26 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
         "flops_per_step": flops_step, "total_flops": flops_done,
         "paper_config_flops": PAPER_TRAIN_FLOPS,
         "wall_s": wall, "clips_per_s": (step - start_step) * tcfg.batch_size / max(wall, 1e-9),
-        "nonfinite_total": nonfinite_total, "train": last_train, "val": last_val,
+        "nonfinite_total": stats.nonfinite_total, "train": last_train, "val": last_val,
         "checkpoint": str(ckpt_path) if env.is_main and (ckpt_path := latest_checkpoint(run_dir)) else None,
         **peak_memory_gb(env.device), "encoder": enc_info,
     }
     if env.is_main:
-        write_json_atomic(run_dir / "summary.json", summary)
+        write_json(run_dir / "summary.json", summary)
     return summary
+
+
+def _report_nonfinite(stats: LossWindow, step: int, step_vals: torch.Tensor, logger: RunLogger, env: dist.DistEnv,
+                      max_nonfinite: int, run_dir: Path) -> None:
+    """Log a skipped update; stop the run (:class:`NonFiniteLossError`) after ``max_nonfinite`` in a row."""
+    loss, grad_norm, n = float(step_vals[-2]), float(step_vals[-1]), stats.consecutive_nonfinite
+    logger.log("nonfinite", step, {"loss": loss, "grad_norm": grad_norm, "consecutive": n})
+    if env.is_main:
+        tqdm.write(f"duet train: step {step}: non-finite loss/gradient (loss {loss}, grad norm {grad_norm}); "
+                   f"update skipped ({n}/{max_nonfinite} in a row)")
+    if n >= max_nonfinite:
+        good = latest_checkpoint(run_dir)
+        raise NonFiniteLossError(
+            f"{n} consecutive non-finite losses (train.max_nonfinite={max_nonfinite}) at step {step}; stopped. "
+            f"Last good checkpoint: {good if good is not None else 'none yet'} (lower train.lr, check the data, "
+            f"or resume with --resume)")

@@ -1,0 +1,177 @@
+"""The shared vocabulary of every stage (no torch, no simulator): view names, the seams between the
+stages as ``typing.Protocol``\\ s, the one atomic file writer and the units of pose errors.
+
+A name defined here is never defined again elsewhere (``tests/test_core.py`` checks ``VIEWS`` and the
+atomic writer).
+
+- :data:`VIEWS`: the camera views, in the order dual-view code loops over them.
+- :class:`WorldModel`: what the planner, the MPC loop and the policy server call.
+- :class:`Environment`: what the MPC loop drives (the simulator, or a test double).
+- :func:`atomic_path`, :func:`write_text`, :func:`write_json`: files appear whole or not at all.
+- :func:`pose_errors`: position error in metres and orientation error in the unit asked for.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal, Protocol
+
+import numpy as np
+
+from duetwm import geometry
+
+if TYPE_CHECKING:
+    import torch
+
+VIEWS = ("side", "wrist")
+
+
+# ------------------------------------------------------------------------------------------ the seams
+class WorldModel(Protocol):
+    """The planner-facing world model (the learned models and the analytic test model).
+
+    Attributes:
+        views: the views it predicts, a subset of :data:`VIEWS` in that order.
+        cost_normalization: ``joint`` (one ratio over the summed views) or ``per_view`` (each view
+            normalised on its own, as two separately trained models).
+        needs_state: ``encode`` computes latents from the robot state, not from the images (privileged
+            models such as the analytic one); such models need a state with every observation and goal.
+    """
+
+    views: tuple[str, ...]
+    cost_normalization: str
+    needs_state: bool
+
+    def encode(self, images: Mapping[str, torch.Tensor], states: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """Images ``{view: uint8 [B, 3, H, W]}`` (and states ``[B, 7]``) -> latents ``{view: [B, P, D]}``."""
+        ...
+
+    def rollout(self, z0: dict[str, torch.Tensor], s0: torch.Tensor, actions: torch.Tensor) -> dict[str, torch.Tensor]:
+        """``z0 {view: [B, P, D]}``, ``s0 [B, 7]``, ``actions [B, H, 7]`` -> ``{view: [B, H, P, D]}``."""
+        ...
+
+
+class Stage(Protocol):
+    name: str
+
+
+class Environment(Protocol):
+    """What the MPC loop drives. Observations are ``{view: uint8 [H, W, 3], "state": [7]}``.
+
+    Attributes:
+        episode_steps: the task's step budget.
+        stage: the current stage of the task (``stage.name``); a multi-stage task moves on by itself.
+    """
+
+    episode_steps: int
+
+    @property
+    def stage(self) -> Stage: ...
+
+    def reset(self, seed: int) -> dict:
+        """Start an episode; returns the first observation."""
+        ...
+
+    def step(self, action: np.ndarray) -> tuple[dict, dict]:
+        """Execute one action ``[7]``; returns ``(obs, info)`` with ``info["success"]`` and ``info["stage"]``."""
+        ...
+
+    def goal_observation(self) -> dict:
+        """The observation at the current stage's goal (its ``"state"`` is the goal pose)."""
+        ...
+
+    def episode_summary(self) -> dict:
+        """``{"success": bool, "stages": [{"stage": name, "success": bool}, ...]}`` of the episode so far."""
+        ...
+
+
+# ------------------------------------------------------------------------------------- atomic writes
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+_UMASK = _umask()
+
+
+def _fsync_tree(path: Path) -> None:
+    files = [path] if path.is_file() else [p for p in path.rglob("*") if p.is_file()]
+    for f in files:
+        with open(f, "rb") as fh:
+            os.fsync(fh.fileno())
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir():
+        shutil.rmtree(path, ignore_errors=True)
+    else:
+        path.unlink(missing_ok=True)
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike, *, directory: bool = False) -> Iterator[Path]:
+    """A fresh temporary file (or directory) beside ``path`` that replaces ``path`` when the block succeeds.
+
+    The temporary name is unique (``tempfile``), hidden and keeps ``path``'s suffix (``.npz``, ``.mp4``,
+    ``.png``: libraries pick the format from it), so concurrent writers never collide. When the block
+    exits cleanly the file (every file of the directory) is fsynced and renamed onto ``path`` with
+    ``os.replace``; an existing directory at ``path`` is swapped out and removed. When it raises, the
+    temporary is removed and ``path`` is untouched. Permissions follow the umask, as ``open`` would.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    prefix = f".{path.name}."
+    if directory:
+        tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=prefix, suffix=".tmp"))
+        os.chmod(tmp, 0o777 & ~_UMASK)
+    else:
+        fd, name = tempfile.mkstemp(dir=path.parent, prefix=prefix, suffix=f".tmp{path.suffix}")
+        os.close(fd)
+        tmp = Path(name)
+        os.chmod(tmp, 0o666 & ~_UMASK)
+    try:
+        yield tmp
+        _fsync_tree(tmp)
+        if directory and path.exists():
+            old = Path(tempfile.mkdtemp(dir=path.parent, prefix=prefix, suffix=".old"))
+            os.replace(path, old)  # a directory replaces an empty one: swap, then drop the old
+            os.replace(tmp, path)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, path)
+    except BaseException:
+        _remove(tmp)
+        raise
+
+
+def write_text(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` to ``path`` atomically."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+
+
+def write_json(path: str | os.PathLike, obj: Any, *, indent: int | None = 2, default=None) -> None:
+    """Write ``obj`` as JSON (and a final newline) to ``path`` atomically; ``default`` as in ``json.dumps``."""
+    write_text(path, json.dumps(obj, indent=indent, default=default) + "\n")
+
+
+# ----------------------------------------------------------------------------------------- pose errors
+def pose_errors(state, goal, angle_unit: Literal["rad", "deg"] = "rad") -> tuple[float, float]:
+    """(position error in metres, orientation error in ``angle_unit``) between two states ``[7]``.
+
+    The states are position + Euler "xyz" (+ gripper, ignored); the orientation error is the angle of
+    the relative rotation, ``2 * acos(|q_a . q_b|)``.
+    """
+    if angle_unit not in ("rad", "deg"):
+        raise ValueError(f"angle_unit {angle_unit!r}: must be 'rad' or 'deg'")
+    state, goal = np.asarray(state, dtype=np.float64), np.asarray(goal, dtype=np.float64)
+    pos = float(geometry.position_error(state[:3], goal[:3]))
+    ang = float(geometry.euler_orientation_error(state[3:6], goal[3:6]))
+    return pos, (float(np.degrees(ang)) if angle_unit == "deg" else ang)

@@ -1,0 +1,83 @@
+"""The shared vocabulary: defined once (checked over ``src/``), atomic writes, pose-error units."""
+
+import math
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from duetwm import core
+from duetwm.core import atomic_path, pose_errors, write_json, write_text
+
+SRC = Path(core.__file__).resolve().parent
+CORE = Path(core.__file__).resolve()
+
+
+def _sources():
+    return sorted(p for p in SRC.rglob("*.py"))
+
+
+def test_views_are_defined_once():
+    defined = [p for p in _sources() if re.search(r"^\s*VIEWS\s*(:[^=]*)?=", p.read_text(), re.M)]
+    assert defined == [CORE], f"VIEWS is defined outside duetwm/core.py: {[str(p) for p in defined]}"
+
+
+def test_files_are_renamed_into_place_in_one_module():
+    renames = re.compile(r"\bos\.(replace|rename)\(|\.rename\(|\bshutil\.move\(")
+    writers = [p for p in _sources() if p != CORE and renames.search(p.read_text())]
+    assert not writers, f"atomic writers outside duetwm/core.py (use core.atomic_path): {[str(p) for p in writers]}"
+
+
+def test_atomic_path_replaces_whole_or_not_at_all(tmp_path):
+    target = tmp_path / "sub" / "out.npz"
+    with atomic_path(target) as a, atomic_path(target) as b:  # concurrent writers get distinct files
+        assert a != b and a.parent == b.parent == target.parent and a.suffix == ".npz"
+        np.savez(a, x=np.arange(3))
+        np.savez(b, x=np.arange(4))
+    assert np.load(target)["x"].tolist() == [0, 1, 2]  # the last one to finish (a, the outer block) wins, whole
+    with pytest.raises(RuntimeError), atomic_path(target) as c:
+        c.write_text("half")
+        raise RuntimeError("killed mid-write")
+    assert np.load(target)["x"].tolist() == [0, 1, 2]
+    assert sorted(p.name for p in target.parent.iterdir()) == ["out.npz"]  # no temporaries left
+    umask = os.umask(0)
+    os.umask(umask)
+    assert target.stat().st_mode & 0o777 == 0o666 & ~umask
+
+
+def test_atomic_directory_swaps_an_existing_one(tmp_path):
+    final = tmp_path / "ckpt"
+    for text in ("one", "two"):
+        with atomic_path(final, directory=True) as d:
+            (d / "meta.json").write_text(text)
+    assert (final / "meta.json").read_text() == "two"
+    assert [p.name for p in tmp_path.iterdir()] == ["ckpt"]
+
+
+def test_write_json_and_text(tmp_path):
+    write_json(tmp_path / "a.json", {"x": np.float64(1.5)}, default=float)
+    assert (tmp_path / "a.json").read_text() == '{\n  "x": 1.5\n}\n'
+    write_text(tmp_path / "b.md", "# hi\n")
+    assert (tmp_path / "b.md").read_text() == "# hi\n"
+
+
+def test_pose_errors_units():
+    a = np.array([0.0, 0.0, 0.0, math.pi, 0.0, 0.0, 0.0])
+    b = np.array([0.03, 0.04, 0.0, math.pi, 0.0, math.radians(30), 1.0])
+    pos, rad = pose_errors(a, b)
+    _, deg = pose_errors(a, b, angle_unit="deg")
+    assert pos == pytest.approx(0.05) and rad == pytest.approx(math.radians(30)) and deg == pytest.approx(30.0)
+    with pytest.raises(ValueError, match="angle_unit"):
+        pose_errors(a, b, angle_unit="turns")
+
+
+def test_config_modules_and_the_simulator_do_not_import_torch():
+    import subprocess
+    import sys
+
+    code = ("import sys, duetwm.config, duetwm.core, duetwm.serve.config, duetwm.sim.tasks, duetwm.sim.collect, "
+            "duetwm.data.lerobot, duetwm.cli; duetwm.cli.build_parser(); print('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
