@@ -2,7 +2,7 @@
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup demo demo-quick test test-fast bench
+.PHONY: setup demo demo-quick test test-fast lint bench
 
 setup:
 	@bash scripts/setup.sh
@@ -13,7 +13,12 @@ demo: setup
 demo-quick: setup
 	.venv/bin/duet demo --quick --out demo_out
 
-test: setup
+# lint: ruff's pyflakes, import-order and bugbear rules, and its formatter, as configured in pyproject.toml
+lint: setup
+	.venv/bin/ruff check src tests benchmarks
+	.venv/bin/ruff format --check src tests benchmarks
+
+test: lint
 	.venv/bin/python -m pytest -q
 
 test-fast: setup
