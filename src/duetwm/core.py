@@ -36,69 +36,48 @@ VIEWS = ("side", "wrist")
 class WorldModel(Protocol):
     """The planner-facing world model (the learned models and the analytic test model).
 
-    Attributes:
-        views: the views it predicts, a subset of :data:`VIEWS` in that order.
-        cost_normalization: ``joint`` (one ratio over the summed views) or ``per_view`` (each view
-            normalised on its own, as two separately trained models).
-        needs_state: ``encode`` computes latents from the robot state, not from the images (privileged
-            models such as the analytic one); such models need a state with every observation and goal.
+    - ``views``: the views it predicts, a subset of :data:`VIEWS` in that order;
+    - ``cost_normalization``: ``joint`` (one ratio over the summed views) or ``per_view``;
+    - ``needs_state``: ``encode`` reads the robot state instead of the images (the analytic model);
+    - ``encode(images {view: uint8 [B, 3, H, W]}, states [B, 7] | None) -> {view: [B, P, D]}``;
+    - ``rollout(z0 {view: [B, P, D]}, s0 [B, 7], actions [B, H, 7]) -> {view: [B, H, P, D]}``.
     """
 
     views: tuple[str, ...]
     cost_normalization: str
     needs_state: bool
 
-    def encode(self, images: Mapping[str, torch.Tensor], states: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
-        """Images ``{view: uint8 [B, 3, H, W]}`` (and states ``[B, 7]``) -> latents ``{view: [B, P, D]}``."""
-        ...
+    def encode(self, images: Mapping[str, torch.Tensor], states: torch.Tensor | None = None) -> dict: ...
 
-    def rollout(self, z0: dict[str, torch.Tensor], s0: torch.Tensor, actions: torch.Tensor) -> dict[str, torch.Tensor]:
-        """``z0 {view: [B, P, D]}``, ``s0 [B, 7]``, ``actions [B, H, 7]`` -> ``{view: [B, H, P, D]}``."""
-        ...
-
-
-class Stage(Protocol):
-    name: str
+    def rollout(self, z0: dict, s0: torch.Tensor, actions: torch.Tensor) -> dict: ...
 
 
 class Environment(Protocol):
-    """What the MPC loop drives. Observations are ``{view: uint8 [H, W, 3], "state": [7]}``.
+    """What the MPC loop drives; observations are ``{view: uint8 [H, W, 3], "state": [7]}``.
 
-    Attributes:
-        episode_steps: the task's step budget.
-        stage: the current stage of the task (``stage.name``); a multi-stage task moves on by itself.
+    - ``episode_steps``: the task's step budget; ``stage.name``: the current stage (it moves on by itself);
+    - ``reset(seed) -> obs``; ``step(action [7]) -> (obs, info)`` with ``info["success"]`` (and ``"stage"``);
+    - ``goal_observation() -> obs`` at the current stage's goal (its ``"state"`` is the goal pose);
+    - ``episode_summary() -> {"success", "stages": [{"stage", "success"}, ...]}`` of the episode so far.
     """
 
     episode_steps: int
 
     @property
-    def stage(self) -> Stage: ...
+    def stage(self) -> Any: ...
 
-    def reset(self, seed: int) -> dict:
-        """Start an episode; returns the first observation."""
-        ...
+    def reset(self, seed: int) -> dict: ...
 
-    def step(self, action: np.ndarray) -> tuple[dict, dict]:
-        """Execute one action ``[7]``; returns ``(obs, info)`` with ``info["success"]`` and ``info["stage"]``."""
-        ...
+    def step(self, action: np.ndarray) -> tuple[dict, dict]: ...
 
-    def goal_observation(self) -> dict:
-        """The observation at the current stage's goal (its ``"state"`` is the goal pose)."""
-        ...
+    def goal_observation(self) -> dict: ...
 
-    def episode_summary(self) -> dict:
-        """``{"success": bool, "stages": [{"stage": name, "success": bool}, ...]}`` of the episode so far."""
-        ...
+    def episode_summary(self) -> dict: ...
 
 
 # ------------------------------------------------------------------------------------- atomic writes
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-_UMASK = _umask()
+_UMASK = os.umask(0o022)  # read the process umask (at import, before any thread) and put it back
+os.umask(_UMASK)
 
 
 def _fsync_tree(path: Path) -> None:
@@ -119,11 +98,10 @@ def _remove(path: Path) -> None:
 def atomic_path(path: str | os.PathLike, *, directory: bool = False) -> Iterator[Path]:
     """A fresh temporary file (or directory) beside ``path`` that replaces ``path`` when the block succeeds.
 
-    The temporary name is unique (``tempfile``), hidden and keeps ``path``'s suffix (``.npz``, ``.mp4``,
-    ``.png``: libraries pick the format from it), so concurrent writers never collide. When the block
-    exits cleanly the file (every file of the directory) is fsynced and renamed onto ``path`` with
-    ``os.replace``; an existing directory at ``path`` is swapped out and removed. When it raises, the
-    temporary is removed and ``path`` is untouched. Permissions follow the umask, as ``open`` would.
+    The name is unique (``tempfile``: concurrent writers never collide), hidden, and keeps ``path``'s
+    suffix (libraries pick the format from it). On success the file (every file of the directory) is
+    fsynced and renamed onto ``path`` (an existing directory is swapped out); on an exception it is
+    removed and ``path`` is untouched. Permissions follow the umask, as ``open`` would.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

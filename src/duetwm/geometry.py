@@ -68,9 +68,6 @@ def _sqrt(x: Array) -> Array:
     return _torch().sqrt(x) if _is_torch(x) else np.sqrt(x)
 
 
-def _abs(x: Array) -> Array:
-    return _torch().abs(x) if _is_torch(x) else np.abs(x)
-
 
 def _sin(x: Array) -> Array:
     return _torch().sin(x) if _is_torch(x) else np.sin(x)

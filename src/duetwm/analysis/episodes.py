@@ -12,7 +12,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from duetwm.analysis.core import sample_rows
 from duetwm.core import VIEWS
@@ -149,8 +148,3 @@ def load_episode(spec: str, fps: float | None = 4.0, fmt: str | None = None,
         return sample_episode(ep, fps, name=name)
     finally:
         ep.close()
-
-
-def to_encoder_batch(frames: np.ndarray) -> torch.Tensor:
-    """``uint8 [T, H, W, 3]`` -> ``uint8 [T, 3, H, W]`` tensor for ``FrozenEncoder.encode``."""
-    return torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2)

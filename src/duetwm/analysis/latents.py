@@ -30,9 +30,10 @@ from duetwm.analysis.core import (
     prediction_l1,
     save_figure,
 )
-from duetwm.analysis.episodes import AnalysisEpisode, to_encoder_batch
+from duetwm.analysis.episodes import AnalysisEpisode
 from duetwm.analysis.sources import FeatureMemo, FeatureSource
 from duetwm.core import VIEWS, write_text
+from duetwm.encoders.base import channels_first
 from duetwm.models.world_model import layer_norm_features
 
 
@@ -52,7 +53,7 @@ def latent_curves(episodes: list[AnalysisEpisode], encoders: list[FeatureSource]
     pred_curves = {s.label: {v: [] for v in s.views} for s in predictors}
     for ei, ep in enumerate(tqdm(episodes, desc="analyze latents", unit="episode", disable=not progress)):
         def feats(src, view, ep=ep, ei=ei):
-            return cache.get(src.encoder, (ei, view), lambda: to_encoder_batch(ep.frames(view)))
+            return cache.get(src.encoder, (ei, view), lambda: channels_first(ep.frames(view)))
 
         for src in encoders:
             for v in VIEWS:

@@ -22,10 +22,11 @@ from duetwm.analysis.core import (
     pixel_to_patch,
     save_figure,
 )
-from duetwm.analysis.episodes import AnalysisEpisode, check_view, to_encoder_batch
+from duetwm.analysis.episodes import AnalysisEpisode, check_view
 from duetwm.analysis.sources import FeatureSource
 from duetwm.core import atomic_path, write_json
 from duetwm.data.video import resize_frames
+from duetwm.encoders.base import channels_first
 from duetwm.errors import DataError
 from duetwm.models.world_model import layer_norm_features
 
@@ -67,13 +68,13 @@ def patch_analysis(ep: AnalysisEpisode, t: int, view: str, sources: list[Feature
         cell = source_patch(src, patch, pixel, frame_hw)
         grid = tuple(src.encoder.patch_grid)
         if src.model is None:
-            z = src.encoder.encode(to_encoder_batch(frames[t:t + 2])).cpu()  # [2, P, D]
+            z = src.encoder.encode(channels_first(frames[t:t + 2])).cpu()  # [2, P, D]
             z = layer_norm_features(z) if normalize else z
             maps = patch_maps(z[0], z[1], cell, grid)
         else:
             s = max(0, t - context + 1)
             views = src.views
-            feats = {v: src.encoder.encode(to_encoder_batch(ep.frames(v)[s:t + 2])).to(device) for v in views}
+            feats = {v: src.encoder.encode(channels_first(ep.frames(v)[s:t + 2])).to(device) for v in views}
             zm = src.model.latents(feats)  # {v: [L, P, D]}
             states = torch.from_numpy(ep.states[s:t + 2]).to(device)
             actions = torch.from_numpy(ep.actions[s:t + 1]).to(device)

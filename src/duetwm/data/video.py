@@ -92,13 +92,8 @@ class VideoWriter:
 def encode_video(path: str | os.PathLike, frames: np.ndarray, fps: float, codec: str = "libx264",
                  pix_fmt: str = "yuv420p", crf: int | None = 18, gop: int = 8) -> None:
     """Write ``frames`` ``uint8 [N, H, W, 3]`` (RGB) to an MP4 at ``path`` atomically (see :class:`VideoWriter`)."""
-    frames = np.asarray(frames)
-    if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
-        raise DataError(f"{path}: frames must be uint8 [N, H, W, 3], got {frames.dtype} {list(frames.shape)}")
-    if len(frames) == 0:
-        raise DataError(f"{path}: cannot write a video with no frames")
     with VideoWriter(path, fps, codec=codec, pix_fmt=pix_fmt, crf=crf, gop=gop) as writer:
-        for frame in frames:
+        for frame in np.asarray(frames):
             writer.add(frame)
 
 

@@ -31,6 +31,11 @@ def resolve_dtype(dtype: str, device: torch.device) -> torch.dtype:
     return {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}[dtype]
 
 
+def channels_first(images: np.ndarray) -> torch.Tensor:
+    """Images ``uint8 [..., H, W, 3]`` (files, simulator, requests) -> a new tensor ``[..., 3, H, W]`` (the encoders' layout)."""
+    return torch.from_numpy(np.array(images, dtype=np.uint8)).movedim(-1, -3).contiguous()
+
+
 def as_image_batch(images) -> torch.Tensor:
     """Validate an image batch ``[B, 3, H, W]`` (uint8, or float in [0, 1]) and return it as a tensor.
 

@@ -31,22 +31,17 @@ import numpy as np
 import torch
 
 from duetwm.core import Environment, WorldModel, pose_errors, write_json
+from duetwm.encoders.base import channels_first
 from duetwm.plan.cem import CEMPlanner, shift_plan
 from duetwm.plan.config import PlanConfig
 
 # --------------------------------------------------------------------------------------------- policies
 
 
-def images_to_tensor(image: np.ndarray) -> torch.Tensor:
-    """``uint8 [H, W, 3]`` -> ``uint8 [1, 3, H, W]`` (the encoder interface's layout)."""
-    arr = np.ascontiguousarray(np.asarray(image))
-    return torch.from_numpy(arr).permute(2, 0, 1).unsqueeze(0).contiguous()
-
-
 @torch.no_grad()
 def encode_observation(model: WorldModel, obs: dict) -> dict[str, torch.Tensor]:
     """Latents ``{view: [P, D]}`` of one observation ``{view: uint8 [H, W, 3], "state": [7]}``."""
-    images = {v: images_to_tensor(obs[v]) for v in model.views if v in obs}  # {v: [1, 3, H, W]}
+    images = {v: channels_first(obs[v])[None] for v in model.views if v in obs}  # {v: [1, 3, H, W]}
     states = torch.as_tensor(np.asarray(obs["state"], dtype=np.float32))[None]  # [1, 7]
     z = model.encode(images, states)  # {v: [1, P, D]}
     return {v: z[v][0] for v in model.views}

@@ -20,25 +20,8 @@ class EnvWrapper:
     def __init__(self, env: Environment):
         self.env = env
 
-    @property
-    def episode_steps(self) -> int:
-        return self.env.episode_steps
-
-    @property
-    def stage(self):
-        return self.env.stage
-
-    def reset(self, seed: int) -> dict:
-        return self.env.reset(seed)
-
-    def step(self, action: np.ndarray) -> tuple[dict, dict]:
-        return self.env.step(action)
-
-    def goal_observation(self) -> dict:
-        return self.env.goal_observation()
-
-    def episode_summary(self) -> dict:
-        return self.env.episode_summary()
+    def __getattr__(self, name: str):  # reset, step, goal_observation, stage, ... of the wrapped environment
+        return getattr(self.env, name)
 
     def __enter__(self):
         return self
@@ -67,18 +50,18 @@ class RecordVideo(EnvWrapper):
         self.obs, self.goal, self.pending = None, None, False
 
     def reset(self, seed: int) -> dict:
-        self.obs, self.pending = super().reset(seed), True
+        self.obs, self.pending = self.env.reset(seed), True
         return self.obs
 
     def goal_observation(self) -> dict:
-        self.goal = super().goal_observation()
+        self.goal = self.env.goal_observation()
         if self.pending:
             self.writer.add(tile(self.obs, self.goal))
             self.pending = False
         return self.goal
 
     def step(self, action: np.ndarray) -> tuple[dict, dict]:
-        self.obs, info = super().step(action)
+        self.obs, info = self.env.step(action)
         self.writer.add(tile(self.obs, self.goal))
         return self.obs, info
 
@@ -96,7 +79,7 @@ class ProgressBar(EnvWrapper):
         self.bar = tqdm(total=total, desc=desc, leave=False)
 
     def step(self, action: np.ndarray) -> tuple[dict, dict]:
-        out = super().step(action)
+        out = self.env.step(action)
         self.bar.update(1)
         return out
 

@@ -34,6 +34,7 @@ import torch
 
 from duetwm import geometry as G
 from duetwm.core import VIEWS, WorldModel
+from duetwm.encoders.base import channels_first
 from duetwm.errors import DuetError
 from duetwm.serve.config import ServeConfig
 from duetwm.serve.safety import DecisionLog, SafetyFilter
@@ -290,9 +291,7 @@ class Policy:
         missing = [v for v in self.views if v not in images]
         if missing and not self.privileged:
             raise RequestError(f"missing camera image(s) for view(s) {missing}")
-        # Request arrays are read-only views of the message; torch wants its own (writable) copy.
-        batch = {v: torch.from_numpy(np.array(images[v], dtype=np.uint8)).permute(2, 0, 1)[None].to(self.device)
-                 for v in self.views if v in images}  # [1, 3, H, W] uint8
+        batch = {v: channels_first(images[v])[None].to(self.device) for v in self.views if v in images}  # [1, 3, H, W]
         states = None if state is None else torch.as_tensor(np.asarray(state, dtype=np.float32))[None].to(self.device)
         z = self.model.encode(batch, states)
         return {v: z[v][0] for v in self.views}  # [P, D]

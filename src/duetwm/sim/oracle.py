@@ -58,12 +58,3 @@ class OraclePolicy:
     def __call__(self, env, obs=None) -> np.ndarray:
         return oracle_action(env)
 
-
-def run_oracle(env, seed: int = 0) -> dict:
-    """One full oracle episode on ``env``; returns ``env.episode_summary()``."""
-    env.reset(seed)
-    for _ in range(env.episode_steps):
-        _, info = env.step(oracle_action(env))
-        if info["done"]:
-            break
-    return env.episode_summary()

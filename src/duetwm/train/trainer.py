@@ -77,11 +77,6 @@ def peak_memory_gb(device: torch.device) -> dict[str, float]:
     return out
 
 
-def model_flops_per_clip(model: nn.Module, frames: int) -> int:
-    """Forward FLOPs of the training loss on one clip (teacher forcing over the clip + K AR steps)."""
-    return int(model.flops_per_clip(frames))
-
-
 def encoder_flops_per_image(encoder) -> int:
     """Forward FLOPs of one image through the frozen encoder: its convolutions and linear maps.
 
@@ -207,17 +202,13 @@ class LossWindow:
     """
 
     def __init__(self, term_keys: list[str], nonfinite_total: int = 0):
-        self.term_keys = term_keys
+        self.term_keys, self.good, self.steps, self.t0 = term_keys, 0, 0, time.perf_counter()
         self.sums = torch.zeros(len(term_keys) + 2, dtype=torch.float64)  # terms..., total, grad_norm
-        self.good = self.steps = 0
-        self.t0 = time.perf_counter()
         self.consecutive_nonfinite, self.nonfinite_total = 0, nonfinite_total
 
     def add(self, step_vals: torch.Tensor) -> None:
         self.sums += step_vals
-        self.good += 1
-        self.steps += 1
-        self.consecutive_nonfinite = 0
+        self.good, self.steps, self.consecutive_nonfinite = self.good + 1, self.steps + 1, 0
 
     def skip(self) -> None:
         self.steps += 1
@@ -226,15 +217,11 @@ class LossWindow:
 
     def flush(self, env: dist.DistEnv, batch_size: int) -> dict[str, float]:
         dist.all_reduce_sum(self.sums, env)  # the window is per rank: average over ranks and good steps
-        n = max(self.good * env.world_size, 1)
-        nan = self.good == 0
-        out = {f"loss/{k}": float("nan") if nan else float(self.sums[i]) / n for i, k in enumerate(self.term_keys)}
-        out.update({"loss/total": float("nan") if nan else float(self.sums[-2]) / n,
-                    "grad_norm": float("nan") if nan else float(self.sums[-1]) / n,
-                    "clips_per_s": self.steps * batch_size / max(time.perf_counter() - self.t0, 1e-9)})
+        means = (self.sums / (self.good * env.world_size)).tolist() if self.good else [float("nan")] * len(self.sums)
+        out = dict(zip([f"loss/{k}" for k in self.term_keys] + ["loss/total", "grad_norm"], means))
+        out["clips_per_s"] = self.steps * batch_size / max(time.perf_counter() - self.t0, 1e-9)
         self.sums.zero_()
-        self.good = self.steps = 0
-        self.t0 = time.perf_counter()
+        self.good, self.steps, self.t0 = 0, 0, time.perf_counter()
         return out
 
 
@@ -313,7 +300,7 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
                    if cfg.model.variant == "independent" else [params])
     # FLOPs: forward + backward of the world model ~ 3x its forward; the encoder runs forward only,
     # and only when features are not cached.
-    model_flops_step = 3 * model_flops_per_clip(model, cfg.data.frames) * tcfg.batch_size
+    model_flops_step = 3 * int(model.flops_per_clip(cfg.data.frames)) * tcfg.batch_size
     enc_flops_step = 0 if cache is not None else enc_flops * len(model.views) * cfg.data.frames * tcfg.batch_size
     flops_step = model_flops_step + enc_flops_step
     sampler = StepBatchSampler(len(train_ds), tcfg.batch_size, accum, rank=env.rank, world_size=world,
