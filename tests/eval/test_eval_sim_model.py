@@ -11,7 +11,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 @pytest.fixture(scope="module")
 def scene():
-    from duetwm.encoders import EncoderConfig, build_encoder
+    from duetwm.encoders.build import build_encoder
+    from duetwm.encoders.config import EncoderConfig
     from duetwm.eval.sim_model import SimulatorWorldModel
     from duetwm.sim.env import make_env
 

@@ -34,12 +34,12 @@ def test_aggregate_and_markdown_layout():
     lines = md.splitlines()
     assert lines[0] == "## Reach"
     header = lines[2]
-    assert header.startswith("| Side | Wrist | Predictor | Runs | SR (%) ↑ | FPE (cm) ↓ | FAE (°) ↓")
+    assert header.startswith("| Side | Wrist | Predictor | Runs | SR (%) [95% CI] ↑ | FPE (cm) ↓ | FAE (°) ↓ | Unstable")
     assert "grasp SR (%)" in header and "lift SR (%)" in header
     duet_row = next(line for line in lines if line.startswith("| ✓ | ✓ | DUET |"))
-    assert "| 50.0% | 5.0 ± 3.0 | 10.0 ± 5.0 |" in duet_row
+    assert "| 50.0% [9, 91] | 5.0 ± 3.0 | 10.0 ± 5.0 | 0 |" in duet_row  # 1 of 2: Wilson 9.5-90.5%
     zero_row = next(line for line in lines if "| zero |" in line)
-    assert zero_row.startswith("| -- | -- | zero | 2 | 0.0% | 30.0 ± 5.0 |")
+    assert zero_row.startswith("| -- | -- | zero | 2 | 0.0% [0, 66] | 30.0 ± 5.0 |")
     assert "### DUET: per task" in md and "| reach_can | 1 | 0.0% | 8.0 ± 0.0 |" in md
 
 

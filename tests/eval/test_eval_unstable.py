@@ -1,5 +1,7 @@
 """A run whose simulation blows up is a failure of that run: recorded, counted, kept out of FPE."""
 
+from types import SimpleNamespace
+
 import numpy as np
 
 from duetwm.errors import SimulationUnstable
@@ -11,6 +13,10 @@ class BlowsUp:
     """An environment that succeeds at every step but raises SimulationUnstable in step ``at``."""
 
     episode_steps = 10
+    stage = SimpleNamespace(name="reach")
+
+    def episode_summary(self):
+        return {"success": self.n >= 1, "stages": [{"stage": "reach", "success": self.n >= 1}]}
 
     def __init__(self, at):
         self.at, self.n = at, 0

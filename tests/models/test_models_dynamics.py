@@ -2,10 +2,10 @@
 
 import pytest
 import torch
+from wm_tiny_helpers import tiny_clip, tiny_model
 
 from duetwm import geometry
-from duetwm.models import IndependentDualView
-from wm_tiny_helpers import tiny_clip, tiny_model
+from duetwm.models.world_model import join_single_view
 
 VARIANTS = [("duet", ("side", "wrist")), ("noxattn", ("side", "wrist")),
             ("independent", ("side", "wrist")), ("single", ("wrist",)), ("single", ("side",))]
@@ -118,7 +118,7 @@ def test_rollout_states_follow_apply_action():
 
 def test_independent_dual_view_combines_two_single_view_models():
     side, wrist = tiny_model("single", ("side",), seed=1), tiny_model("single", ("wrist",), seed=2)
-    both = IndependentDualView({"wrist": wrist, "side": side}).eval()
+    both = join_single_view({"wrist": wrist, "side": side}).eval()
     assert both.views == ("side", "wrist") and both.cost_normalization == "joint"  # paper eq. 7
     z, s, a = tiny_clip()
     z0 = {v: z[v][:, 0] for v in both.views}
@@ -134,7 +134,8 @@ def test_independent_dual_view_combines_two_single_view_models():
 def test_cost_normalization_attribute():
     assert tiny_model("duet").cost_normalization == "joint"
     assert tiny_model("noxattn").cost_normalization == "joint"
-    assert tiny_model("independent").cost_normalization == "per_view"
+    assert tiny_model("independent").cost_normalization == "joint"  # paper eq. 7 for every variant
+    assert tiny_model("independent", cost_normalization="per_view").cost_normalization == "per_view"
 
 
 def test_bad_shapes_raise_clear_errors():

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from duetwm.errors import ConfigError
-from duetwm.models import ModelConfig
+from duetwm.models.config import ModelConfig
 from wm_tiny_helpers import tiny_clip, tiny_model
 
 SCALE = (0.06, 0.06, 0.06, 0.3, 0.3, 0.3, 1.0)

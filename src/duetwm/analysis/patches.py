@@ -9,18 +9,26 @@ encoder's input, whatever its grid (14x14 for DINOv3 at 224 px, 16x16 for V-JEPA
 
 from __future__ import annotations
 
-import json
-import os
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from duetwm.analysis.core import (save_figure, check_patch, ensure_out_dir, layer_norm_features, one_step_predictions, patch_maps,
-                                  pixel_to_patch)
-from duetwm.analysis.episodes import AnalysisEpisode, check_view, resize_frames, to_encoder_batch
+from duetwm.analysis.core import (
+    check_patch,
+    ensure_out_dir,
+    one_step_predictions,
+    patch_maps,
+    pixel_to_patch,
+    save_figure,
+)
+from duetwm.analysis.episodes import AnalysisEpisode, check_view
 from duetwm.analysis.sources import FeatureSource
+from duetwm.core import atomic_path, write_json
+from duetwm.data.video import resize_frames
+from duetwm.encoders.base import channels_first
 from duetwm.errors import DataError
+from duetwm.models.world_model import layer_norm_features
 
 
 def check_time(t: int, ep: AnalysisEpisode) -> int:
@@ -60,13 +68,13 @@ def patch_analysis(ep: AnalysisEpisode, t: int, view: str, sources: list[Feature
         cell = source_patch(src, patch, pixel, frame_hw)
         grid = tuple(src.encoder.patch_grid)
         if src.model is None:
-            z = src.encoder.encode(to_encoder_batch(frames[t:t + 2])).cpu()  # [2, P, D]
+            z = src.encoder.encode(channels_first(frames[t:t + 2])).cpu()  # [2, P, D]
             z = layer_norm_features(z) if normalize else z
             maps = patch_maps(z[0], z[1], cell, grid)
         else:
             s = max(0, t - context + 1)
             views = src.views
-            feats = {v: src.encoder.encode(to_encoder_batch(ep.frames(v)[s:t + 2])).to(device) for v in views}
+            feats = {v: src.encoder.encode(channels_first(ep.frames(v)[s:t + 2])).to(device) for v in views}
             zm = src.model.latents(feats)  # {v: [L, P, D]}
             states = torch.from_numpy(ep.states[s:t + 2]).to(device)
             actions = torch.from_numpy(ep.actions[s:t + 1]).to(device)
@@ -75,7 +83,7 @@ def patch_analysis(ep: AnalysisEpisode, t: int, view: str, sources: list[Feature
         size = src.encoder.image_size
         results.append({"label": src.label, "encoder": src.encoder.name, "checkpoint": src.checkpoint,
                         "grid": grid, "patch": cell, "image_size": size,
-                        "frames": resize_frames(frames[t:t + 2], size),
+                        "frames": resize_frames(frames[t:t + 2], size, channels="last").numpy(),
                         "maps": {k: m.numpy() for k, m in maps.items()}})
     return results
 
@@ -136,9 +144,8 @@ def run_patches(ep: AnalysisEpisode, t: int, view: str, sources: list[FeatureSou
             arrays[f"{res['label']}/{k}"] = m.astype(np.float32)
         arrays[f"{res['label']}/frames"] = res["frames"]
         arrays[f"{res['label']}/patch"] = np.asarray(res["patch"], dtype=np.int64)
-    tmp = out / "patches.tmp.npz"
-    np.savez_compressed(tmp, **arrays)
-    os.replace(tmp, out / "patches.npz")
+    with atomic_path(out / "patches.npz") as tmp:
+        np.savez_compressed(tmp, **arrays)
     files = [str(p) for p in plot_patches(results, ep.name, t, view, out / "patches")]
     summary = {
         "episode": ep.name, "t": t, "view": view, "frames": ep.length, "fps": ep.fps,
@@ -153,9 +160,7 @@ def run_patches(ep: AnalysisEpisode, t: int, view: str, sources: list[FeatureSou
                      for k, m in r["maps"].items()}} for r in results],
         "files": files + [str(out / "patches.npz"), str(out / "patches.json")],
     }
-    jtmp = out / "patches.json.tmp"
-    jtmp.write_text(json.dumps(summary, indent=1))
-    os.replace(jtmp, out / "patches.json")
+    write_json(out / "patches.json", summary, indent=1)
     return summary
 
 

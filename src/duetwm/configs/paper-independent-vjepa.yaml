@@ -1,4 +1,4 @@
-# Independent dual-view baseline, V-JEPA 2: two single-view heads without shared parameters, each view's cost normalised on its own. Equivalent to combining the two paper-single-*-vjepa runs with IndependentDualView.
+# Independent dual-view baseline, V-JEPA 2: two single-view heads without shared parameters, the dual-view cost normalised jointly (paper eq. 7; set model.cost_normalization: per_view for our per-view rule). Equivalent to combining the two paper-single-*-vjepa runs with join_single_view (duet eval --checkpoint SIDE+WRIST).
 # Fields not written here keep the code defaults, which are the paper's: predictor heads of depth 24,
 # width 1024, 16 heads, MLP ratio 4 (304,951,552 parameters each); 2 cross-view blocks per view;
 # AdamW 120k steps, batch 256, lr 4.25e-4; CEM N=800, top-k 50, 2 iterations.

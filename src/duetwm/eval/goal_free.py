@@ -137,7 +137,7 @@ def collect_goal_free(out, episodes: int, steps: int, image_size: int, seed: int
     """
     from tqdm import tqdm
 
-    from duetwm.data import LeRobotWriter
+    from duetwm.data.lerobot import LeRobotWriter
 
     writer = LeRobotWriter(out, fps=4.0, image_size=(image_size, image_size), robot_type="franka")
     done = {int(e["seed"]) for e in writer.episode_extras() if "seed" in e}

@@ -19,11 +19,12 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from duetwm.models.config import VIEWS
+from duetwm.core import VIEWS
 
 
 class SimulatorWorldModel:
-    """The simulator + a frozen encoder behind the planner's world-model interface.
+    """The simulator + a frozen encoder behind the planner's world-model interface
+    (:class:`duetwm.core.WorldModel`).
 
     Args:
         env: the episode's :class:`duetwm.sim.env.DuetEnv` (rendering on).
@@ -32,6 +33,7 @@ class SimulatorWorldModel:
     """
 
     cost_normalization = "joint"
+    needs_state = False
 
     def __init__(self, env, encoder, normalize: bool = True):
         self.env, self.encoder, self.normalize = env, encoder, normalize
@@ -45,8 +47,8 @@ class SimulatorWorldModel:
             out[v] = F.layer_norm(f, (f.shape[-1],)) if self.normalize else f
         return out
 
-    def encode(self, images: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """Images ``{view: uint8 [B, 3, H, W]}`` -> latents ``{view: [B, P, D]}``."""
+    def encode(self, images: dict[str, torch.Tensor], states: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """Images ``{view: uint8 [B, 3, H, W]}`` -> latents ``{view: [B, P, D]}`` (``states`` unused)."""
         return self._latents(images)
 
     @torch.no_grad()

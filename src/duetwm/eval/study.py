@@ -160,7 +160,8 @@ def model_config(preset: str, data_dir: Path, steps: int):
 
 def train_stage(preset: str, data_dir: Path, cache_dir: Path, run_dir: Path, steps: int) -> dict:
     """Train (or resume, or skip when its ``summary.json`` has ``steps``) one entry; returns its summary."""
-    from duetwm.train import latest_checkpoint, train
+    from duetwm.train.checkpoint import latest_checkpoint
+    from duetwm.train.trainer import train
 
     summary_path = run_dir / "summary.json"
     if summary_path.is_file():
@@ -175,9 +176,9 @@ def train_stage(preset: str, data_dir: Path, cache_dir: Path, run_dir: Path, ste
 
 def study_entries(preset: StudyPreset, train_dir: Path, suite: SuiteRun) -> list:
     """The evaluation entries of one suite: learned models, the independent join, cem-sim, baselines."""
-    from duetwm.encoders import EncoderConfig
+    from duetwm.encoders.config import EncoderConfig
     from duetwm.eval.runner import Entry
-    from duetwm.train import load_world_model
+    from duetwm.train.checkpoint import load_world_model
 
     entries, cfgs = [], {}
     for m in preset.models:
@@ -306,10 +307,11 @@ def plot_study(study: dict, path: Path) -> None:
         ax.set_title(suite, fontsize=10)
     axes[0][0].set_ylabel("SR (%), 95% Wilson interval")
     fig.tight_layout()
-    tmp = path.with_name(path.name + ".tmp.png")
-    fig.savefig(tmp, dpi=110)
+    from duetwm.core import atomic_path
+
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
-    tmp.replace(path)
 
 
 # ----------------------------------------------------------------------------------------------- run
@@ -321,8 +323,8 @@ def run_study(preset: str | StudyPreset, out: str | Path, *, seed: int = 0, work
     """Run (or resume) a study; writes ``OUT/study.{json,md}`` and returns the study record."""
     from duetwm.eval.goal_free import collect_goal_free
     from duetwm.eval.runner import suite_tasks
-    from duetwm.plan.mpc import write_json
-    from duetwm.train import encode_dataset
+    from duetwm.core import write_json, write_text
+    from duetwm.train.cache import encode_dataset
 
     if isinstance(preset, str):
         if preset not in PRESETS:
@@ -397,8 +399,7 @@ def run_study(preset: str | StudyPreset, out: str | Path, *, seed: int = 0, work
     write_json(out / "study.json", study)
     plot_study(study, out / "study.png")
     md = study_markdown(study)
-    (out / "study.md.tmp").write_text(md)
-    (out / "study.md.tmp").replace(out / "study.md")
+    write_text(out / "study.md", md)
     if as_json:
         print(json.dumps({"preset": preset.name, "seed": seed, "tables": headline(study), "proxy": study["proxy"],
                           "paired": {k: v["paired"] for k, v in suites.items()}, "timings": timings,

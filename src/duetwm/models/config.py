@@ -5,9 +5,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+from duetwm.core import VIEWS
 from duetwm.errors import check
 
-VIEWS = ("side", "wrist")
 VARIANTS = ("duet", "single", "noxattn", "independent")
 
 
@@ -17,10 +17,9 @@ class ModelConfig:
 
     Attributes:
         variant: ``duet`` (cross-view blocks + one head per view, trained jointly), ``single``
-            (one view, see ``views``), ``noxattn`` (two heads trained jointly, no cross-view blocks;
-            the planner normalises the summed dual-view cost jointly) or ``independent`` (two
-            single-view heads in one module with no shared parameters; the planner normalises each
-            view's cost on its own and sums them, as for two separately trained single-view models).
+            (one view, see ``views``), ``noxattn`` (two heads trained jointly, no cross-view blocks) or
+            ``independent`` (two single-view heads in one module with no shared parameters: what
+            ``join_single_view`` makes of two separately trained single-view models).
         views: views the model predicts; ``("side", "wrist")`` for duet/noxattn/independent, one view
             for single.
         depth: predictor blocks per head (paper 24).
@@ -44,6 +43,10 @@ class ModelConfig:
             latents (``z_t + f(...)``, the output map zero-initialised, so an untrained head predicts "no
             change"). Ours, not the paper's: a head narrower than the encoder (``width < enc_dim``)
             cannot even pass the latents through, and most patches do not change between frames.
+        cost_normalization: how the planner normalises a dual-view cost: ``joint`` (paper eq. 7,
+            ``(l_side + l_wrist) / (l_side0 + l_wrist0)``, for every variant including the independent
+            baseline) or ``per_view`` (ours: each view's cost over its own zero-action cost, summed).
+            Both are the same for a single view.
         action_dim / state_dim: 7 (xyz, roll-pitch-yaw, gripper).
         action_scale: per-dimension divisor applied to the actions before the action token's linear
             map (``None``: raw actions, as V-JEPA 2-AC). Raw end-effector deltas of a few centimetres
@@ -70,6 +73,7 @@ class ModelConfig:
     normalize_targets: bool = True
     normalize_predictions: bool = True
     residual: bool = False
+    cost_normalization: Literal["joint", "per_view"] = "joint"
     action_dim: int = 7
     state_dim: int = 7
     action_scale: tuple[float, ...] | None = None
@@ -111,6 +115,8 @@ class ModelConfig:
             self.action_scale = tuple(float(v) for v in self.action_scale)
             check(len(self.action_scale) == self.action_dim and all(v > 0 for v in self.action_scale),
                   "model.action_scale", self.action_scale, f"needs {self.action_dim} positive numbers")
+        check(self.cost_normalization in ("joint", "per_view"), "model.cost_normalization",
+              self.cost_normalization, "must be 'joint' or 'per_view'")
         check(self.state_encoding in ("raw", "sincos"), "model.state_encoding", self.state_encoding,
               "must be 'raw' or 'sincos'")
         if self.state_encoding == "sincos":
@@ -122,7 +128,3 @@ class ModelConfig:
         """Inputs of the state token's linear map: 7 raw, or 10 with ``sincos`` (xyz, sin/cos rpy, gripper)."""
         return 10 if self.state_encoding == "sincos" else self.state_dim
 
-    @property
-    def cost_normalization(self) -> str:
-        """How the planner normalises dual-view costs: ``joint`` (duet, noxattn) or ``per_view``."""
-        return "per_view" if self.variant in ("independent", "single") else "joint"
