@@ -61,8 +61,10 @@ def as_image_batch(images) -> torch.Tensor:
         raise DataError(f"encoder input must be uint8 or float in [0, 1], got dtype {images.dtype}")
     lo, hi = float(images.min()), float(images.max())
     if lo < -1e-3 or hi > 1 + 1e-3 or not np.isfinite(lo + hi):
-        raise DataError(f"float encoder input must lie in [0, 1], got values in [{lo:.3g}, {hi:.3g}] "
-                        "(pass uint8 images, or divide by 255)")
+        raise DataError(
+            f"float encoder input must lie in [0, 1], got values in [{lo:.3g}, {hi:.3g}] "
+            "(pass uint8 images, or divide by 255)"
+        )
     return images
 
 
@@ -122,8 +124,13 @@ class FrozenEncoder(nn.Module):
 
     def fingerprint(self) -> str:
         """A stable hash over everything that changes the features: kind, weights, size, layer, dtype."""
-        key = {"name": self.name, "weights": self._weights_identity(), "image_size": self.image_size,
-               "layer": self._layer_identity(), "dtype": str(self.dtype).replace("torch.", "")}
+        key = {
+            "name": self.name,
+            "weights": self._weights_identity(),
+            "image_size": self.image_size,
+            "layer": self._layer_identity(),
+            "dtype": str(self.dtype).replace("torch.", ""),
+        }
         digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
         return f"{self.name}-{self.image_size}px-{digest}"
 
@@ -138,8 +145,9 @@ class FrozenEncoder(nn.Module):
         x = images.to(self.device, non_blocking=True)
         x = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
         if x.shape[-2:] != (self.image_size, self.image_size):
-            x = F.interpolate(x, size=(self.image_size, self.image_size), mode="bilinear",
-                              antialias=True, align_corners=False)
+            x = F.interpolate(
+                x, size=(self.image_size, self.image_size), mode="bilinear", antialias=True, align_corners=False
+            )
         x = (x - self.mean) / self.std
         return x.to(self.dtype)
 
@@ -152,7 +160,7 @@ class FrozenEncoder(nn.Module):
         images = as_image_batch(images)
         out = []
         for start in range(0, images.shape[0], self.batch_size):
-            x = self.preprocess(images[start:start + self.batch_size])  # [b, 3, S, S]
+            x = self.preprocess(images[start : start + self.batch_size])  # [b, 3, S, S]
             z = self._forward(x)  # [b, P, D]
             out.append(z.float())
         z = torch.cat(out, dim=0)
@@ -163,5 +171,7 @@ class FrozenEncoder(nn.Module):
         return self.encode(images)
 
     def extra_repr(self) -> str:
-        return (f"name={self.name}, dim={self.dim}, patch_grid={self.patch_grid}, "
-                f"image_size={self.image_size}, dtype={self.dtype}")
+        return (
+            f"name={self.name}, dim={self.dim}, patch_grid={self.patch_grid}, "
+            f"image_size={self.image_size}, dtype={self.dtype}"
+        )

@@ -10,31 +10,56 @@ SUITES = ("reach", "angled_reach", "lift", "shifts", "camera")
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
-        "eval", help="evaluate world models / baselines on a simulated task suite",
+        "eval",
+        help="evaluate world models / baselines on a simulated task suite",
         description="Run every entry (model or baseline) on every task of a suite with shared per-run seeds; "
-                    "writes per-run JSON, results.json, results.md (paper-style tables) and results.png. "
-                    "Resumable: finished runs are skipped.")
-    p.add_argument("--checkpoint", action="append", default=[], metavar="RUN",
-                   help="run directory or checkpoint of a world model (repeatable); join two single-view runs "
-                        "with '+' for the independent dual-view baseline (SIDE_RUN+WRIST_RUN)")
+        "writes per-run JSON, results.json, results.md (paper-style tables) and results.png. "
+        "Resumable: finished runs are skipped.",
+    )
+    p.add_argument(
+        "--checkpoint",
+        action="append",
+        default=[],
+        metavar="RUN",
+        help="run directory or checkpoint of a world model (repeatable); join two single-view runs "
+        "with '+' for the independent dual-view baseline (SIDE_RUN+WRIST_RUN)",
+    )
     p.add_argument("--name", action="append", default=[], help="row name for each --checkpoint, in order")
-    p.add_argument("--planner", action="append", default=[], choices=("cem", "oracle", "random", "zero"),
-                   help="cem plans with each checkpoint; oracle/random/zero are model-free baselines "
-                        "(repeatable; default: cem if checkpoints are given)")
+    p.add_argument(
+        "--planner",
+        action="append",
+        default=[],
+        choices=("cem", "oracle", "random", "zero"),
+        help="cem plans with each checkpoint; oracle/random/zero are model-free baselines "
+        "(repeatable; default: cem if checkpoints are given)",
+    )
     p.add_argument("--suite", required=True, choices=SUITES)
     p.add_argument("--tasks", default=None, help="comma-separated subset of the suite's tasks")
     p.add_argument("--runs", type=int, default=10, help="runs per task (default 10)")
     p.add_argument("--seed", type=int, default=0, help="base seed; run r of task t uses seed + 1000 t + r")
     p.add_argument("--out", required=True, help="results directory")
-    p.add_argument("--plan", default=None, help="planner preset (paper-sim, paper-hardware, cpu) or YAML file "
-                                                "with a 'plan' section; default: each checkpoint's own plan config")
-    for name, tp in (("samples", int), ("topk", int), ("iterations", int), ("horizon", int), ("execute", int),
-                     ("temperature", float)):
+    p.add_argument(
+        "--plan",
+        default=None,
+        help="planner preset (paper-sim, paper-hardware, cpu) or YAML file "
+        "with a 'plan' section; default: each checkpoint's own plan config",
+    )
+    for name, tp in (
+        ("samples", int),
+        ("topk", int),
+        ("iterations", int),
+        ("horizon", int),
+        ("execute", int),
+        ("temperature", float),
+    ):
         p.add_argument(f"--{name}", type=tp, default=None, help=f"override plan.{name}")
     p.add_argument("--optimizer", choices=("cem", "mppi"), default=None, help="override plan.optimizer")
     p.add_argument("--max-steps", type=int, default=None, help="override the tasks' step budget")
-    p.add_argument("--stop-on-success", action="store_true",
-                   help="end an episode at its first success (default: run the whole budget, as the paper)")
+    p.add_argument(
+        "--stop-on-success",
+        action="store_true",
+        help="end an episode at its first success (default: run the whole budget, as the paper)",
+    )
     p.add_argument("--image-size", type=int, default=None, help="render size for model-free baselines")
     p.add_argument("--shard", default=None, help="i/n: run only every n-th job starting at i (job arrays)")
     p.add_argument("--workers", type=int, default=1, help="parallel episode processes on this machine")
@@ -43,10 +68,12 @@ def add_parser(subparsers) -> None:
     p.set_defaults(func=_eval_main)
 
     d = subparsers.add_parser(
-        "demo", help="end-to-end CPU demo: collect, encode, train DUET + wrist baseline, evaluate",
+        "demo",
+        help="end-to-end CPU demo: collect, encode, train DUET + wrist baseline, evaluate",
         description="On a fresh machine without a GPU: collect a small simulated dataset, cache features, train "
-                    "a small DUET model and a single-view wrist baseline, evaluate them with random and zero "
-                    "baselines on the reach suite (and a short angled-reach run). Stages resume.")
+        "a small DUET model and a single-view wrist baseline, evaluate them with random and zero "
+        "baselines on the reach suite (and a short angled-reach run). Stages resume.",
+    )
     d.add_argument("--out", default="runs/demo", help="demo directory (default runs/demo)")
     d.add_argument("--quick", action="store_true", help="smoke test (< 5 min): fewer episodes, steps and tasks")
     d.add_argument("--seed", type=int, default=0)
@@ -69,8 +96,11 @@ def _plan_config(args, base):
         cfg = plan_preset(args.plan)
     else:
         cfg = load_config(args.plan).plan
-    over = {k: getattr(args, k) for k in ("samples", "topk", "iterations", "horizon", "execute", "temperature",
-                                          "optimizer") if getattr(args, k) is not None}
+    over = {
+        k: getattr(args, k)
+        for k in ("samples", "topk", "iterations", "horizon", "execute", "temperature", "optimizer")
+        if getattr(args, k) is not None
+    }
     if "samples" in over and "topk" not in over:
         over["topk"] = min(cfg.topk, over["samples"])
     if "horizon" in over and "execute" not in over:
@@ -102,17 +132,35 @@ def build_entries(args) -> list:
             paths = spec.split("+")
             cfgs = [load_world_model(p, device="cpu", with_encoder=False)[1] for p in paths]
             views = sorted({v for c in cfgs for v in c.model.views}, key=("side", "wrist").index)
-            name = args.name[i] if args.name else ("independent-" + "-".join(c.name for c in cfgs)
-                                                  if len(cfgs) > 1 else cfgs[0].name)
+            name = (
+                args.name[i]
+                if args.name
+                else ("independent-" + "-".join(c.name for c in cfgs) if len(cfgs) > 1 else cfgs[0].name)
+            )
             name = re.sub(r"[^A-Za-z0-9_.+-]", "_", name)
             plan = _plan_config(args, cfgs[0].plan)
             first_plan = first_plan or plan
-            entries.append(Entry(name=name, planner="cem", checkpoints=paths, plan=plan, views=views,
-                                 image_size=cfgs[0].encoder.image_size))
+            entries.append(
+                Entry(
+                    name=name,
+                    planner="cem",
+                    checkpoints=paths,
+                    plan=plan,
+                    views=views,
+                    image_size=cfgs[0].encoder.image_size,
+                )
+            )
     for b in planners:
         if b != "cem":
-            entries.append(Entry(name=b, planner=b, plan=first_plan or _plan_config(args, None), views=[],
-                                 image_size=args.image_size or (entries[0].image_size if entries else None)))
+            entries.append(
+                Entry(
+                    name=b,
+                    planner=b,
+                    plan=first_plan or _plan_config(args, None),
+                    views=[],
+                    image_size=args.image_size or (entries[0].image_size if entries else None),
+                )
+            )
     return entries
 
 
@@ -134,9 +182,19 @@ def _eval_main(args) -> int:
             raise ConfigError(f"--tasks: {unknown} not in suite {args.suite!r} (tasks: {tasks})")
         tasks = wanted
     entries = build_entries(args)
-    results = evaluate(entries, tasks, args.runs, args.seed, args.out, shard=parse_shard(args.shard),
-                       workers=args.workers, video=args.video, title=f"{args.suite} suite",
-                       max_steps=args.max_steps, stop_on_success=args.stop_on_success)
+    results = evaluate(
+        entries,
+        tasks,
+        args.runs,
+        args.seed,
+        args.out,
+        shard=parse_shard(args.shard),
+        workers=args.workers,
+        video=args.video,
+        title=f"{args.suite} suite",
+        max_steps=args.max_steps,
+        stop_on_success=args.stop_on_success,
+    )
     out = Path(args.out)
     if args.json:
         print(json.dumps(results["entries"], indent=1))
@@ -149,5 +207,6 @@ def _eval_main(args) -> int:
 def _demo_main(args) -> int:
     from duetwm.eval.demo import run_demo
 
-    return run_demo(out=args.out, quick=args.quick, seed=args.seed, workers=args.workers, as_json=args.json,
-                    force=args.force)
+    return run_demo(
+        out=args.out, quick=args.quick, seed=args.seed, workers=args.workers, as_json=args.json, force=args.force
+    )

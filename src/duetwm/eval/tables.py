@@ -27,8 +27,15 @@ def summarize(records: list[dict]) -> dict:
     """Metrics of a list of per-run records (``success``, ``final_position_error`` m, ``final_orientation_error`` deg)."""
     n = len(records)
     if n == 0:
-        return {"runs": 0, "sr": math.nan, "fpe_mean": math.nan, "fpe_std": math.nan,
-                "fae_mean": math.nan, "fae_std": math.nan, "stage_sr": {}}
+        return {
+            "runs": 0,
+            "sr": math.nan,
+            "fpe_mean": math.nan,
+            "fpe_std": math.nan,
+            "fae_mean": math.nan,
+            "fae_std": math.nan,
+            "stage_sr": {},
+        }
     succ = np.array([bool(r["success"]) for r in records], dtype=np.float64)
     fpe = np.array([r["final_position_error"] for r in records], dtype=np.float64) * 100.0  # cm
     fae = np.array([r["final_orientation_error"] for r in records], dtype=np.float64)
@@ -39,8 +46,10 @@ def summarize(records: list[dict]) -> dict:
     return {
         "runs": n,
         "sr": 100.0 * float(succ.mean()),
-        "fpe_mean": float(fpe.mean()), "fpe_std": float(fpe.std()),
-        "fae_mean": float(fae.mean()), "fae_std": float(fae.std()),
+        "fpe_mean": float(fpe.mean()),
+        "fpe_std": float(fpe.std()),
+        "fae_mean": float(fae.mean()),
+        "fae_std": float(fae.std()),
         "stage_sr": {k: 100.0 * float(np.mean(v)) for k, v in stages.items()},
     }
 
@@ -83,16 +92,25 @@ def markdown_tables(results: dict, title: str = "") -> str:
     for name, e in entries.items():
         m = e["overall"]
         views = e.get("views", [])
-        row = [CHECK if "side" in views else DASH, CHECK if "wrist" in views else DASH, name, str(m["runs"]),
-               _sr(m["sr"]), _pm(m["fpe_mean"], m["fpe_std"]), _pm(m["fae_mean"], m["fae_std"])]
+        row = [
+            CHECK if "side" in views else DASH,
+            CHECK if "wrist" in views else DASH,
+            name,
+            str(m["runs"]),
+            _sr(m["sr"]),
+            _pm(m["fpe_mean"], m["fpe_std"]),
+            _pm(m["fae_mean"], m["fae_std"]),
+        ]
         row += [_sr(m["stage_sr"].get(s, math.nan)) for s in stage_names]
         lines.append("| " + " | ".join(row) + " |")
     lines.append("")
     for name, e in entries.items():
         lines += [f"### {name}: per task", "", "| Task | Runs | SR (%) | FPE (cm) | FAE (°) |", "|:--|:-:|:-:|:-:|:-:|"]
         for task, m in e["tasks"].items():
-            lines.append(f"| {task} | {m['runs']} | {_sr(m['sr'])} | {_pm(m['fpe_mean'], m['fpe_std'])} | "
-                         f"{_pm(m['fae_mean'], m['fae_std'])} |")
+            lines.append(
+                f"| {task} | {m['runs']} | {_sr(m['sr'])} | {_pm(m['fpe_mean'], m['fpe_std'])} | "
+                f"{_pm(m['fae_mean'], m['fae_std'])} |"
+            )
         lines.append("")
     return "\n".join(lines)
 

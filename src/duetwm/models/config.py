@@ -59,25 +59,40 @@ class ModelConfig:
         check(self.variant in VARIANTS, "model.variant", self.variant, f"must be one of {list(VARIANTS)}")
         check(isinstance(self.views, (list, tuple)), "model.views", self.views, "must be a list of view names")
         self.views = tuple(self.views)
-        check(len(self.views) >= 1 and all(v in VIEWS for v in self.views)
-              and len(set(self.views)) == len(self.views),
-              "model.views", self.views, f"views must be distinct names from {VIEWS}")
+        check(
+            len(self.views) >= 1 and all(v in VIEWS for v in self.views) and len(set(self.views)) == len(self.views),
+            "model.views",
+            self.views,
+            f"views must be distinct names from {VIEWS}",
+        )
         if self.variant == "single":
             check(len(self.views) == 1, "model.views", self.views, "a single-view model has exactly one view")
         else:
             check(self.views == VIEWS, "model.views", self.views, f"variant {self.variant!r} needs both views {VIEWS}")
         check(self.depth >= 1, "model.depth", self.depth, "must be >= 1")
         check(self.heads >= 1, "model.heads", self.heads, "must be >= 1")
-        check(self.width >= 8 and self.width % self.heads == 0, "model.width", self.width,
-              f"must be >= 8 and divisible by model.heads={self.heads}")
+        check(
+            self.width >= 8 and self.width % self.heads == 0,
+            "model.width",
+            self.width,
+            f"must be >= 8 and divisible by model.heads={self.heads}",
+        )
         head_dim = self.width // self.heads
-        check(head_dim >= 6 and head_dim % 2 == 0, "model.heads", self.heads,
-              f"head dim width/heads={head_dim} must be even and >= 6 for 3-D RoPE (time, row, column)")
+        check(
+            head_dim >= 6 and head_dim % 2 == 0,
+            "model.heads",
+            self.heads,
+            f"head dim width/heads={head_dim} must be even and >= 6 for 3-D RoPE (time, row, column)",
+        )
         check(self.mlp_ratio > 0, "model.mlp_ratio", self.mlp_ratio, "must be > 0")
         check(self.xattn_depth >= 0, "model.xattn_depth", self.xattn_depth, "must be >= 0")
         if self.variant == "duet":
-            check(self.xattn_depth >= 1, "model.xattn_depth", self.xattn_depth,
-                  "duet needs at least one cross-view block (use variant 'noxattn' for none)")
+            check(
+                self.xattn_depth >= 1,
+                "model.xattn_depth",
+                self.xattn_depth,
+                "duet needs at least one cross-view block (use variant 'noxattn' for none)",
+            )
         check(self.xattn_heads >= 1, "model.xattn_heads", self.xattn_heads, "must be >= 1")
         check(self.xattn_mlp_ratio > 0, "model.xattn_mlp_ratio", self.xattn_mlp_ratio, "must be > 0")
         check(self.rope_theta > 0, "model.rope_theta", self.rope_theta, "must be > 0")
