@@ -19,15 +19,10 @@ ENTRIES = ("DUET", "Wrist-single-view", "random", "zero")
 
 def run_quick(out: Path) -> dict:
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
-    proc = subprocess.run(
-        [sys.executable, "-m", "duetwm.cli", "demo", "--quick", "--json", "--out", str(out)],
-        capture_output=True,
-        text=True,
-        env=env,
-        timeout=600,
-    )
+    proc = subprocess.run([sys.executable, "-m", "duetwm.cli", "demo", "--quick", "--json", "--out", str(out)],
+                          capture_output=True, text=True, env=env, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    return json.loads(proc.stdout[proc.stdout.index("{") :])
+    return json.loads(proc.stdout[proc.stdout.index("{"):])
 
 
 @pytest.mark.slow

@@ -57,28 +57,10 @@ class DemoSize:
     image_size: int = 128
 
 
-FULL = DemoSize(
-    reach_tasks=None,
-    episodes=40,
-    steps=30,
-    duet_steps=600,
-    wrist_steps=600,
-    eval_runs=1,
-    eval_max_steps=40,
-    angled_tasks=2,
-    angled_max_steps=30,
-)
-QUICK = DemoSize(
-    reach_tasks=("reach_apple", "reach_cup", "reach_butter"),
-    episodes=6,
-    steps=16,
-    duet_steps=40,
-    wrist_steps=30,
-    eval_runs=1,
-    eval_max_steps=12,
-    angled_tasks=1,
-    angled_max_steps=8,
-)
+FULL = DemoSize(reach_tasks=None, episodes=40, steps=30, duet_steps=600, wrist_steps=600, eval_runs=1,
+                eval_max_steps=40, angled_tasks=2, angled_max_steps=30)
+QUICK = DemoSize(reach_tasks=("reach_apple", "reach_cup", "reach_butter"), episodes=6, steps=16, duet_steps=40,
+                 wrist_steps=30, eval_runs=1, eval_max_steps=12, angled_tasks=1, angled_max_steps=8)
 
 
 # ------------------------------------------------------------------------------------------ collect
@@ -102,15 +84,8 @@ def _script_targets(start: np.ndarray, goal: np.ndarray, rng: np.random.Generato
     return targets
 
 
-def collect_reach_data(
-    out: str | Path,
-    tasks: list[str],
-    episodes: int,
-    steps: int,
-    image_size: int = 128,
-    seed: int = 0,
-    progress: bool = True,
-) -> dict:
+def collect_reach_data(out: str | Path, tasks: list[str], episodes: int, steps: int, image_size: int = 128,
+                       seed: int = 0, progress: bool = True) -> dict:
     """Collect ``episodes`` targeted reach episodes into the LeRobot v3 dataset ``out`` (resumes by seed).
 
     Episode ``i`` (seed ``seed + i``) runs on task ``tasks[i % len(tasks)]``: from home towards that
@@ -156,14 +131,8 @@ def collect_reach_data(
                     states.append(obs["state"])
                     if G.position_error(obs["state"][:3], tgt[:3]) < 0.015:
                         k += 1
-                writer.add_episode(
-                    np.stack(side),
-                    np.stack(wrist),
-                    np.stack(states),
-                    None,
-                    task=f"reach ({task})",
-                    extra={"seed": ep_seed, "task": task, "steps": steps},
-                )
+                writer.add_episode(np.stack(side), np.stack(wrist), np.stack(states), None,
+                                   task=f"reach ({task})", extra={"seed": ep_seed, "task": task, "steps": steps})
                 bar.update(1)
             env.close()
             envs.pop(task)
@@ -184,20 +153,11 @@ def _config(preset: str, data_dir: Path, steps: int):
 
     warm = max(1, steps // 20)
     anneal = max(1, steps // 4)
-    return load_config(
-        preset,
-        overrides={
-            "data": {"sources": [{"format": "lerobot", "root": str(data_dir)}]},
-            "train": {
-                "steps": steps,
-                "warmup_steps": warm,
-                "anneal_steps": anneal,
-                "val_every": max(10, steps // 4),
-                "ckpt_every": max(10, steps // 4),
-                "log_every": max(5, steps // 20),
-            },
-        },
-    )
+    return load_config(preset, overrides={
+        "data": {"sources": [{"format": "lerobot", "root": str(data_dir)}]},
+        "train": {"steps": steps, "warmup_steps": warm, "anneal_steps": anneal,
+                  "val_every": max(10, steps // 4), "ckpt_every": max(10, steps // 4), "log_every": max(5, steps // 20)},
+    })
 
 
 def _train_stage(preset: str, data_dir: Path, cache_dir: Path, run_dir: Path, steps: int, force: bool) -> dict:
@@ -212,24 +172,12 @@ def _train_stage(preset: str, data_dir: Path, cache_dir: Path, run_dir: Path, st
     cfg = _config(preset, data_dir, steps)
     resume = latest_checkpoint(run_dir) is not None and not force
     s = train(cfg, run_dir, cache_dir=cache_dir, resume=resume, device="cpu")
-    return {
-        "skipped": False,
-        "steps": s.get("steps"),
-        "wall_s": s.get("wall_s"),
-        "checkpoint": s.get("checkpoint"),
-        "train_loss": s.get("train", {}).get("loss/total"),
-        "val_loss": s.get("val", {}).get("loss"),
-    }
+    return {"skipped": False, "steps": s.get("steps"), "wall_s": s.get("wall_s"), "checkpoint": s.get("checkpoint"),
+            "train_loss": s.get("train", {}).get("loss/total"), "val_loss": s.get("val", {}).get("loss")}
 
 
-def run_demo(
-    out: str | Path = "runs/demo",
-    quick: bool = False,
-    seed: int = 0,
-    workers: int = 1,
-    as_json: bool = False,
-    force: bool = False,
-) -> int:
+def run_demo(out: str | Path = "runs/demo", quick: bool = False, seed: int = 0, workers: int = 1,
+             as_json: bool = False, force: bool = False) -> int:
     """Run (or resume) the demo; prints the final table (or JSON) and the artefacts; returns 0."""
     import shutil
 
@@ -252,9 +200,8 @@ def run_demo(
 
     t0 = time.perf_counter()
     log(f"[demo] 1/4 collect {size.episodes} episodes x {size.steps} steps -> {data_dir}")
-    collected = collect_reach_data(
-        data_dir, reach_tasks, size.episodes, size.steps, size.image_size, seed, progress=not as_json
-    )
+    collected = collect_reach_data(data_dir, reach_tasks, size.episodes, size.steps, size.image_size, seed,
+                                   progress=not as_json)
     timings["collect_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -263,10 +210,7 @@ def run_demo(
     timings["encode_s"] = time.perf_counter() - t0
 
     runs = {}
-    for key, preset, steps in (
-        ("duet", "demo-duet", size.duet_steps),
-        ("wrist", "demo-single-wrist", size.wrist_steps),
-    ):
+    for key, preset, steps in (("duet", "demo-duet", size.duet_steps), ("wrist", "demo-single-wrist", size.wrist_steps)):
         t0 = time.perf_counter()
         log(f"[demo] 3/4 train {preset} for {steps} steps -> {out / 'train' / key}")
         runs[key] = _train_stage(preset, data_dir, cache_dir, out / "train" / key, steps, force)
@@ -277,98 +221,49 @@ def run_demo(
     entries = []
     for key, name in (("duet", "DUET"), ("wrist", "Wrist single-view")):
         _, cfg = load_world_model(out / "train" / key, with_encoder=False)
-        entries.append(
-            Entry(
-                name=name.replace(" ", "-"),
-                planner="cem",
-                checkpoints=[str(out / "train" / key)],
-                plan=cfg.plan,
-                views=list(cfg.model.views),
-                image_size=cfg.encoder.image_size,
-            )
-        )
+        entries.append(Entry(name=name.replace(" ", "-"), planner="cem", checkpoints=[str(out / "train" / key)],
+                             plan=cfg.plan, views=list(cfg.model.views), image_size=cfg.encoder.image_size))
     plan = entries[0].plan
     entries += [Entry("random", "random", plan=plan), Entry("zero", "zero", plan=plan)]
 
     t0 = time.perf_counter()
-    log(
-        f"[demo] 4/4 evaluate {len(entries)} entries on {len(reach_cases)} reach tasks x {size.eval_runs} run(s), "
-        f"{size.eval_max_steps} steps each"
-    )
-    reach = evaluate(
-        entries,
-        reach_cases,
-        size.eval_runs,
-        seed,
-        out / "eval" / "reach",
-        workers=workers,
-        title="reach (demo)",
-        progress=not as_json,
-        max_steps=size.eval_max_steps,
-    )
+    log(f"[demo] 4/4 evaluate {len(entries)} entries on {len(reach_cases)} reach tasks x {size.eval_runs} run(s), "
+        f"{size.eval_max_steps} steps each")
+    reach = evaluate(entries, reach_cases, size.eval_runs, seed, out / "eval" / "reach", workers=workers,
+                     title="reach (demo)", progress=not as_json, max_steps=size.eval_max_steps)
     timings["eval_reach_s"] = time.perf_counter() - t0
     angled = None
     if size.angled_tasks:
         t0 = time.perf_counter()
         cases = suite_cases("angled_reach")[: size.angled_tasks]
-        angled = evaluate(
-            entries,
-            cases,
-            1,
-            seed,
-            out / "eval" / "angled_reach",
-            workers=workers,
-            title="angled reach (demo)",
-            progress=not as_json,
-            max_steps=size.angled_max_steps,
-        )
+        angled = evaluate(entries, cases, 1, seed, out / "eval" / "angled_reach", workers=workers,
+                          title="angled reach (demo)", progress=not as_json, max_steps=size.angled_max_steps)
         timings["eval_angled_s"] = time.perf_counter() - t0
     timings["total_s"] = time.perf_counter() - t_all
 
     def table(res):
-        return {
-            n: {k: e["overall"][k] for k in ("runs", "sr", "fpe_mean", "fpe_std", "fae_mean", "fae_std")}
-            for n, e in res["entries"].items()
-        }
+        return {n: {k: e["overall"][k] for k in ("runs", "sr", "fpe_mean", "fpe_std", "fae_mean", "fae_std")}
+                for n, e in res["entries"].items()}
 
     reach_t = table(reach)
     duet_fpe = reach_t["DUET"]["fpe_mean"]
     summary = {
-        "quick": quick,
-        "size": asdict(size),
-        "collected": collected,
-        "train": runs,
-        "timings": timings,
-        "reach": reach_t,
-        "angled_reach": table(angled) if angled else None,
+        "quick": quick, "size": asdict(size), "collected": collected, "train": runs, "timings": timings,
+        "reach": reach_t, "angled_reach": table(angled) if angled else None,
         "duet_beats_random_fpe": bool(duet_fpe < reach_t["random"]["fpe_mean"]),
         "duet_beats_zero_fpe": bool(duet_fpe < reach_t["zero"]["fpe_mean"]),
-        "artefacts": {
-            "data": str(data_dir),
-            "cache": str(cache_dir),
-            "duet": str(out / "train" / "duet"),
-            "wrist": str(out / "train" / "wrist"),
-            "reach": str(out / "eval" / "reach" / "results.md"),
-            "angled_reach": str(out / "eval" / "angled_reach" / "results.md") if angled else None,
-        },
+        "artefacts": {"data": str(data_dir), "cache": str(cache_dir), "duet": str(out / "train" / "duet"),
+                      "wrist": str(out / "train" / "wrist"), "reach": str(out / "eval" / "reach" / "results.md"),
+                      "angled_reach": str(out / "eval" / "angled_reach" / "results.md") if angled else None},
     }
     from duetwm.plan.mpc import write_json
 
     write_json(out / "summary.json", summary)
     if as_json:
-        print(
-            json.dumps(
-                {
-                    "reach": summary["reach"],
-                    "angled_reach": summary["angled_reach"],
-                    "duet_beats_random_fpe": summary["duet_beats_random_fpe"],
-                    "duet_beats_zero_fpe": summary["duet_beats_zero_fpe"],
-                    "timings": timings,
-                    "summary": str(out / "summary.json"),
-                },
-                indent=1,
-            )
-        )
+        print(json.dumps({"reach": summary["reach"], "angled_reach": summary["angled_reach"],
+                          "duet_beats_random_fpe": summary["duet_beats_random_fpe"],
+                          "duet_beats_zero_fpe": summary["duet_beats_zero_fpe"], "timings": timings,
+                          "summary": str(out / "summary.json")}, indent=1))
         return 0
     print((out / "eval" / "reach" / "results.md").read_text().split("\n### ")[0])
     if angled:
@@ -376,11 +271,9 @@ def run_demo(
     mins = {k: f"{v / 60:.1f} min" for k, v in timings.items()}
     print(f"[demo] times: {mins}")
     verdict = "better" if summary["duet_beats_random_fpe"] and summary["duet_beats_zero_fpe"] else "NOT better"
-    print(
-        f"[demo] DUET FPE {duet_fpe:.1f} cm vs random {reach_t['random']['fpe_mean']:.1f} cm and zero "
-        f"{reach_t['zero']['fpe_mean']:.1f} cm: {verdict} than both baselines"
-        + ("" if not math.isnan(duet_fpe) else " (no runs)")
-    )
+    print(f"[demo] DUET FPE {duet_fpe:.1f} cm vs random {reach_t['random']['fpe_mean']:.1f} cm and zero "
+          f"{reach_t['zero']['fpe_mean']:.1f} cm: {verdict} than both baselines"
+          + ("" if not math.isnan(duet_fpe) else " (no runs)"))
     print("[demo] artefacts:\n" + "\n".join(f"  {k}: {v}" for k, v in summary["artefacts"].items() if v))
     print(f"  summary: {out / 'summary.json'}")
     return 0
