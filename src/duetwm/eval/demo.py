@@ -256,7 +256,7 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False, seed: int = 0, 
                       "wrist": str(out / "train" / "wrist"), "reach": str(out / "eval" / "reach" / "results.md"),
                       "angled_reach": str(out / "eval" / "angled_reach" / "results.md") if angled else None},
     }
-    from duetwm.plan.mpc import write_json
+    from duetwm.core import write_json
 
     write_json(out / "summary.json", summary)
     if as_json:
