@@ -6,9 +6,8 @@ import pytest
 
 from duetwm.cli import main
 
-pytestmark = pytest.mark.slow
 
-
+@pytest.mark.slow
 def test_duet_eval_baselines_on_real_sim(tmp_path, capsys):
     out = tmp_path / "res"
     args = ["eval", "--planner", "zero", "--planner", "oracle", "--suite", "reach", "--tasks", "reach_apple",

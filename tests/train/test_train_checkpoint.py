@@ -1,8 +1,6 @@
-"""Checkpoints: atomic writes (a crash mid-save keeps the previous one), keep-last-k, RNG round trip."""
+"""Checkpoints: atomic writes (a crash mid-save keeps the previous one), keep-last-k."""
 
-import random
 
-import numpy as np
 import pytest
 import torch
 
@@ -10,8 +8,8 @@ from duetwm.config import load_config
 from duetwm.errors import CheckpointError
 from duetwm.models import build_world_model
 from duetwm.train import checkpoint as ckpt_mod
-from duetwm.train.checkpoint import (capture_rng, latest_checkpoint, list_checkpoints, load_world_model, read_checkpoint,
-                                     restore_rng, save_checkpoint, trainable_state_dict)
+from duetwm.train.checkpoint import (latest_checkpoint, list_checkpoints, load_world_model, read_checkpoint,
+                                     save_checkpoint, trainable_state_dict)
 
 CFG = {"model": {"variant": "duet", "depth": 1, "width": 16, "heads": 2, "xattn_depth": 1, "xattn_heads": 2,
                  "max_frames": 8}}
@@ -77,12 +75,3 @@ def test_corrupt_weights_are_reported(tmp_path):
         read_checkpoint(tmp_path / "empty_run")
     with pytest.raises(CheckpointError, match="no such run directory"):
         read_checkpoint(tmp_path / "missing")
-
-
-def test_rng_round_trip():
-    random.seed(1), np.random.seed(2), torch.manual_seed(3)
-    state = capture_rng()
-    a = (random.random(), np.random.rand(), torch.rand(1).item())
-    random.seed(9), np.random.seed(9), torch.manual_seed(9)
-    restore_rng(state)
-    assert (random.random(), np.random.rand(), torch.rand(1).item()) == a

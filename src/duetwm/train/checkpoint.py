@@ -5,7 +5,7 @@ Layout of a run directory::
     RUN_DIR/config.yaml, metrics.jsonl, summary.json, tb/        (logs, written by rank 0)
     RUN_DIR/checkpoints/step_00005000/
         model.safetensors   trainable world-model weights (the frozen encoder is not stored)
-        state.pt            optimiser, LR scheduler, RNG states of every rank, data-sampler state, counters
+        state.pt            optimiser, LR scheduler, data-sampler state, counters
         config.yaml         the full experiment config: the checkpoint rebuilds its model on its own
         meta.json           step, encoder fingerprint / dim / patch grid; written last
 
@@ -18,13 +18,11 @@ from __future__ import annotations
 
 import json
 import os
-import random
 import re
 import shutil
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 import yaml
 
@@ -50,30 +48,6 @@ def write_json_atomic(path: Path, obj: Any) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n")
     os.replace(tmp, path)
-
-
-# ---------------------------------------------------------------------------------------------- RNG
-def capture_rng() -> dict:
-    """Python, numpy (global) and torch (CPU and every CUDA device) generator states."""
-    name, keys, pos, has_gauss, gauss = np.random.get_state()
-    state = {
-        "python": random.getstate(),
-        "numpy": (name, torch.from_numpy(keys.astype(np.int64)), int(pos), int(has_gauss), float(gauss)),
-        "torch": torch.get_rng_state(),
-    }
-    if torch.cuda.is_available():
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
-
-
-def restore_rng(state: dict) -> None:
-    """Inverse of :func:`capture_rng`."""
-    random.setstate(state["python"])
-    name, keys, pos, has_gauss, gauss = state["numpy"]
-    np.random.set_state((name, keys.numpy().astype(np.uint32), pos, has_gauss, gauss))
-    torch.set_rng_state(state["torch"])
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
 
 
 # -------------------------------------------------------------------------------------- save / find

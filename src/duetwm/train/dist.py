@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from typing import Any
 
 import torch
 import torch.distributed as tdist
@@ -102,12 +101,3 @@ def all_reduce_sum(t: torch.Tensor, env: DistEnv) -> torch.Tensor:
         else:
             tdist.all_reduce(t, op=tdist.ReduceOp.SUM)
     return t
-
-
-def all_gather_objects(obj: Any, env: DistEnv) -> list[Any]:
-    """Every rank's ``obj`` in rank order (``[obj]`` for one process)."""
-    if not env.distributed:
-        return [obj]
-    out: list[Any] = [None] * env.world_size
-    tdist.all_gather_object(out, obj)
-    return out

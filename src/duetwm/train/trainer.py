@@ -31,8 +31,8 @@ from tqdm.auto import tqdm
 from duetwm.errors import CheckpointError, ConfigError, DuetError
 from duetwm.train import dist
 from duetwm.train.batches import CachedClips, EpochItems, build_clip_datasets, clip_features, collate_clips, val_indices
-from duetwm.train.checkpoint import (capture_rng, latest_checkpoint, load_model_weights, read_checkpoint,
-                                     restore_rng, save_checkpoint, trainable_state_dict, write_json_atomic)
+from duetwm.train.checkpoint import (latest_checkpoint, load_model_weights, read_checkpoint, save_checkpoint,
+                                     trainable_state_dict, write_json_atomic)
 from duetwm.train.sampler import StepBatchSampler
 from duetwm.train.schedule import Schedule
 
@@ -212,7 +212,8 @@ def train(cfg, out_dir: str | Path, *, sources=None, cache_dir: str | Path | Non
             from it instead of being encoded on the fly (the encoder is only built to check it).
         max_steps: stop after this many optimiser steps (in total, counting resumed ones); the LR
             schedule still follows ``cfg.train.steps``.
-        resume: continue from the newest checkpoint in ``out_dir`` (exactly: same data, RNG, optimiser).
+        resume: continue from the newest checkpoint in ``out_dir`` (exactly: same data, optimiser, schedule;
+            the loop draws from no global random generator, so there is no RNG state to restore).
         device: ``None``/``auto`` (CUDA if available), ``cpu``, ``cuda``, ``cuda:1``...
         progress: show a tqdm progress bar on rank 0.
     """
@@ -315,8 +316,6 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
             optimizer.load_state_dict(state["optimizer"])
             scheduler.load_state_dict(state["scheduler"])
             sampler.check_state(state["sampler"])
-            rngs = state["rng"]
-            restore_rng(rngs[env.rank] if len(rngs) == world else rngs[0])
             start_step, flops_done = int(state["step"]), float(state["flops_done"])
             nonfinite_total, resumed_from = int(state["nonfinite_total"]), str(ckpt)
     sampler.start_step = start_step
@@ -344,11 +343,10 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
         tqdm.write(f"duet train: {describe}")
 
     def save(step: int) -> Path | None:
-        rngs = dist.all_gather_objects(capture_rng(), env)  # collective: every rank calls it
         path = None
         if env.is_main:
             state = {"step": step, "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
-                     "rng": rngs, "sampler": sampler.state_dict(step), "flops_done": flops_done,
+                     "sampler": sampler.state_dict(step), "flops_done": flops_done,
                      "nonfinite_total": nonfinite_total}
             path = save_checkpoint(run_dir, step, model_state=trainable_state_dict(model), state=state,
                                    config_yaml=cfg.to_yaml(), meta={**enc_info, "world_size": world},
