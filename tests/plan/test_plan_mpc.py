@@ -5,9 +5,11 @@ from types import SimpleNamespace
 
 import av
 import numpy as np
+import torch
 
 from duetwm import geometry
 from duetwm.plan.analytic import AnalyticWorldModel
+from duetwm.plan.cem import shift_plan
 from duetwm.plan.config import PlanConfig
 from duetwm.plan.mpc import Policy, PlannerPolicy, RandomPolicy, run_episode
 
@@ -74,9 +76,22 @@ def test_planner_policy_executes_m_actions_and_warm_starts(tmp_path):
     pol = PlannerPolicy(AnalyticWorldModel(), cfg, seed=0)
     env = TwoStageEnv()
     pol.set_goal(env.reset(0) and env.goal_observation())
+    seen, plan = [], pol.planner.plan
+
+    def recording_plan(*args, init_mean=None, **kw):
+        seen.append(init_mean)
+        return plan(*args, init_mean=init_mean, **kw)
+
+    pol.planner.plan = recording_plan
     acts, info = pol.act(env._obs(env.s))
     assert acts.shape == (2, 7) and {"cost", "view_costs", "plan_seconds"} <= set(info)
     assert pol.prev_plan.shape == (3, 7)
+    np.testing.assert_array_equal(acts, pol.prev_plan[:2].numpy())  # the first m actions of the plan
+    first = pol.prev_plan.clone()
+    pol.act(env._obs(env.s))
+    # warm start: the second plan starts from the first one shifted by the 2 executed actions
+    assert seen[0] is None and torch.equal(seen[1], shift_plan(first, 2))
+    assert torch.equal(seen[1][0], first[2]) and not seen[1][1:].any()
     video = tmp_path / "ep.mp4"
     rec = run_episode(env, PlannerPolicy(AnalyticWorldModel(), cfg, seed=0), seed=0, max_steps=4, video=video)
     assert rec["steps"] == 4

@@ -52,20 +52,24 @@ def test_cached_rollout_matches_naive_and_plans_agree(kind):
 
 def test_same_seed_same_noise_for_every_model():
     """Two different models planned with the same seed draw identical samples (seeded per run, not per model)."""
-    seen = []
 
     class Recorder:
         def __init__(self, m):
             self.m, self.views, self.cost_normalization = m, m.views, m.cost_normalization
+            self.batches = []
 
         def rollout(self, z0, s0, a):
-            seen.append(a.clone())
+            self.batches.append(a.clone())
             return self.m.rollout(z0, s0, a)
 
-    cfg = PlanConfig(samples=16, topk=4, iterations=1, horizon=1)
+    cfg = PlanConfig(samples=16, topk=4, iterations=2, horizon=2)
+    sampled = []
     for seed in (0, 1):
-        m = _duet(seed=seed)
+        m = Recorder(_duet(seed=seed))
         z = {v: torch.randn(6, 16) for v in m.views}
-        CEMPlanner(cfg).plan(Recorder(m), z, torch.zeros(7), z, torch.Generator().manual_seed(3))
-    # calls per plan: zero baseline, samples, final plan -> compare the sample batches
-    assert torch.equal(seen[1], seen[4])
+        CEMPlanner(cfg).plan(m, z, torch.zeros(7), z, torch.Generator().manual_seed(3))
+        # the sample batches, whatever other rollouts (baseline, final plan) the planner makes around them
+        sampled.append([a for a in m.batches if a.shape[0] == cfg.samples])
+    assert len(sampled[0]) == len(sampled[1]) == cfg.iterations
+    assert torch.equal(sampled[0][0], sampled[1][0])  # the first iteration's noise is the seed's alone
+    assert not torch.equal(sampled[0][0], sampled[0][1])  # and each iteration draws fresh noise

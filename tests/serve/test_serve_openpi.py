@@ -11,9 +11,10 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
+import yaml
 import websockets.sync.client as ws_client
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
-from serve_helpers import IMAGE, analytic_policy, droid_request, home_state, write_goal_dir, write_tiny_checkpoint
+from serve_helpers import IMAGE, SIM_SAFETY, analytic_policy, droid_request, home_state, write_goal_dir, write_tiny_checkpoint
 from websockets.exceptions import ConnectionClosed
 
 from duetwm.serve import codec
@@ -47,9 +48,13 @@ def test_openpi_client_against_duet_serve(tmp_path):
     run = write_tiny_checkpoint(tmp_path / "run")
     goal = write_goal_dir(tmp_path / "goal")
     log = tmp_path / "decisions.jsonl"
+    serve_yaml = tmp_path / "serve.yaml"  # the Panda home pose sits 5 cm above the base: a table below it
+    serve_yaml.write_text(yaml.safe_dump({"safety": {k: list(v) if isinstance(v, tuple) else v
+                                                     for k, v in SIM_SAFETY.items()}}))
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "DUET_API_KEY": "k3y"}
     cmd = [sys.executable, "-m", "duetwm.cli", "serve", "--checkpoint", str(run), "--goal", str(goal),
-           "--port", "0", "--samples", "16", "--iterations", "1", "--log", str(log)]
+           "--port", "0", "--samples", "16", "--iterations", "1", "--log", str(log),
+           "--config", str(serve_yaml)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=tmp_path)
     try:
         port, deadline, lines = None, time.time() + 120, []
@@ -71,10 +76,11 @@ def test_openpi_client_against_duet_serve(tmp_path):
         assert meta["n_external_cameras"] == 1 and meta["action_space"] == "joint_position"
         assert meta["has_goal"] is True and meta["safety_filter"] is True
         out = client.infer(droid_request(HOME_Q, size=96))
-        assert out["actions"].shape == (4, 8) and out["status"] in ("ok", "hold")
-        assert np.all(np.isfinite(out["actions"]))
-        if out["status"] == "ok":  # joint targets of an accepted plan start near the current joints
-            assert np.abs(out["actions"][0, :7] - HOME_Q).max() < 0.15
+        assert out["status"] == "ok", out
+        assert out["actions"].shape == (4, 8) and np.all(np.isfinite(out["actions"]))
+        # joint targets of the accepted plan start near the current joints and move the arm
+        assert 0 < np.abs(out["actions"][0, :7] - HOME_Q).max() < 0.15
+        assert 0.0 <= out["actions"][:, 7].min() and out["actions"][:, 7].max() <= 1.0  # gripper in [0, 1]
         client.reset()  # the openpi client's reset is local; the server's reset is an endpoint:
         rng = np.random.default_rng(5)
         reply = client.infer({"endpoint": "reset",

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import torch
 from serve_helpers import IMAGE, analytic_policy, home_state, write_tiny_checkpoint
 
 from duetwm import geometry as G
@@ -78,22 +79,53 @@ def test_requests_the_session_cannot_serve():
     assert session.infer(Observation({}, HOME_Q.copy(), 0.0, None)).status == "ok"
 
 
+class SpyPlanner:
+    """A real CEM planner that records the warm starts it is handed."""
+
+    def __init__(self, cfg):
+        from duetwm.plan.cem import CEMPlanner
+
+        self.planner, self.init_means = CEMPlanner(cfg), []
+
+    def plan(self, *args, init_mean=None, **kw):
+        self.init_means.append(None if init_mean is None else init_mean.clone())
+        return self.planner.plan(*args, init_mean=init_mean, **kw)
+
+
 def test_warm_start_and_seeded_sessions_are_reproducible():
     plan = PlanConfig(samples=32, topk=4, iterations=2, temperature=0.1, horizon=3, execute=1, warm_start=True,
                       max_action=(0.06, 0.06, 0.06, 0.3, 0.3, 0.3, 1.0))
     from duetwm.plan.analytic import AnalyticWorldModel
+    from duetwm.plan.cem import shift_plan
 
     cfg = ServeConfig(safety=SafetyConfig(workspace_min=(0.2, -0.5, -0.15), table_height=-0.15))
     runs = []
     for _ in range(2):
-        policy = Policy(AnalyticWorldModel(), plan, cfg, goal=Goal({}, _goal()))
+        spies = []
+        policy = Policy(AnalyticWorldModel(), plan, cfg, goal=Goal({}, _goal()),
+                        make_planner=lambda: spies.append(SpyPlanner(plan)) or spies[-1])
         session = policy.new_session()
-        q, out = HOME_Q.copy(), []
+        (spy,) = spies
+        q, out, plans, first_calls = HOME_Q.copy(), [], [], []
         for _ in range(3):
+            first_calls.append(len(spy.init_means))
             step = session.infer(Observation({}, q, 0.0, None))
+            assert step.status == "ok"
+            plans.append(session.prev_plan.clone())
             q = step.actions[-1, :7]
             out.append(step.actions)
         runs.append(np.stack(out))
+        # the first plan of each step starts from the accepted plan of the step before, shifted by the
+        # executed action; a replan after a rejection starts cold
+        assert spy.init_means[0] is None
+        for k in (1, 2):
+            assert torch.equal(spy.init_means[first_calls[k]], shift_plan(plans[k - 1], policy.execute))
+        replans = [m for i, m in enumerate(spy.init_means) if i not in first_calls]
+        assert all(m is None for m in replans)
+        session.reset()  # a new episode starts cold
+        n = len(spy.init_means)
+        session.infer(Observation({}, HOME_Q.copy(), 0.0, None))
+        assert spy.init_means[n] is None
     np.testing.assert_array_equal(runs[0], runs[1])
 
 
