@@ -20,16 +20,16 @@ def _inputs(seed=1, p_side=6, p_wrist=6):
 
 
 def _zero_(linear):
-    with torch.no_grad():
-        linear.weight.zero_()
-        linear.bias.zero_()
+    linear.weight.zero_()
+    linear.bias.zero_()
 
 
 @torch.no_grad()
-def test_blocks_with_zeroed_output_layers_are_the_identity_for_each_view():
+@pytest.mark.parametrize("depth", [1, 2])  # an odd depth: a view swap would not undo itself
+def test_blocks_with_zeroed_output_layers_are_the_identity_for_each_view(depth):
     """Each block adds to its own view's stream: with every ``attn.proj`` and ``mlp.fc2`` zeroed the
     conditioned latents are the inputs, exactly, view by view (not the other view's latents)."""
-    xv = _crossview(depth=2)
+    xv = _crossview(depth=depth)
     for stack in xv.stacks.values():
         for block in stack:
             _zero_(block.attn.proj)
@@ -52,8 +52,7 @@ def test_the_other_view_reaches_a_view_only_through_its_own_stacks_keys_and_valu
     assert out["side"].shape == (3, 4, D) and out["wrist"].shape == (3, 7, D)  # queries set the length
     moved = {"side": z["side"], "wrist": z["wrist"] + 1.0 + torch.randn_like(z["wrist"])}
     assert not torch.allclose(xv(moved)["side"], out["side"], atol=1e-4)
-    with torch.no_grad():
-        xv.stacks["side"][0].attn.kv.weight.zero_()  # side's keys and values: constants, whatever wrist says
+    xv.stacks["side"][0].attn.kv.weight.zero_()  # side's keys and values: constants, whatever wrist says
     assert torch.allclose(xv(moved)["side"], xv(z)["side"], atol=1e-6)
     # ... while the wrist stack still reads the (unchanged) side latents and its own residual moves
     assert not torch.allclose(xv(moved)["wrist"], xv(z)["wrist"], atol=1e-4)
