@@ -15,8 +15,8 @@ the mutations it runs all named tests once on the unmodified sources (``--no-bas
 a test that already fails cannot catch anything.
 
 Every snippet must occur exactly once in the current source; the script stops with a message naming
-the mutation otherwise (the code changed: update the entry). Not part of CI: each mutation runs its tests in a fresh interpreter (about
-half an hour for the whole list on two CPU cores).
+the mutation otherwise (the code changed: update the entry). Not part of CI: each mutation runs its
+tests in a fresh interpreter (about half an hour for the whole list on two CPU cores).
 
     python scripts/mutate.py             # every mutation
     python scripts/mutate.py -k warm     # those whose name contains "warm"
