@@ -4,10 +4,10 @@ import math
 
 import pytest
 import torch
+from wm_tiny_helpers import tiny_clip, tiny_model
 
 from duetwm.errors import ConfigError
 from duetwm.models.config import ModelConfig
-from wm_tiny_helpers import tiny_clip, tiny_model
 
 SCALE = (0.06, 0.06, 0.06, 0.3, 0.3, 0.3, 1.0)
 

@@ -83,7 +83,7 @@ def goal_free_episode(seed: int, steps: int, image_size: int, env_cache: dict | 
     side, wrist, states = [obs["side"]], [obs["wrist"]], [obs["state"]]
     target, left = random_target(rng), int(rng.integers(6, 16))
     speed, turn = rng.uniform(0.02, 0.06), rng.uniform(0.1, 0.3)
-    for n in range(steps - 1):
+    for _ in range(steps - 1):
         s = obs["state"]
         if rng.random() < RANDOM_ACTION_P:
             a = rng.uniform(-ACTION_LIMITS, ACTION_LIMITS)

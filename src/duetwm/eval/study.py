@@ -258,7 +258,7 @@ def study_markdown(study: dict) -> str:
                       "wrist/action_over_world")]
             lines.append(f"| {name} | " + " | ".join(cells) + " |")
         lines.append("")
-    for suite, s in study["suites"].items():
+    for s in study["suites"].values():
         lines += [s["table"].split("\n### ")[0].rstrip(), ""]
         if s.get("paired"):
             ref = study["reference"]
@@ -321,9 +321,9 @@ def run_study(preset: str | StudyPreset, out: str | Path, *, seed: int = 0, work
               shard: tuple[int, int] = (0, 1), smoke: bool = False, force: bool = False,
               as_json: bool = False) -> dict:
     """Run (or resume) a study; writes ``OUT/study.{json,md}`` and returns the study record."""
+    from duetwm.core import write_json, write_text
     from duetwm.eval.goal_free import collect_goal_free
     from duetwm.eval.runner import suite_tasks
-    from duetwm.core import write_json, write_text
     from duetwm.train.cache import encode_dataset
 
     if isinstance(preset, str):

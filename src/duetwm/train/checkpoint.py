@@ -5,7 +5,7 @@ Layout of a run directory::
     RUN_DIR/config.yaml, metrics.jsonl, summary.json, tb/        (logs, written by rank 0)
     RUN_DIR/checkpoints/step_00005000/
         model.safetensors   trainable world-model weights (the frozen encoder is not stored)
-        state.pt            optimiser, LR scheduler, RNG states of every rank, data-sampler state, counters
+        state.pt            optimiser, LR scheduler, data-sampler state, counters
         config.yaml         the full experiment config: the checkpoint rebuilds its model on its own
         meta.json           step, encoder fingerprint / dim / patch grid; written last
 
@@ -17,13 +17,11 @@ Only directories named ``step_*`` that contain ``meta.json`` count as checkpoint
 from __future__ import annotations
 
 import json
-import random
 import re
 import shutil
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 import yaml
 
@@ -39,28 +37,6 @@ def _torch_save(obj: Any, path: Path) -> None:
     torch.save(obj, path)
 
 
-# ---------------------------------------------------------------------------------------------- RNG
-def capture_rng() -> dict:
-    """Python, numpy (global) and torch (CPU and every CUDA device) generator states."""
-    name, keys, pos, has_gauss, gauss = np.random.get_state()
-    state = {
-        "python": random.getstate(),
-        "numpy": (name, torch.from_numpy(keys.astype(np.int64)), int(pos), int(has_gauss), float(gauss)),
-        "torch": torch.get_rng_state(),
-    }
-    if torch.cuda.is_available():
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
-
-
-def restore_rng(state: dict) -> None:
-    """Inverse of :func:`capture_rng`."""
-    random.setstate(state["python"])
-    name, keys, pos, has_gauss, gauss = state["numpy"]
-    np.random.set_state((name, keys.numpy().astype(np.uint32), pos, has_gauss, gauss))
-    torch.set_rng_state(state["torch"])
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
 
 
 # -------------------------------------------------------------------------------------- save / find
@@ -162,9 +138,9 @@ def load_model_weights(model: torch.nn.Module, weights: dict[str, torch.Tensor],
 
 
 def resume(run_dir: str | Path, *, model: torch.nn.Module, optimizer, scheduler, sampler, model_cfg,
-           encoder_fingerprint: str, rank: int = 0, world_size: int = 1) -> dict:
-    """Continue from the newest checkpoint of ``run_dir``: restore the weights, optimiser, LR scheduler,
-    data sampler and this rank's RNG states in place.
+           encoder_fingerprint: str) -> dict:
+    """Continue from the newest checkpoint of ``run_dir``: restore the weights, optimiser, LR scheduler and
+    data sampler in place (the loop draws from no global generator, so there is no RNG state to restore).
 
     Refuses (:class:`CheckpointError`) a checkpoint trained on another encoder or model config. Returns
     the loop counters ``{"step", "flops_done", "nonfinite_total", "resumed_from"}`` (a fresh start:
@@ -186,8 +162,6 @@ def resume(run_dir: str | Path, *, model: torch.nn.Module, optimizer, scheduler,
     optimizer.load_state_dict(state["optimizer"])
     scheduler.load_state_dict(state["scheduler"])
     sampler.check_state(state["sampler"])
-    rngs = state["rng"]
-    restore_rng(rngs[rank] if len(rngs) == world_size else rngs[0])
     return {"step": int(state["step"]), "flops_done": float(state["flops_done"]),
             "nonfinite_total": int(state["nonfinite_total"]), "resumed_from": str(ckpt)}
 

@@ -32,7 +32,7 @@ from duetwm.core import write_json, write_text
 from duetwm.errors import ConfigError, DuetError
 from duetwm.train import dist
 from duetwm.train.batches import CachedClips, EpochItems, build_clip_datasets, clip_features, collate_clips, val_indices
-from duetwm.train.checkpoint import capture_rng, latest_checkpoint, save_checkpoint, trainable_state_dict
+from duetwm.train.checkpoint import latest_checkpoint, save_checkpoint, trainable_state_dict
 from duetwm.train.checkpoint import resume as resume_checkpoint
 from duetwm.train.sampler import StepBatchSampler
 from duetwm.train.schedule import Schedule
@@ -208,7 +208,8 @@ def train(cfg, out_dir: str | Path, *, sources=None, cache_dir: str | Path | Non
             from it instead of being encoded on the fly (the encoder is only built to check it).
         max_steps: stop after this many optimiser steps (in total, counting resumed ones); the LR
             schedule still follows ``cfg.train.steps``.
-        resume: continue from the newest checkpoint in ``out_dir`` (exactly: same data, RNG, optimiser).
+        resume: continue from the newest checkpoint in ``out_dir`` (exactly: same data, optimiser, schedule;
+            the loop draws from no global random generator, so there is no RNG state to restore).
         device: ``None``/``auto`` (CUDA if available), ``cpu``, ``cuda``, ``cuda:1``...
         progress: show a tqdm progress bar on rank 0.
     """
@@ -343,8 +344,7 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
     counters = {"step": 0, "flops_done": 0.0, "nonfinite_total": 0, "resumed_from": None}
     if resume:
         counters = resume_checkpoint(run_dir, model=model, optimizer=optimizer, scheduler=scheduler, sampler=sampler,
-                                     model_cfg=cfg.model, encoder_fingerprint=enc_info["encoder_fingerprint"],
-                                     rank=env.rank, world_size=world)
+                                     model_cfg=cfg.model, encoder_fingerprint=enc_info["encoder_fingerprint"])
     start_step, flops_done = counters["step"], counters["flops_done"]
     sampler.start_step = start_step
 
@@ -371,11 +371,10 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
     stats = LossWindow(term_keys, counters["nonfinite_total"])
 
     def save(step: int) -> Path | None:
-        rngs = dist.all_gather_objects(capture_rng(), env)  # collective: every rank calls it
         path = None
         if env.is_main:
             state = {"step": step, "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
-                     "rng": rngs, "sampler": sampler.state_dict(step), "flops_done": flops_done,
+                     "sampler": sampler.state_dict(step), "flops_done": flops_done,
                      "nonfinite_total": stats.nonfinite_total}
             path = save_checkpoint(run_dir, step, model_state=trainable_state_dict(model), state=state,
                                    config_yaml=cfg.to_yaml(), meta={**enc_info, "world_size": world},
