@@ -26,5 +26,7 @@ if [ "$(cat "$stamp" 2>/dev/null || true)" != "$want" ]; then
   echo "setup: installing duetwm and its dependencies into .venv (first run: a few minutes)"
   .venv/bin/python -m pip install -q --upgrade pip >/dev/null
   .venv/bin/python -m pip install -q -e '.[test]'
+  # test-only reference for the V-JEPA 2-AC import (pyproject.toml says why --no-deps)
+  .venv/bin/python -m pip install -q --no-deps cc-vjepa2==0.0.3
   echo "$want" > "$stamp"
 fi

@@ -31,7 +31,10 @@ class ModelConfig:
         xattn_heads: heads of the cross-view attention; its width is the encoder width, which must
             be divisible by it (checked when the model is built, where the encoder width is known).
         xattn_mlp_ratio: MLP hidden width / encoder width of the cross-view blocks.
-        rope_theta: RoPE base frequency.
+        rope: rotary-position layout of the predictor heads: ``duet`` (pairs ``(i, i + hd/2)``, ours) or
+            ``vjepa2`` (the official V-JEPA 2-AC layout, bit for bit, its frequency quirk included;
+            needed to load or fine-tune its pretrained predictor, see ``duetwm.models.vjepa2_ac``).
+        rope_theta: RoPE base frequency (V-JEPA 2-AC: 10000).
         max_frames: longest clip (frames) the predictor accepts (bounds rollouts: context + horizon).
         ar_steps: K, the autoregressive rollout length of the loss (paper 2).
         normalize_targets: layer-normalise encoder features (no affine; inputs and targets) as
@@ -60,6 +63,7 @@ class ModelConfig:
     xattn_depth: int = 2
     xattn_heads: int = 16
     xattn_mlp_ratio: float = 4.0
+    rope: Literal["duet", "vjepa2"] = "duet"
     rope_theta: float = 10000.0
     max_frames: int = 64
     ar_steps: int = 2
@@ -95,6 +99,7 @@ class ModelConfig:
                   "duet needs at least one cross-view block (use variant 'noxattn' for none)")
         check(self.xattn_heads >= 1, "model.xattn_heads", self.xattn_heads, "must be >= 1")
         check(self.xattn_mlp_ratio > 0, "model.xattn_mlp_ratio", self.xattn_mlp_ratio, "must be > 0")
+        check(self.rope in ("duet", "vjepa2"), "model.rope", self.rope, "must be 'duet' or 'vjepa2'")
         check(self.rope_theta > 0, "model.rope_theta", self.rope_theta, "must be > 0")
         check(self.ar_steps >= 1, "model.ar_steps", self.ar_steps, "must be >= 1")
         check(self.max_frames >= 2, "model.max_frames", self.max_frames, "must be >= 2")

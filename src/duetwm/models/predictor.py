@@ -7,6 +7,11 @@ linear map from the encoder width. Pre-norm transformer blocks attend block-caus
 (time, row, column) and the time part only on the two conditioning tokens. A final norm and a linear
 map back to the encoder width give the predicted next-frame patch latents.
 
+Two RoPE layouts (``ModelConfig.rope``): ``duet`` rotates pairs ``(i, i + hd/2)``; ``vjepa2`` is the official
+V-JEPA 2-AC layout (contiguous time / row / column chunks of the head dim, adjacent pairs ``(2i, 2i+1)``,
+per-chunk frequencies laid out ``repeat(..., 2)`` so the two members of a pair turn by different angles,
+columns scaled by ``rows / cols``), which its pretrained weights need.
+
 Because attention is block-causal, the keys/values of earlier frames never change when a frame is
 appended. :class:`KVCache` keeps them, so an autoregressive rollout processes only the new frame at
 each step (``forward(..., cache=...)``); ``forward`` without a cache recomputes the whole sequence
@@ -57,10 +62,45 @@ def rope_angles(head_dim: int, patch_grid: tuple[int, int], theta: float) -> tup
     return spatial.float(), time.float()
 
 
+def rope_angles_vjepa2(head_dim: int, patch_grid: tuple[int, int], theta: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-dimension rotation angles of the official V-JEPA 2-AC layout, as ``spatial, time [N, head_dim]``.
+
+    The head dimension holds a time, a row and a column chunk of ``d = 2 * ((head_dim // 3) // 2)`` dims each,
+    then unrotated dims. In a chunk, dim ``k`` turns by ``pos * f[k mod d/2]`` with ``f[j] = 1 / theta^(j / (d/2))``
+    (the official ``repeat(..., 2)`` layout: dims ``2i`` and ``2i+1`` of a pair get different frequencies).
+    Row positions are scaled by ``rows / rows`` and column positions by ``rows / cols`` (its ``grid_size / H``,
+    ``grid_size / W`` with ``grid_size`` the row count); conditioning tokens get the time chunk only.
+    """
+    h, w = patch_grid
+    d = 2 * ((head_dim // 3) // 2)
+    freqs = 1.0 / theta ** (torch.arange(d // 2, dtype=torch.float64) / (d // 2))  # [d/2]
+    per_dim = freqs.repeat(2)  # [d]: f0..f_{d/2-1}, f0..f_{d/2-1}
+    rows = torch.arange(h, dtype=torch.float64).repeat_interleave(w)  # [P] row-major (scale h / h = 1)
+    cols = torch.arange(w, dtype=torch.float64).repeat(h) * (h / w)  # [P]
+    n_tok = h * w + 2
+    spatial = torch.zeros(n_tok, head_dim, dtype=torch.float64)
+    spatial[2:, d:2 * d] = rows[:, None] * per_dim
+    spatial[2:, 2 * d:3 * d] = cols[:, None] * per_dim
+    time = torch.zeros(n_tok, head_dim, dtype=torch.float64)
+    time[:, :d] = per_dim  # every token, conditioning ones included
+    return spatial.float(), time.float()
+
+
 def apply_rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
     """Rotate ``x [B, H, L, hd]`` by angles given as ``cos, sin [L, hd/2]`` (pairs = (i, i + hd/2))."""
     x1, x2 = x.chunk(2, dim=-1)  # [B, H, L, hd/2] each
     return torch.cat([x1 * cos - x2 * sin, x1 * sin + x2 * cos], dim=-1)
+
+
+def apply_rope_adjacent(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    """The official layout: ``x * cos + rot(x) * sin`` with ``cos, sin [L, hd]`` per dim and
+    ``rot(x)[2i], rot(x)[2i+1] = -x[2i+1], x[2i]`` (adjacent pairs)."""
+    x1, x2 = x.unflatten(-1, (-1, 2)).unbind(-1)  # [B, H, L, hd/2] each
+    rot = torch.stack((-x2, x1), dim=-1).flatten(-2)  # [B, H, L, hd]
+    return x * cos + rot * sin
+
+
+ROPE_LAYOUTS = {"duet": (rope_angles, apply_rope), "vjepa2": (rope_angles_vjepa2, apply_rope_adjacent)}
 
 
 # ------------------------------------------------------------------------------------- KV cache
@@ -86,16 +126,17 @@ class KVCache:
 class Attention(nn.Module):
     """Multi-head self-attention with qkv bias, RoPE, an explicit mask and an optional KV cache."""
 
-    def __init__(self, width: int, heads: int):
+    def __init__(self, width: int, heads: int, rope: str = "duet"):
         super().__init__()
         self.heads = heads
+        self.rotate = ROPE_LAYOUTS[rope][1]
         self.qkv = nn.Linear(width, 3 * width, bias=True)
         self.proj = nn.Linear(width, width)
 
     def forward(self, x, cos, sin, mask=None, past_kv=None):
         B, L, C = x.shape  # [B, L, C], L = new tokens
         q, k, v = self.qkv(x).view(B, L, 3, self.heads, C // self.heads).permute(2, 0, 3, 1, 4)  # [B, H, L, hd]
-        q, k = apply_rope(q, cos, sin), apply_rope(k, cos, sin)
+        q, k = self.rotate(q, cos, sin), self.rotate(k, cos, sin)
         if past_kv is not None:
             k = torch.cat([past_kv[0], k], dim=2)  # [B, H, L_past + L, hd]
             v = torch.cat([past_kv[1], v], dim=2)
@@ -119,10 +160,10 @@ class MLP(nn.Module):
 class Block(nn.Module):
     """Pre-norm transformer block: ``x + attn(norm(x))``, then ``x + mlp(norm(x))``."""
 
-    def __init__(self, width: int, heads: int, mlp_ratio: float):
+    def __init__(self, width: int, heads: int, mlp_ratio: float, rope: str = "duet"):
         super().__init__()
         self.norm1 = nn.LayerNorm(width, eps=LN_EPS)
-        self.attn = Attention(width, heads)
+        self.attn = Attention(width, heads, rope)
         self.norm2 = nn.LayerNorm(width, eps=LN_EPS)
         self.mlp = MLP(width, int(width * mlp_ratio))
 
@@ -170,13 +211,14 @@ class ActionConditionedPredictor(nn.Module):
         self.action_embed = nn.Linear(cfg.action_dim, cfg.width)
         self.state_embed = nn.Linear(cfg.state_inputs, cfg.width)
         self.patch_embed = nn.Linear(enc_dim, cfg.width)
-        self.blocks = nn.ModuleList(Block(cfg.width, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.depth))
+        self.blocks = nn.ModuleList(Block(cfg.width, cfg.heads, cfg.mlp_ratio, cfg.rope) for _ in range(cfg.depth))
         self.norm = nn.LayerNorm(cfg.width, eps=LN_EPS)
         self.out = nn.Linear(cfg.width, enc_dim)
         self.normalize_output = cfg.normalize_predictions and cfg.normalize_targets
-        spatial, time = rope_angles(cfg.width // cfg.heads, self.patch_grid, cfg.rope_theta)
-        self.register_buffer("rope_spatial", spatial, persistent=False)  # [N, hd/2]
-        self.register_buffer("rope_time", time, persistent=False)  # [N, hd/2]
+        self.rope = cfg.rope
+        spatial, time = ROPE_LAYOUTS[cfg.rope][0](cfg.width // cfg.heads, self.patch_grid, cfg.rope_theta)
+        self.register_buffer("rope_spatial", spatial, persistent=False)  # [N, hd/2] (duet) or [N, hd] (vjepa2)
+        self.register_buffer("rope_time", time, persistent=False)  # same shape
         self._init_weights()
 
     def _init_weights(self):
@@ -190,10 +232,10 @@ class ActionConditionedPredictor(nn.Module):
         return torch.cat([states[..., :3], rpy.sin(), rpy.cos(), states[..., 6:]], dim=-1)
 
     def _rope(self, first_frame: int, frames: int, dtype: torch.dtype):
-        """``cos, sin [frames * N, hd/2]`` for frames ``first_frame .. first_frame + frames - 1``."""
+        """``cos, sin [frames * N, hd/2 or hd]`` for frames ``first_frame .. first_frame + frames - 1``."""
         t = torch.arange(first_frame, first_frame + frames, device=self.rope_time.device, dtype=torch.float32)
         # angles in fp32 even if the module was cast to bf16 (positions up to max_frames need the precision)
-        ang = self.rope_spatial.float()[None] + t[:, None, None] * self.rope_time.float()[None]  # [F, N, hd/2]
+        ang = self.rope_spatial.float()[None] + t[:, None, None] * self.rope_time.float()[None]  # [F, N, hd/2|hd]
         ang = ang.reshape(frames * self.tokens_per_frame, -1)
         return ang.cos().to(dtype), ang.sin().to(dtype)
 
