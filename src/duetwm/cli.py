@@ -20,6 +20,7 @@ COMMAND_MODULES = (
     "duetwm.data.cli",  # duet data index|inspect|clip
     "duetwm.sim.cli",  # duet collect
     "duetwm.train.cli",  # duet encode, duet train
+    "duetwm.train.import_vjepa2",  # duet import vjepa2-ac
     "duetwm.eval.cli",  # duet eval, duet demo
     "duetwm.analysis.cli",  # duet analyze latents|patches
     "duetwm.serve.cli",  # duet serve
