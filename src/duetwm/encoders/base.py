@@ -116,11 +116,33 @@ class FrozenEncoder(nn.Module):
         return super().train(False)
 
     def fingerprint(self) -> str:
-        """A stable hash over everything that changes the features: kind, weights, size, layer, dtype."""
-        key = {"name": self.name, "weights": self._weights_identity(), "image_size": self.image_size,
-               "layer": self._layer_identity(), "dtype": str(self.dtype).replace("torch.", "")}
+        """A stable hash over what defines the features: kind, weights, layer and preprocessing.
+
+        The compute dtype is left out on purpose: ``auto`` is bf16 on CUDA and fp32 on a CPU, and a model
+        trained on one must load on the other (the features differ by rounding only).
+        """
+        return self._fingerprint(self._fingerprint_key())
+
+    def _fingerprint_key(self) -> dict:
+        preprocess = {"resize": "squash-bilinear-antialias", "size": self.image_size,
+                      "mean": list(IMAGENET_MEAN), "std": list(IMAGENET_STD)}
+        return {"name": self.name, "weights": self._weights_identity(), "image_size": self.image_size,
+                "layer": self._layer_identity(), "preprocess": preprocess}
+
+    def _fingerprint(self, key: dict) -> str:
         digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
         return f"{self.name}-{self.image_size}px-{digest}"
+
+    def accepted_fingerprints(self) -> tuple[str, ...]:
+        """:meth:`fingerprint` and the earlier form (which hashed the compute dtype instead of the
+        preprocessing) for every dtype, so runs and caches written before stay usable."""
+        base = {k: v for k, v in self._fingerprint_key().items() if k != "preprocess"}
+        legacy = tuple(self._fingerprint({**base, "dtype": d}) for d in ("float32", "bfloat16", "float16"))
+        return (self.fingerprint(),) + legacy
+
+    def fingerprint_matches(self, fingerprint: str) -> bool:
+        """Whether ``fingerprint`` (from a checkpoint or feature cache) names this encoder's features."""
+        return fingerprint in self.accepted_fingerprints()
 
     def _layer_identity(self) -> str:
         return "last"

@@ -117,7 +117,9 @@ class FeatureCache:
 
     def check_matches(self, encoder, resize: str) -> None:
         """Raise :class:`CheckpointError` unless the cache was made by ``encoder`` with ``resize``."""
-        want, have = encoder_record(encoder, resize), self.manifest["encoder"]
+        want, have = encoder_record(encoder, resize), dict(self.manifest["encoder"])
+        if encoder.fingerprint_matches(str(have.get("fingerprint"))):  # also a cache written before the dtype left it
+            have["fingerprint"] = want["fingerprint"]
         diff = [f"{k} (cache {have.get(k)!r}, config {want[k]!r})" for k in want if have.get(k) != want[k]]
         if diff:
             raise CheckpointError(f"feature cache {self.dir} does not match the config's encoder: "
@@ -215,6 +217,8 @@ def encode_dataset(cfg, out_dir: str | Path, *, sources=None, device: str | None
                 raise CheckpointError(f"{mpath}: unreadable cache manifest ({e}); delete {out} or use another --out") from None
             if not isinstance(old, dict):
                 raise CheckpointError(f"{mpath}: not a feature-cache manifest; delete {out} or use another --out")
+            if isinstance(old.get("encoder"), dict) and encoder.fingerprint_matches(str(old["encoder"].get("fingerprint"))):
+                manifest["encoder"]["fingerprint"] = old["encoder"]["fingerprint"]  # same features, earlier form
             keys = ("version", "encoder", "dtype", "views", "index", "shard_frames")
             diff = [k for k in keys if old.get(k) != manifest[k]]
             if diff:

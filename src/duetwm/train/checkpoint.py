@@ -205,7 +205,7 @@ def load_world_model(run_dir_or_checkpoint: str | Path, device: str | torch.devi
     encoder = None
     if with_encoder:
         encoder = build_encoder(cfg.encoder, device=device)
-        if encoder.fingerprint() != meta["encoder_fingerprint"]:
+        if not encoder.fingerprint_matches(meta["encoder_fingerprint"]):
             raise CheckpointError(f"{ck['dir']}: the encoder built from its config has fingerprint "
                                   f"{encoder.fingerprint()!r}, the model was trained on {meta['encoder_fingerprint']!r}")
     model = build_world_model(cfg.model, enc_dim=int(meta["enc_dim"]), patch_grid=tuple(meta["patch_grid"]),

@@ -253,6 +253,7 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
     encoder = build_encoder(cfg.encoder, device=env.device)
     enc_info = {"encoder_fingerprint": encoder.fingerprint(), "enc_dim": int(encoder.dim),
                 "patch_grid": list(encoder.patch_grid), "image_size": int(encoder.image_size)}
+    accepted_fingerprints = encoder.accepted_fingerprints()  # checkpoints of any compute dtype
     enc_flops_per_image = encoder_flops_per_image(encoder)
     cache = None
     if cache_dir is not None:
@@ -302,7 +303,7 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
         ckpt = latest_checkpoint(run_dir)
         if ckpt is not None:
             ck = read_checkpoint(ckpt, with_state=True, device="cpu")
-            if ck["meta"].get("encoder_fingerprint") != enc_info["encoder_fingerprint"]:
+            if ck["meta"].get("encoder_fingerprint") not in accepted_fingerprints:
                 raise CheckpointError(f"cannot resume from {ckpt}: trained with encoder "
                                       f"{ck['meta'].get('encoder_fingerprint')!r}, the config gives "
                                       f"{enc_info['encoder_fingerprint']!r}")
