@@ -8,6 +8,9 @@ import json
 from pathlib import Path
 
 SUITES = ("reach", "angled_reach", "lift", "shifts", "camera")
+# The paper's runs per case: reach 10 tasks x 10, angled reach 4 x 10, lift 4 x 10, shifts 100 cases x 1,
+# camera 30 perturbations x 1 (the default of --runs).
+PAPER_RUNS = {"reach": 10, "angled_reach": 10, "lift": 10, "shifts": 1, "camera": 1}
 
 
 def add_parser(subparsers) -> None:
@@ -27,7 +30,9 @@ def add_parser(subparsers) -> None:
                         "(repeatable; default: cem if checkpoints are given)")
     p.add_argument("--suite", required=True, choices=SUITES)
     p.add_argument("--tasks", default=None, help="comma-separated subset of the suite's tasks")
-    p.add_argument("--runs", type=int, default=10, help="runs per task (default 10)")
+    p.add_argument("--runs", type=int, default=None,
+                   help="runs per case (default: the paper's count, "
+                        + ", ".join(f"{k} {v}" for k, v in PAPER_RUNS.items()) + ")")
     p.add_argument("--seed", type=int, default=0, help="base seed; run r of task t uses seed + 1000 t + r")
     p.add_argument("--out", required=True, help="results directory")
     p.add_argument("--plan", default=None, help="planner preset (paper-sim, paper-hardware, cpu) or YAML file "
@@ -36,7 +41,10 @@ def add_parser(subparsers) -> None:
                      ("temperature", float)):
         p.add_argument(f"--{name}", type=tp, default=None, help=f"override plan.{name}")
     p.add_argument("--optimizer", choices=("cem", "mppi"), default=None, help="override plan.optimizer")
-    p.add_argument("--max-steps", type=int, default=None, help="override the tasks' step budget")
+    p.add_argument("--max-steps", type=int, default=None,
+                   help="override the tasks' step budget (--plan paper-hardware: 15, the paper's hardware budget)")
+    p.add_argument("--device", default="cpu",
+                   help="where world models and encoders run: cpu, cuda, cuda:N (default cpu)")
     p.add_argument("--stop-on-success", action="store_true",
                    help="end an episode at its first success (default: run the whole budget, as the paper)")
     p.add_argument("--image-size", type=int, default=None, help="render size for model-free baselines")
@@ -152,8 +160,15 @@ def _eval_main(args) -> int:
     from duetwm.errors import ConfigError
     from duetwm.eval.runner import evaluate, parse_shard, suite_tasks
 
+    from duetwm.plan.config import PRESET_EPISODE_STEPS
+
+    if args.runs is None:
+        args.runs = PAPER_RUNS[args.suite]
     if args.runs < 1:
         raise ConfigError(f"--runs {args.runs}: must be >= 1")
+    if args.max_steps is None and args.plan in PRESET_EPISODE_STEPS:
+        args.max_steps = PRESET_EPISODE_STEPS[args.plan]
+    _check_device(args.device)
     if args.workers < 1:
         raise ConfigError(f"--workers {args.workers}: must be >= 1")
     if args.max_steps is not None and args.max_steps < 1:
@@ -168,7 +183,7 @@ def _eval_main(args) -> int:
     entries = build_entries(args)
     results = evaluate(entries, tasks, args.runs, args.seed, args.out, shard=parse_shard(args.shard),
                        workers=args.workers, video=args.video, title=f"{args.suite} suite",
-                       max_steps=args.max_steps, stop_on_success=args.stop_on_success)
+                       max_steps=args.max_steps, stop_on_success=args.stop_on_success, device=args.device)
     out = Path(args.out)
     if args.json:
         print(json.dumps(results["entries"], indent=1))
@@ -176,6 +191,22 @@ def _eval_main(args) -> int:
         print((out / "results.md").read_text())
         print(f"results: {out / 'results.json'}, {out / 'results.md'}, {out / 'results.png'}")
     return 0
+
+
+def _check_device(device: str) -> None:
+    """A torch device string that this machine has (``cuda`` without a GPU is refused up front)."""
+    import torch
+
+    from duetwm.errors import ConfigError
+
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, ValueError):
+        raise ConfigError(f"--device {device!r}: not a torch device (cpu, cuda, cuda:N)") from None
+    if dev.type == "cuda" and (not torch.cuda.is_available()
+                               or (dev.index is not None and dev.index >= torch.cuda.device_count())):
+        raise ConfigError(f"--device {device!r}: no such CUDA device here "
+                          f"({torch.cuda.device_count()} visible)")
 
 
 def _study_main(args) -> int:

@@ -139,13 +139,13 @@ _MODELS: dict[str, object] = {}
 _ENVS: dict[tuple, object] = {}
 
 
-def load_entry_model(entry: Entry):
-    """The entry's world model (cached per process): one run, or ``IndependentDualView`` of two."""
+def load_entry_model(entry: Entry, device: str = "cpu"):
+    """The entry's world model on ``device`` (cached per process): one run, or ``IndependentDualView`` of two."""
     if entry.name in _MODELS:
         return _MODELS[entry.name]
     from duetwm.train import load_world_model
 
-    models = [load_world_model(c, device="cpu", with_encoder=True)[0] for c in entry.checkpoints]
+    models = [load_world_model(c, device=device, with_encoder=True)[0] for c in entry.checkpoints]
     if len(models) == 1:
         model = models[0]
     else:
@@ -190,8 +190,8 @@ def get_env(case: dict, image_size: int | None, render: bool = True):
     return env
 
 
-def make_policy(entry: Entry, seed: int, env):
-    """The policy an entry runs with for one episode."""
+def make_policy(entry: Entry, seed: int, env, device: str = "cpu"):
+    """The policy an entry runs with for one episode (learned models and encoders on ``device``)."""
     from duetwm.plan import mpc
 
     if entry.planner == "zero":
@@ -203,19 +203,19 @@ def make_policy(entry: Entry, seed: int, env):
     if entry.planner == "cem-sim":
         from duetwm.eval.sim_model import SimulatorWorldModel
 
-        policy = mpc.PlannerPolicy(SimulatorWorldModel(env, load_entry_encoder(entry)), entry.plan, seed=seed)
+        policy = mpc.PlannerPolicy(SimulatorWorldModel(env, load_entry_encoder(entry, device)), entry.plan, seed=seed)
         policy.name = "cem-sim"
         return policy
-    return mpc.PlannerPolicy(load_entry_model(entry), entry.plan, seed=seed)
+    return mpc.PlannerPolicy(load_entry_model(entry, device), entry.plan, seed=seed)
 
 
-def load_entry_encoder(entry: Entry):
-    """The frozen encoder of a ``cem-sim`` entry (cached per process)."""
+def load_entry_encoder(entry: Entry, device: str = "cpu"):
+    """The frozen encoder of a ``cem-sim`` entry on ``device`` (cached per process)."""
     key = ("encoder", entry.name)
     if key not in _MODELS:
         from duetwm.encoders import build_encoder
 
-        _MODELS[key] = build_encoder(entry.encoder, device="cpu")
+        _MODELS[key] = build_encoder(entry.encoder, device=device)
     return _MODELS[key]
 
 
@@ -227,7 +227,7 @@ def oracle_fn(env):
 
 
 def run_job(entry: Entry, job: dict, out: Path, video: bool = False, max_steps: int | None = None,
-            stop_on_success: bool = False) -> dict:
+            stop_on_success: bool = False, device: str = "cpu") -> dict:
     """Run one episode and write its per-run JSON; returns the record (without the per-step log)."""
     import torch
 
@@ -235,7 +235,7 @@ def run_job(entry: Entry, job: dict, out: Path, video: bool = False, max_steps: 
 
     torch.set_num_threads(max(1, torch.get_num_threads()))
     env = get_env(job["case"], entry.image_size, render=entry.planner in ("cem", "cem-sim") or video)
-    policy = make_policy(entry, job["seed"], env)
+    policy = make_policy(entry, job["seed"], env, device)
     path = run_path(out, entry.name, job["task"], job["run"])
     vid = path.with_suffix(".mp4") if video and job["run"] == 0 else None
     rec = run_episode(env, policy, job["seed"], max_steps=max_steps, video=vid, stop_on_success=stop_on_success)
@@ -245,17 +245,22 @@ def run_job(entry: Entry, job: dict, out: Path, video: bool = False, max_steps: 
 
 
 def _worker(args):
-    entry, job, out, video, threads, max_steps, stop = args
+    entry, job, out, video, threads, max_steps, stop, device = args
     import torch
 
     torch.set_num_threads(threads)
-    return run_job(entry, job, out, video, max_steps, stop)
+    return run_job(entry, job, out, video, max_steps, stop, device)
 
 
 def evaluate(entries: list[Entry], tasks: list[str], runs: int, seed: int, out: str | Path,
              shard: tuple[int, int] = (0, 1), workers: int = 1, video: bool = False, title: str = "",
-             progress: bool = True, max_steps: int | None = None, stop_on_success: bool = False) -> dict:
-    """Run the (remaining) jobs of this shard, then aggregate everything finished into results files."""
+             progress: bool = True, max_steps: int | None = None, stop_on_success: bool = False,
+             device: str = "cpu") -> dict:
+    """Run the (remaining) jobs of this shard, then aggregate everything finished into results files.
+
+    ``device`` is where world models and encoders run (``cuda``, ``cuda:1``, ``cpu``); results do not
+    depend on it beyond rounding (CEM samples are drawn on the CPU from the per-run seed).
+    """
     from tqdm import tqdm
 
     out = Path(out)
@@ -273,7 +278,7 @@ def evaluate(entries: list[Entry], tasks: list[str], runs: int, seed: int, out: 
     bar = tqdm(total=len(todo), desc="eval", disable=not progress)
     if workers <= 1 or len(todo) <= 1:
         for j in todo:
-            rec = run_job(by_name[j["entry"]], j, out, video, max_steps, stop_on_success)
+            rec = run_job(by_name[j["entry"]], j, out, video, max_steps, stop_on_success, device)
             bar.set_postfix_str(f"{j['entry']}/{j['task']} {'ok' if rec['success'] else 'fail'}")
             bar.update(1)
     else:
@@ -283,7 +288,7 @@ def evaluate(entries: list[Entry], tasks: list[str], runs: int, seed: int, out: 
         threads = max(1, (os.cpu_count() or 1) // workers)
         with cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
             futs = [pool.submit(_worker, (by_name[j["entry"]], j, out, video, threads, max_steps,
-                                               stop_on_success)) for j in todo]
+                                               stop_on_success, device)) for j in todo]
             for f in cf.as_completed(futs):
                 f.result()
                 bar.update(1)

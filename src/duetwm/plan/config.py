@@ -72,12 +72,17 @@ class PlanConfig:
 
 
 # Named planner settings. ``paper-sim`` is the default above; ``paper-hardware`` is the paper's real-robot
-# budget (1 iteration, 500 samples); ``cpu`` fits the 2-core CPU demo (tiny predictor, seconds per step).
+# budget (1 iteration, 500 samples, 15 planning steps: PRESET_EPISODE_STEPS); ``cpu`` fits the 2-core CPU demo (tiny predictor, seconds per step).
 PLAN_PRESETS: dict[str, dict] = {
     "paper-sim": {},
     "paper-hardware": {"samples": 500, "iterations": 1},
     "cpu": {"samples": 128, "topk": 16, "iterations": 2, "temperature": 0.1, "chunk_size": 256},
 }
+
+
+# Planning steps per episode that go with a preset (``duet eval --plan NAME`` uses it unless --max-steps
+# is given): the paper's hardware runs had a budget of 15 planning steps.
+PRESET_EPISODE_STEPS: dict[str, int] = {"paper-hardware": 15}
 
 
 def plan_preset(name: str, **overrides) -> PlanConfig:
