@@ -180,7 +180,9 @@ def test_bfloat16_runs_and_returns_float32():
     z, zr = enc.encode(imgs), ref.encode(imgs)
     assert z.dtype == torch.float32 and enc.dtype == torch.bfloat16
     assert (z - zr).abs().mean() < 0.1 * zr.abs().mean()
-    assert enc.fingerprint() != ref.fingerprint()
+    # portable: the fingerprint names weights and preprocessing, not the compute dtype (bf16 on CUDA,
+    # fp32 on a CPU under dtype auto), so a model trained on one device loads on the other
+    assert enc.fingerprint() == ref.fingerprint()
 
 
 def test_corrupt_or_missing_weights_are_checkpoint_errors(tiny_dinov3_dir, tmp_path):

@@ -13,7 +13,8 @@ VARIANTS = ("duet", "single", "noxattn", "independent")
 
 @dataclass
 class ModelConfig:
-    """World-model variant and sizes. Defaults are the paper's (V-JEPA 2-AC predictor heads).
+    """World-model variant and sizes. Defaults are the paper's (V-JEPA 2-AC predictor heads) where it
+    gives them; the cross-view block sizes are ours (marked "ours" below).
 
     Attributes:
         variant: ``duet`` (cross-view blocks + one head per view, trained jointly), ``single``
@@ -28,9 +29,10 @@ class ModelConfig:
         heads: attention heads of the predictor (paper 16, head dim 64).
         mlp_ratio: MLP hidden width / width of the predictor blocks (paper 4).
         xattn_depth: cross-view blocks per target view (duet only, >= 1 there; ignored otherwise).
+            Ours: the paper does not give the number (default 2).
         xattn_heads: heads of the cross-view attention; its width is the encoder width, which must
-            be divisible by it (checked when the model is built, where the encoder width is known).
-        xattn_mlp_ratio: MLP hidden width / encoder width of the cross-view blocks.
+            be divisible by it (checked when the model is built, where the encoder width is known). Ours.
+        xattn_mlp_ratio: MLP hidden width / encoder width of the cross-view blocks. Ours.
         rope: rotary-position layout of the predictor heads: ``duet`` (pairs ``(i, i + hd/2)``, ours) or
             ``vjepa2`` (the official V-JEPA 2-AC layout, bit for bit, its frequency quirk included;
             needed to load or fine-tune its pretrained predictor, see ``duetwm.models.vjepa2_ac``).

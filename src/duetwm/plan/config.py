@@ -10,7 +10,8 @@ from duetwm.errors import ConfigError, check
 
 @dataclass
 class PlanConfig:
-    """Planner settings. Defaults are the paper's simulation setting (N=800, top-k 50, 2 iterations).
+    """Planner settings. Defaults are the paper's simulation setting (N=800, top-k 50, 2 iterations) where
+    it gives them; horizon, temperature, initial std and clipping bounds are ours (marked below).
 
     Attributes:
         optimizer: ``cem`` (weighted top-k, the paper's) or ``mppi`` (all samples weighted by
@@ -19,10 +20,13 @@ class PlanConfig:
         topk: k elites for the weighted update (``cem`` only).
         iterations: I optimiser iterations per planning step.
         horizon: H, actions per planned sequence; the cost is taken at the last predicted frame.
+            Ours: the paper plans with a fixed receding horizon H without giving its value (default 1).
         temperature: softmax temperature over the negative normalised costs of the elites
-            (the costs are ~1 at "no progress", so 1.0 weights the elites almost uniformly).
+            (the costs are ~1 at "no progress", so 1.0 weights the elites almost uniformly). Ours: the
+            paper weights the top-k by a softmax without giving its temperature.
         init_std: initial standard deviation per action dimension ``[dx,dy,dz,droll,dpitch,dyaw,dgrip]``.
-        max_action: clipping bound per action dimension (metres, radians, gripper units); samples
+            Ours: the paper does not give it.
+        max_action: ours; clipping bound per action dimension (metres, radians, gripper units); samples
             are clipped to ``[-max_action, +max_action]``. The default is the simulator's per-step limit
             (6 cm, 0.3 rad per axis per 0.25 s step), which also passes the server's default safety
             limits (12 cm, 0.6 rad per step) on every diagonal.

@@ -10,7 +10,8 @@ from duetwm.errors import check
 
 @dataclass
 class TrainConfig:
-    """Training settings. Defaults are the paper's (AdamW, 120k steps, batch 256).
+    """Training settings. Defaults are the paper's (AdamW, 120k steps, batch 256) where it gives them;
+    gradient clipping is ours.
 
     Attributes:
         steps: optimiser steps (paper 120k).
@@ -22,7 +23,8 @@ class TrainConfig:
         anneal_steps: linear decay to zero over the last this many steps (paper 30k).
         weight_decay: AdamW weight decay on 2-D weights only (paper 0.04).
         betas: AdamW betas.
-        grad_clip: max global gradient norm (``0`` disables clipping).
+        grad_clip: max global gradient norm (``0`` disables clipping). Ours: the paper does not say
+            whether it clips (default 1.0).
         amp: ``auto`` (bf16 autocast on CUDA), ``bf16`` or ``off``.
         val_every / log_every / ckpt_every: intervals in steps.
         keep_last: checkpoints kept on disk.
