@@ -101,3 +101,42 @@ def test_import_errors_name_the_problem(tmp_path, tiny_vjepa2_dir):
     import_vjepa2_ac(tmp_path / "ok.pt", tmp_path / "r", encoder_path=str(tiny_vjepa2_dir))
     with pytest.raises(CheckpointError, match="already holds a run"):
         import_vjepa2_ac(tmp_path / "ok.pt", tmp_path / "r", encoder_path=str(tiny_vjepa2_dir))
+
+
+def test_init_heads_from_the_official_predictor_for_fine_tuning(tmp_path, tiny_data):
+    """``train.init_heads_from``: every head of a DUET model starts as the official predictor."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from _train_helpers import tiny_config
+
+    from duetwm.models import build_world_model
+    from duetwm.train.import_vjepa2 import init_heads_from_vjepa2_ac
+    from duetwm.train.trainer import train
+
+    torch.manual_seed(0)
+    # the tiny training config: EfficientNet-Lite0 at 32 px (2 x 2 patches of 112), depth 1, width 16, 2 heads
+    src = ModelConfig(variant="single", views=("side",), depth=1, width=16, heads=2, rope="vjepa2")
+    back = {"patch_embed": "predictor_embed", "action_embed": "action_encoder", "state_embed": "state_encoder",
+            "blocks": "predictor_blocks", "norm": "predictor_norm", "out": "predictor_proj"}
+    pred = {f"module.{back[k.split('.', 1)[0]]}.{k.split('.', 1)[1]}": torch.randn_like(v) * 0.1
+            for k, v in ActionConditionedPredictor(src, 112, (2, 2)).state_dict().items()}
+    torch.save({"encoder": {}, "predictor": pred}, tmp_path / "ac.pt")
+
+    cfg = tiny_config(tiny_data, init_heads_from=str(tmp_path / "ac.pt"))
+    cfg.model.rope = "vjepa2"
+    model = build_world_model(cfg.model, 112, (2, 2))
+    init_heads_from_vjepa2_ac(model, tmp_path / "ac.pt")
+    ref = import_vjepa2_ac_predictor(pred, (2, 2), heads=2, normalize_predictions=True)
+    g = torch.Generator().manual_seed(2)
+    z, a, s = torch.randn(2, 3, 4, 112, generator=g), torch.randn(2, 3, 7, generator=g), torch.randn(2, 3, 7, generator=g)
+    with torch.no_grad():
+        for v in model.views:
+            assert (model.predictors[v](z, a, s) - ref(z, a, s)).abs().max() < 1e-6
+    summary = train(cfg, tmp_path / "run", max_steps=1, progress=False)  # the trainer takes the setting
+    assert summary["steps"] == 1
+
+    cfg.model.rope = "duet"  # heads of our own layout would silently compute something else: refused
+    with pytest.raises(CheckpointError, match="init_heads_from.*rope='vjepa2'"):
+        init_heads_from_vjepa2_ac(build_world_model(cfg.model, 112, (2, 2)), tmp_path / "ac.pt")

@@ -33,6 +33,11 @@ class TrainConfig:
         val_clips: held-out clips evaluated at every validation (spread over ranks).
         val_rollout_steps: K of the validation rollouts (per-view L1 of K-step open-loop predictions);
             ``None`` uses the whole clip (``data.frames - 1``).
+        init_heads_from: an official V-JEPA 2-AC checkpoint file (``{"encoder", "predictor"}``) whose
+            predictor initialises every predictor head before step 0: the way to start DUET-V-JEPA from
+            V-JEPA 2-AC. Needs ``model.rope: vjepa2``, raw states and the V-JEPA 2 ViT-g encoder (the
+            ``paper-duet-vjepa-from-vjepa2ac`` preset); cross-view blocks keep their fresh init. A resumed
+            run loads its own checkpoint over it. ``None``: random init.
         cache_dtype: storage dtype of the frozen-feature cache written by ``duet encode``.
         cache_shard_frames: frames (per view) per cache shard file.
 
@@ -59,6 +64,7 @@ class TrainConfig:
     seed: int = 0
     val_clips: int = 256
     val_rollout_steps: int | None = None
+    init_heads_from: str | None = None
     cache_dtype: Literal["float16", "bfloat16", "float32"] = "float16"
     cache_shard_frames: int = 2048
 

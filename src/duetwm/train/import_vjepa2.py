@@ -67,6 +67,22 @@ def _encoder_width(enc_sd: dict) -> int | None:
     return int(w.shape[0]) if isinstance(w, torch.Tensor) else None
 
 
+def init_heads_from_vjepa2_ac(model, checkpoint: str | Path) -> None:
+    """Copy the official predictor of ``checkpoint`` into every predictor head of ``model`` (fine-tuning).
+
+    Each head must have the official layout (``model.rope: vjepa2``, raw 7-D states, the predictor's sizes
+    and encoder width); a mismatch is a :class:`CheckpointError` naming the tensor.
+    """
+    _, pred_sd = read_official_checkpoint(checkpoint)
+    from duetwm.models.vjepa2_ac import load_into
+
+    for view in model.views:
+        try:
+            load_into(model.predictors[view], pred_sd)
+        except CheckpointError as e:
+            raise CheckpointError(f"train.init_heads_from {str(checkpoint)!r}, head {view!r}: {e}") from None
+
+
 def import_vjepa2_ac(checkpoint: str | Path, out: str | Path, *, encoder_path: str | None = None,
                      name: str = "vjepa2-ac", heads: int | None = None, force: bool = False) -> Path:
     """Write the run directory ``out`` for the official checkpoint file; returns its checkpoint directory."""

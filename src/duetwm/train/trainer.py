@@ -279,6 +279,10 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
     # --- model, optimiser, schedule --------------------------------------------------------------------
     torch.manual_seed(tcfg.seed)
     model = build_world_model(cfg.model, enc_dim=enc_info["enc_dim"], patch_grid=tuple(enc_info["patch_grid"]))
+    if tcfg.init_heads_from:
+        from duetwm.train.import_vjepa2 import init_heads_from_vjepa2_ac
+
+        init_heads_from_vjepa2_ac(model, tcfg.init_heads_from)
     model.to(env.device).train()
     optimizer = model.configure_optimizer(weight_decay=tcfg.weight_decay, lr=tcfg.lr, betas=tuple(tcfg.betas))
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, Schedule.from_config(tcfg))
