@@ -68,8 +68,8 @@ def rope_angles_vjepa2(head_dim: int, patch_grid: tuple[int, int], theta: float)
     The head dimension holds a time, a row and a column chunk of ``d = 2 * ((head_dim // 3) // 2)`` dims each,
     then unrotated dims. In a chunk, dim ``k`` turns by ``pos * f[k mod d/2]`` with ``f[j] = 1 / theta^(j / (d/2))``
     (the official ``repeat(..., 2)`` layout: dims ``2i`` and ``2i+1`` of a pair get different frequencies).
-    Row positions are scaled by ``rows / rows`` and column positions by ``rows / cols`` (its ``grid_size / H``,
-    ``grid_size / W`` with ``grid_size`` the row count); conditioning tokens get the time chunk only.
+    Its spatial positions are scaled by ``grid_size / H`` and ``grid_size / W`` with ``grid_size`` the row count:
+    rows unscaled, columns times ``rows / cols``. Conditioning tokens get the time chunk only.
     """
     h, w = patch_grid
     d = 2 * ((head_dim // 3) // 2)
