@@ -31,7 +31,7 @@ def merge(base: dict, over: dict) -> dict:
 def main() -> None:
     from duetwm.config import load_config
     from duetwm.eval.study import model_config
-    from duetwm.train import train
+    from duetwm.train.trainer import train
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--study", required=True, help="a `duet study` directory (its data/ and cache/ are used)")

@@ -138,11 +138,12 @@ def load_model_weights(model: torch.nn.Module, weights: dict[str, torch.Tensor],
 
 
 def resume(run_dir: str | Path, *, model: torch.nn.Module, optimizer, scheduler, sampler, model_cfg,
-           encoder_fingerprint: str) -> dict:
+           accepted_fingerprints) -> dict:
     """Continue from the newest checkpoint of ``run_dir``: restore the weights, optimiser, LR scheduler and
     data sampler in place (the loop draws from no global generator, so there is no RNG state to restore).
 
-    Refuses (:class:`CheckpointError`) a checkpoint trained on another encoder or model config. Returns
+    Refuses (:class:`CheckpointError`) a checkpoint trained on another encoder (``accepted_fingerprints``:
+    the encoder's fingerprints, :meth:`FrozenEncoder.accepted_fingerprints`) or model config. Returns
     the loop counters ``{"step", "flops_done", "nonfinite_total", "resumed_from"}`` (a fresh start:
     zeros and ``None``, when the run has no checkpoint yet).
     """
@@ -150,9 +151,9 @@ def resume(run_dir: str | Path, *, model: torch.nn.Module, optimizer, scheduler,
     if ckpt is None:
         return {"step": 0, "flops_done": 0.0, "nonfinite_total": 0, "resumed_from": None}
     ck = read_checkpoint(ckpt, with_state=True, device="cpu")
-    if ck["meta"].get("encoder_fingerprint") != encoder_fingerprint:
+    if ck["meta"].get("encoder_fingerprint") not in accepted_fingerprints:
         raise CheckpointError(f"cannot resume from {ckpt}: trained with encoder "
-                              f"{ck['meta'].get('encoder_fingerprint')!r}, the config gives {encoder_fingerprint!r}")
+                              f"{ck['meta'].get('encoder_fingerprint')!r}, the config gives {accepted_fingerprints[0]!r}")
     if ck["config"].model != model_cfg:
         a, b = ck["config"].model.__dict__, model_cfg.__dict__
         diff = [f"model.{k} (checkpoint {a[k]!r}, config {b[k]!r})" for k in a if a[k] != b[k]]
@@ -184,7 +185,7 @@ def load_world_model(run_dir_or_checkpoint: str | Path, device: str | torch.devi
     encoder = None
     if with_encoder:
         encoder = build_encoder(cfg.encoder, device=device)
-        if encoder.fingerprint() != meta["encoder_fingerprint"]:
+        if not encoder.fingerprint_matches(meta["encoder_fingerprint"]):
             raise CheckpointError(f"{ck['dir']}: the encoder built from its config has fingerprint "
                                   f"{encoder.fingerprint()!r}, the model was trained on {meta['encoder_fingerprint']!r}")
     model = build_world_model(cfg.model, enc_dim=int(meta["enc_dim"]), patch_grid=tuple(meta["patch_grid"]),

@@ -262,14 +262,15 @@ class LossWindow:
 
 
 def _encoder_and_data(cfg, env: dist.DistEnv, cache_dir):
-    """The frozen encoder (``None`` when its features come from ``cache_dir``), its description and FLOPs
-    per image, the feature cache, and the train / held-out clip datasets with the sources' weights."""
+    """The frozen encoder (``None`` when its features come from ``cache_dir``), its description, the
+    fingerprints a resumed checkpoint may carry, its FLOPs per image, the feature cache, and the train / held-out clip datasets with the sources' weights."""
     from duetwm.encoders.build import build_encoder
     from duetwm.train.cache import FeatureCache
 
     encoder = build_encoder(cfg.encoder, device=env.device)
     enc_info = {"encoder_fingerprint": encoder.fingerprint(), "enc_dim": int(encoder.dim),
                 "patch_grid": list(encoder.patch_grid), "image_size": int(encoder.image_size)}
+    accepted = encoder.accepted_fingerprints()  # its fingerprint and the older, dtype-hashing forms
     enc_flops = encoder_flops_per_image(encoder)
     cache = None
     if cache_dir is not None:
@@ -285,7 +286,7 @@ def _encoder_and_data(cfg, env: dist.DistEnv, cache_dir):
                 cache.check_covers(sorted(ds.usable_rows().items()))
         train_ds = CachedClips(train_ds, cache, cfg.model.views)
         val_ds = CachedClips(val_ds, cache, cfg.model.views) if val_ds is not None else None
-    return encoder, enc_info, enc_flops, cache, train_ds, val_ds, weights
+    return encoder, enc_info, accepted, enc_flops, cache, train_ds, val_ds, weights
 
 
 def _backward(ddp_model, loader_iter, encoder, views, term_keys, env: dist.DistEnv, accum: int, amp: str,
@@ -318,13 +319,17 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
     if env.is_main:
         run_dir.mkdir(parents=True, exist_ok=True)
     seed_everything(tcfg.seed)
-    encoder, enc_info, enc_flops, cache, train_ds, val_ds, weights = _encoder_and_data(cfg, env, cache_dir)
+    encoder, enc_info, accepted, enc_flops, cache, train_ds, val_ds, weights = _encoder_and_data(cfg, env, cache_dir)
     val_idx = val_indices(val_ds, tcfg.val_clips, tcfg.seed)
     K_val = min(tcfg.val_rollout_steps or cfg.data.frames - 1, cfg.data.frames - 1)
 
     # --- model, optimiser, schedule, sampler (then the state of a resumed run) -----------------------
     torch.manual_seed(tcfg.seed)
     model = build_world_model(cfg.model, enc_dim=enc_info["enc_dim"], patch_grid=tuple(enc_info["patch_grid"]))
+    if tcfg.init_heads_from:
+        from duetwm.train.import_vjepa2 import init_heads_from_vjepa2_ac
+
+        init_heads_from_vjepa2_ac(model, tcfg.init_heads_from)
     model.to(env.device).train()
     optimizer = model.configure_optimizer(weight_decay=tcfg.weight_decay, lr=tcfg.lr, betas=tuple(tcfg.betas))
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, Schedule.from_config(tcfg))
@@ -344,7 +349,7 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
     counters = {"step": 0, "flops_done": 0.0, "nonfinite_total": 0, "resumed_from": None}
     if resume:
         counters = resume_checkpoint(run_dir, model=model, optimizer=optimizer, scheduler=scheduler, sampler=sampler,
-                                     model_cfg=cfg.model, encoder_fingerprint=enc_info["encoder_fingerprint"])
+                                     model_cfg=cfg.model, accepted_fingerprints=accepted)
     start_step, flops_done = counters["step"], counters["flops_done"]
     sampler.start_step = start_step
 
