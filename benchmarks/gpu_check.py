@@ -159,8 +159,8 @@ def check_against_cpu(device, small_cfg, enc_dim, grid):
     plan_cfg = PlanConfig(samples=64, topk=8, iterations=2)
     goal = {v: torch.randn(P, enc_dim, generator=g) for v in cpu.views}
     z1 = {v: z0[v][0] for v in cpu.views}
-    a_cpu = build_planner(plan_cfg).plan(cpu, z1, torch.zeros(7), goal, torch.Generator().manual_seed(5)).actions
-    a_dev = build_planner(plan_cfg).plan(dev, {v: z1[v].to(device) for v in z1}, torch.zeros(7),
+    a_cpu = CEMPlanner(plan_cfg).plan(cpu, z1, torch.zeros(7), goal, torch.Generator().manual_seed(5)).actions
+    a_dev = CEMPlanner(plan_cfg).plan(dev, {v: z1[v].to(device) for v in z1}, torch.zeros(7),
                                          {v: goal[v].to(device) for v in goal}, torch.Generator().manual_seed(5)).actions
     return {"kv_cache_vs_naive_cpu": err(ref, naive), "rollout_fp32_max_abs": err(got32, ref),
             "rollout_bf16_max_abs": err(got16, ref), "rollout_scale": max(float(ref[v].abs().max()) for v in ref),
