@@ -77,9 +77,13 @@ def main() -> None:
         "load_average_1min": os.getloadavg()[0],
     }
     print(f"{out['video']}; {out['clip']}")
-    print(f"0 workers: {results[0]:.1f} clips/s   2 workers: {results[2]:.1f} clips/s   ratio {out['ratio_2_over_0']:.2f}x")
-    print(f"CPU per clip (0 workers): {cpu_ms[0]:.0f} ms; machine load average {out['load_average_1min']:.1f} "
-          f"on {os.cpu_count()} cores (the ratio needs idle cores to mean anything)")
+    print(
+        f"0 workers: {results[0]:.1f} clips/s   2 workers: {results[2]:.1f} clips/s   ratio {out['ratio_2_over_0']:.2f}x"
+    )
+    print(
+        f"CPU per clip (0 workers): {cpu_ms[0]:.0f} ms; machine load average {out['load_average_1min']:.1f} "
+        f"on {os.cpu_count()} cores (the ratio needs idle cores to mean anything)"
+    )
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=2))
 

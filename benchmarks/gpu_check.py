@@ -90,9 +90,16 @@ def bench_train(model_cfg, enc_dim, grid, device, steps, batch, frames, peak):
     sync(device)
     dt = time.perf_counter() - t0
     flops = 3 * model.flops_per_clip(frames) * batch * steps
-    out = {"steps": steps, "batch": batch, "frames": frames, "seconds": dt, "clips_per_s": batch * steps / dt,
-           "model_tflops_per_s": flops / dt / 1e12, "final_loss": loss.item(),
-           "params": int(sum(p.numel() for p in model.parameters()))}
+    out = {
+        "steps": steps,
+        "batch": batch,
+        "frames": frames,
+        "seconds": dt,
+        "clips_per_s": batch * steps / dt,
+        "model_tflops_per_s": flops / dt / 1e12,
+        "final_loss": loss.item(),
+        "params": int(sum(p.numel() for p in model.parameters())),
+    }
     out["mfu"] = flops / dt / peak if peak else None
     if device.type == "cuda":
         out["peak_memory_gb"] = torch.cuda.max_memory_allocated(device) / 2**30
@@ -117,9 +124,15 @@ def bench_plan(model, plan_cfg, P, D, device, repeats, label):
     flops = model.flops_per_rollout(plan_cfg.horizon) * (plan_cfg.samples * plan_cfg.iterations + 2)
     best = min(times[1:]) if repeats else times[0]
     log(f"{label}: {best:.3f} s per planning step (first call {times[0]:.2f} s)")
-    return {"samples": plan_cfg.samples, "iterations": plan_cfg.iterations, "horizon": plan_cfg.horizon,
-            "seconds": best, "first_call_seconds": times[0], "tflops_per_s": flops / best / 1e12,
-            "cost": res.cost}
+    return {
+        "samples": plan_cfg.samples,
+        "iterations": plan_cfg.iterations,
+        "horizon": plan_cfg.horizon,
+        "seconds": best,
+        "first_call_seconds": times[0],
+        "tflops_per_s": flops / best / 1e12,
+        "cost": res.cost,
+    }
 
 
 def compiled(model):
@@ -160,11 +173,24 @@ def check_against_cpu(device, small_cfg, enc_dim, grid):
     goal = {v: torch.randn(P, enc_dim, generator=g) for v in cpu.views}
     z1 = {v: z0[v][0] for v in cpu.views}
     a_cpu = CEMPlanner(plan_cfg).plan(cpu, z1, torch.zeros(7), goal, torch.Generator().manual_seed(5)).actions
-    a_dev = CEMPlanner(plan_cfg).plan(dev, {v: z1[v].to(device) for v in z1}, torch.zeros(7),
-                                         {v: goal[v].to(device) for v in goal}, torch.Generator().manual_seed(5)).actions
-    return {"kv_cache_vs_naive_cpu": err(ref, naive), "rollout_fp32_max_abs": err(got32, ref),
-            "rollout_bf16_max_abs": err(got16, ref), "rollout_scale": max(float(ref[v].abs().max()) for v in ref),
-            "plan_actions_fp32_max_abs": float((a_dev.cpu() - a_cpu).abs().max())}
+    a_dev = (
+        CEMPlanner(plan_cfg)
+        .plan(
+            dev,
+            {v: z1[v].to(device) for v in z1},
+            torch.zeros(7),
+            {v: goal[v].to(device) for v in goal},
+            torch.Generator().manual_seed(5),
+        )
+        .actions
+    )
+    return {
+        "kv_cache_vs_naive_cpu": err(ref, naive),
+        "rollout_fp32_max_abs": err(got32, ref),
+        "rollout_bf16_max_abs": err(got16, ref),
+        "rollout_scale": max(float(ref[v].abs().max()) for v in ref),
+        "plan_actions_fp32_max_abs": float((a_dev.cpu() - a_cpu).abs().max()),
+    }
 
 
 def main(argv=None) -> int:
@@ -174,8 +200,12 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=8, help="frames per clip (paper 8)")
     ap.add_argument("--repeats", type=int, default=2, help="timed planning steps after the warm-up one")
     ap.add_argument("--no-compile", action="store_true", help="skip the torch.compile variants")
-    ap.add_argument("--compile-after-s", type=float, default=200,
-                    help="skip the torch.compile variants if the earlier stages took longer (8-minute budget)")
+    ap.add_argument(
+        "--compile-after-s",
+        type=float,
+        default=200,
+        help="skip the torch.compile variants if the earlier stages took longer (8-minute budget)",
+    )
     ap.add_argument("--peak-tflops", type=float, default=None, help="dense bf16 peak for MFU (default: by card)")
     ap.add_argument("--dry-run", action="store_true", help="tiny sizes on the CPU: checks every stage runs")
     args = ap.parse_args(argv)
@@ -192,16 +222,22 @@ def main(argv=None) -> int:
     torch.backends.cuda.matmul.allow_tf32 = True
     model_cfg = load_config("paper-duet-dino").model  # 2 x (24 x 1024) heads, 2 cross-view blocks per view
     enc_dim, grid = 1280, (14, 14)  # DINOv3 ViT-H+/16 at 224 px
-    sim, hw = PlanConfig(dtype="bfloat16", chunk_size=800), replace(plan_preset("paper-hardware"), dtype="bfloat16",
-                                                                       chunk_size=500)
+    sim, hw = (
+        PlanConfig(dtype="bfloat16", chunk_size=800),
+        replace(plan_preset("paper-hardware"), dtype="bfloat16", chunk_size=500),
+    )
     steps, batch, repeats = args.steps, args.batch, args.repeats
     if args.dry_run:
         model_cfg = replace(model_cfg, depth=2, width=64, heads=4, xattn_depth=1, xattn_heads=4)
         enc_dim, grid = 32, (4, 4)
         sim, hw = replace(sim, samples=32, topk=4), replace(hw, samples=16, topk=4)
         steps, batch, repeats = min(steps, 2), min(batch, 2), min(repeats, 1)
-    result = {"ok": True, "device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
-              "dry_run": args.dry_run, "torch": torch.__version__}
+    result = {
+        "ok": True,
+        "device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
+        "dry_run": args.dry_run,
+        "torch": torch.__version__,
+    }
     peak = peak_flops(device, args.peak_tflops)
     result["peak_bf16_tflops"] = peak / 1e12 if peak else None
 
@@ -217,8 +253,10 @@ def main(argv=None) -> int:
     torch.manual_seed(0)
     model = build_world_model(replace(model_cfg), enc_dim, grid).to(device).eval()
     P = grid[0] * grid[1]
-    result["plan"] = {"paper_step": bench_plan(model, sim, P, enc_dim, device, repeats, "paper step (eager)"),
-                      "realtime_step": bench_plan(model, hw, P, enc_dim, device, repeats, "real-time step (eager)")}
+    result["plan"] = {
+        "paper_step": bench_plan(model, sim, P, enc_dim, device, repeats, "paper step (eager)"),
+        "realtime_step": bench_plan(model, hw, P, enc_dim, device, repeats, "real-time step (eager)"),
+    }
     elapsed = time.perf_counter() - t_start
     if args.dry_run:  # inductor's C++ compile of the heads takes many minutes on 2 CPU cores
         result["plan"]["compile_skipped"] = "dry run"
@@ -227,10 +265,12 @@ def main(argv=None) -> int:
     else:
         try:
             cm = compiled(model)
-            result["plan"]["paper_step_compiled"] = bench_plan(cm, sim, P, enc_dim, device, repeats,
-                                                               "paper step (compiled)")
-            result["plan"]["realtime_step_compiled"] = bench_plan(cm, hw, P, enc_dim, device, repeats,
-                                                                  "real-time step (compiled)")
+            result["plan"]["paper_step_compiled"] = bench_plan(
+                cm, sim, P, enc_dim, device, repeats, "paper step (compiled)"
+            )
+            result["plan"]["realtime_step_compiled"] = bench_plan(
+                cm, hw, P, enc_dim, device, repeats, "real-time step (compiled)"
+            )
             del cm
         except Exception as e:  # a compiler failure is a finding, not a crash of the whole check
             result["plan"]["compile_error"] = f"{type(e).__name__}: {str(e)[:300]}"

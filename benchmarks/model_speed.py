@@ -49,19 +49,29 @@ def main() -> None:
     z0 = {v: torch.randn(N, P, D, generator=g) for v in model.views}
     s0 = torch.zeros(N, 7)
     result = {"config": args.config, "threads": torch.get_num_threads(), "samples": N, "rollout": []}
-    lines = [f"{args.config}: {sum(p.numel() for p in model.parameters()):,} params, {N} samples, "
-             f"{torch.get_num_threads()} threads"]
+    lines = [
+        f"{args.config}: {sum(p.numel() for p in model.parameters()):,} params, {N} samples, "
+        f"{torch.get_num_threads()} threads"
+    ]
     for H in args.horizons:
         actions = torch.randn(N, H, 7, generator=g) * 0.02
         with torch.inference_mode():
             fast = best_of(lambda a=actions: model.rollout(z0, s0, a), args.repeats)
             slow = best_of(lambda a=actions: model.rollout_naive(z0, s0, a), args.repeats)
         flops = model.flops_per_rollout(H) * N
-        row = {"horizon": H, "cached_s": fast, "naive_s": slow, "speedup_vs_naive": slow / fast,
-               "gflop": flops / 1e9, "cached_gflops_per_s": flops / fast / 1e9}
+        row = {
+            "horizon": H,
+            "cached_s": fast,
+            "naive_s": slow,
+            "speedup_vs_naive": slow / fast,
+            "gflop": flops / 1e9,
+            "cached_gflops_per_s": flops / fast / 1e9,
+        }
         result["rollout"].append(row)
-        lines.append(f"H={H}: cached {fast * 1e3:8.1f} ms, naive {slow * 1e3:8.1f} ms, speed-up {slow / fast:5.2f}x, "
-                     f"{flops / 1e9:6.1f} GFLOP -> {flops / fast / 1e9:5.1f} GFLOP/s")
+        lines.append(
+            f"H={H}: cached {fast * 1e3:8.1f} ms, naive {slow * 1e3:8.1f} ms, speed-up {slow / fast:5.2f}x, "
+            f"{flops / 1e9:6.1f} GFLOP -> {flops / fast / 1e9:5.1f} GFLOP/s"
+        )
 
     B, T = args.batch or cfg.train.batch_size, cfg.data.frames
     z = {v: torch.randn(B, T, P, D, generator=g) for v in model.views}
@@ -77,10 +87,17 @@ def main() -> None:
 
     dt = best_of(step, args.repeats)
     train_flops = 3 * model.flops_per_clip(T) * B
-    result["train_step"] = {"batch": B, "frames": T, "seconds": dt, "gflop": train_flops / 1e9,
-                            "gflops_per_s": train_flops / dt / 1e9}
-    lines.append(f"train step (batch {B}, {T} frames): {dt:.3f} s, {train_flops / 1e9:.1f} GFLOP -> "
-                 f"{train_flops / dt / 1e9:.1f} GFLOP/s")
+    result["train_step"] = {
+        "batch": B,
+        "frames": T,
+        "seconds": dt,
+        "gflop": train_flops / 1e9,
+        "gflops_per_s": train_flops / dt / 1e9,
+    }
+    lines.append(
+        f"train step (batch {B}, {T} frames): {dt:.3f} s, {train_flops / 1e9:.1f} GFLOP -> "
+        f"{train_flops / dt / 1e9:.1f} GFLOP/s"
+    )
     print(json.dumps(result) if args.json else "\n".join(lines))
 
 

@@ -48,7 +48,7 @@ def matmul_rate(n: int = 1024, repeats: int = 5) -> float:
         t0 = time.perf_counter()
         a @ b
         best = min(best, time.perf_counter() - t0)
-    return 2 * n ** 3 / best
+    return 2 * n**3 / best
 
 
 def time_plan(planner, model, z, s, goal, seed, repeats):
@@ -76,7 +76,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--horizon", type=int, default=2)
     ap.add_argument("--iterations", type=int, default=2)
     ap.add_argument("--chunk-size", type=int, default=256)
-    ap.add_argument("--naive-chunk", type=int, default=None, help="samples per naive rollout call (default: --chunk-size)")
+    ap.add_argument(
+        "--naive-chunk", type=int, default=None, help="samples per naive rollout call (default: --chunk-size)"
+    )
     ap.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32")
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: leave the default)")
@@ -94,10 +96,22 @@ def main(argv=None) -> dict:
     z = {v: torch.randn(P, dim) for v in model.views}
     goal = {v: torch.randn(P, dim) for v in model.views}
     s = torch.tensor([0.5, 0.0, 0.3, 3.1, 0.0, 0.0, 0.0])
-    plan_cfg = PlanConfig(samples=args.samples, topk=min(16, args.samples), iterations=args.iterations,
-                          horizon=args.horizon, chunk_size=args.chunk_size, dtype=args.dtype)
-    naive_cfg = PlanConfig(samples=args.samples, topk=min(16, args.samples), iterations=args.iterations,
-                           horizon=args.horizon, chunk_size=args.naive_chunk or args.chunk_size, dtype=args.dtype)
+    plan_cfg = PlanConfig(
+        samples=args.samples,
+        topk=min(16, args.samples),
+        iterations=args.iterations,
+        horizon=args.horizon,
+        chunk_size=args.chunk_size,
+        dtype=args.dtype,
+    )
+    naive_cfg = PlanConfig(
+        samples=args.samples,
+        topk=min(16, args.samples),
+        iterations=args.iterations,
+        horizon=args.horizon,
+        chunk_size=args.naive_chunk or args.chunk_size,
+        dtype=args.dtype,
+    )
     rate = matmul_rate()
     with torch.no_grad():
         t_opt, r_opt = time_plan(CEMPlanner(plan_cfg), model, z, s, goal, 0, args.repeats)
@@ -105,26 +119,41 @@ def main(argv=None) -> dict:
     rollouts = r_opt.info["rollouts"]  # sampled sequences + the zero-action baseline + the final plan
     step_flops = rollouts * model.flops_per_rollout(args.horizon)
     out = {
-        "config": args.config, "samples": args.samples, "horizon": args.horizon, "iterations": args.iterations,
-        "dtype": args.dtype, "threads": torch.get_num_threads(),
-        "seconds_per_step": t_opt, "seconds_per_step_naive": t_naive, "speedup_vs_naive": t_naive / t_opt,
+        "config": args.config,
+        "samples": args.samples,
+        "horizon": args.horizon,
+        "iterations": args.iterations,
+        "dtype": args.dtype,
+        "threads": torch.get_num_threads(),
+        "seconds_per_step": t_opt,
+        "seconds_per_step_naive": t_naive,
+        "speedup_vs_naive": t_naive / t_opt,
         "plans_match": bool(torch.allclose(r_opt.actions, r_naive.actions, atol=1e-4)),
-        "flops_per_step": step_flops, "achieved_flops_per_s": step_flops / t_opt,
-        "matmul_flops_per_s": rate, "fraction_of_matmul_rate": step_flops / t_opt / rate,
-        "paper_step_flops_h1": paper_step_flops(1), "paper_step_flops_h2": paper_step_flops(2),
+        "flops_per_step": step_flops,
+        "achieved_flops_per_s": step_flops / t_opt,
+        "matmul_flops_per_s": rate,
+        "fraction_of_matmul_rate": step_flops / t_opt / rate,
+        "paper_step_flops_h1": paper_step_flops(1),
+        "paper_step_flops_h2": paper_step_flops(2),
     }
     if args.json:
         print(json.dumps(out))
     else:
-        print(f"planning step ({args.config}, N={args.samples}, H={args.horizon}, I={args.iterations}, {args.dtype}, "
-              f"{out['threads']} threads)")
+        print(
+            f"planning step ({args.config}, N={args.samples}, H={args.horizon}, I={args.iterations}, {args.dtype}, "
+            f"{out['threads']} threads)"
+        )
         print(f"  optimised (KV cache, views batched): {t_opt:.3f} s")
         print(f"  naive (recompute frames, views sequential): {t_naive:.3f} s")
         print(f"  speed-up: {out['speedup_vs_naive']:.2f}x   plans match: {out['plans_match']}")
-        print(f"  achieved {out['achieved_flops_per_s'] / 1e9:.1f} GFLOP/s of {step_flops / 1e9:.2f} GFLOP; "
-              f"matmul on this machine {rate / 1e9:.1f} GFLOP/s ({100 * out['fraction_of_matmul_rate']:.0f}%)")
-        print(f"  paper configuration (DUET-DINO, N=800, I=2): {out['paper_step_flops_h1'] / 1e12:.0f} TFLOP per step "
-              f"at H=1, {out['paper_step_flops_h2'] / 1e12:.0f} TFLOP at H=2")
+        print(
+            f"  achieved {out['achieved_flops_per_s'] / 1e9:.1f} GFLOP/s of {step_flops / 1e9:.2f} GFLOP; "
+            f"matmul on this machine {rate / 1e9:.1f} GFLOP/s ({100 * out['fraction_of_matmul_rate']:.0f}%)"
+        )
+        print(
+            f"  paper configuration (DUET-DINO, N=800, I=2): {out['paper_step_flops_h1'] / 1e12:.0f} TFLOP per step "
+            f"at H=1, {out['paper_step_flops_h2'] / 1e12:.0f} TFLOP at H=2"
+        )
     return out
 
 

@@ -38,8 +38,13 @@ SIM_SAFETY = SafetyConfig(workspace_min=(0.2, -0.5, -0.15), workspace_max=(0.8, 
 
 def build_policy(model_kind: str, samples: int, threads: int, image: int, tmp: Path) -> Policy:
     cfg = ServeConfig(safety=SIM_SAFETY, planning_threads=threads, max_connections=64)
-    plan = PlanConfig(samples=samples, topk=max(2, samples // 8), iterations=2, temperature=0.1,
-                      max_action=(0.06, 0.06, 0.06, 0.3, 0.3, 0.3, 1.0))
+    plan = PlanConfig(
+        samples=samples,
+        topk=max(2, samples // 8),
+        iterations=2,
+        temperature=0.1,
+        max_action=(0.06, 0.06, 0.06, 0.3, 0.3, 0.3, 1.0),
+    )
     s0 = PandaKinematics().fk_state(HOME_Q)
     goal_state = s0 + np.array([0.05, -0.05, 0.05, 0, 0, 0, 0])
     rng = np.random.default_rng(0)
@@ -59,8 +64,9 @@ def build_policy(model_kind: str, samples: int, threads: int, image: int, tmp: P
     return Policy(model, plan, cfg, goal=Goal(imgs), name="tiny")
 
 
-def client_loop(port: int, n: int, deadline: float, image: int, seed: int, lat: list, errors: list, statuses: dict,
-                bar) -> None:
+def client_loop(
+    port: int, n: int, deadline: float, image: int, seed: int, lat: list, errors: list, statuses: dict, bar
+) -> None:
     rng = np.random.default_rng(seed)
     try:
         with ws_client.connect(f"ws://127.0.0.1:{port}", compression=None, max_size=None) as conn:
@@ -97,9 +103,10 @@ def run_level(port: int, clients: int, requests: int, max_seconds: float, image:
     statuses: dict[str, int] = {}
     deadline = time.perf_counter() + max_seconds
     with tqdm(total=clients * requests, desc=f"{clients} client(s)", leave=False) as bar:
-        threads = [threading.Thread(target=client_loop, args=(port, requests, deadline, image, i, lat, errors,
-                                                                 statuses, bar))
-                   for i in range(clients)]
+        threads = [
+            threading.Thread(target=client_loop, args=(port, requests, deadline, image, i, lat, errors, statuses, bar))
+            for i in range(clients)
+        ]
         t0 = time.perf_counter()
         for t in threads:
             t.start()
@@ -107,10 +114,18 @@ def run_level(port: int, clients: int, requests: int, max_seconds: float, image:
             t.join(max_seconds + 60)
         wall = time.perf_counter() - t0
     ms = np.array(lat) * 1000 if lat else np.array([np.nan])
-    return {"clients": clients, "requests": len(lat), "errors": len(errors), "seconds": wall,
-            "requests_per_s": len(lat) / wall, "p50_ms": float(np.percentile(ms, 50)),
-            "p90_ms": float(np.percentile(ms, 90)), "p99_ms": float(np.percentile(ms, 99)),
-            "statuses": statuses, "first_error": errors[0] if errors else None}
+    return {
+        "clients": clients,
+        "requests": len(lat),
+        "errors": len(errors),
+        "seconds": wall,
+        "requests_per_s": len(lat) / wall,
+        "p50_ms": float(np.percentile(ms, 50)),
+        "p90_ms": float(np.percentile(ms, 90)),
+        "p99_ms": float(np.percentile(ms, 99)),
+        "statuses": statuses,
+        "first_error": errors[0] if errors else None,
+    }
 
 
 def main() -> None:
@@ -133,15 +148,19 @@ def main() -> None:
                 run_level(server.port, 1, args.warmup, args.max_seconds, args.image)
             rows = [run_level(server.port, c, args.requests, args.max_seconds, args.image) for c in args.clients]
     base = rows[0]["requests_per_s"] or float("nan")
-    print(f"serve load ({args.model} model, {args.samples} samples x 2 iterations, {args.threads} planning threads, "
-          f"{args.image}px images, cpu count {os.cpu_count()})")
+    print(
+        f"serve load ({args.model} model, {args.samples} samples x 2 iterations, {args.threads} planning threads, "
+        f"{args.image}px images, cpu count {os.cpu_count()})"
+    )
     print("| clients | requests | errors | req/s | vs 1st | p50 ms | p90 ms | p99 ms | statuses |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for r in rows:
         r["throughput_ratio"] = r["requests_per_s"] / base
-        print(f"| {r['clients']} | {r['requests']} | {r['errors']} | {r['requests_per_s']:.1f} | "
-              f"{r['throughput_ratio']:.2f}x | {r['p50_ms']:.1f} | {r['p90_ms']:.1f} | {r['p99_ms']:.1f} | "
-              f"{r['statuses']} |")
+        print(
+            f"| {r['clients']} | {r['requests']} | {r['errors']} | {r['requests_per_s']:.1f} | "
+            f"{r['throughput_ratio']:.2f}x | {r['p50_ms']:.1f} | {r['p90_ms']:.1f} | {r['p99_ms']:.1f} | "
+            f"{r['statuses']} |"
+        )
     result = {"model": args.model, "samples": args.samples, "threads": args.threads, "image": args.image, "rows": rows}
     if args.json:
         tmp_path = Path(args.json).with_suffix(".tmp")

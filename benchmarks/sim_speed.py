@@ -60,8 +60,14 @@ def tracking(env, policy, steps, seed):
         pe.append(float(G.position_error(s1[:3], tgt[:3])))
         oe.append(math.degrees(float(G.euler_orientation_error(s1[3:6], tgt[3:6]))))
     pe, oe = np.array(pe) * 1000, np.array(oe)
-    return {"pos_mm_mean": pe.mean(), "pos_mm_p95": np.percentile(pe, 95), "pos_mm_max": pe.max(),
-            "ori_deg_mean": oe.mean(), "ori_deg_p95": np.percentile(oe, 95), "ori_deg_max": oe.max()}
+    return {
+        "pos_mm_mean": pe.mean(),
+        "pos_mm_p95": np.percentile(pe, 95),
+        "pos_mm_max": pe.max(),
+        "ori_deg_mean": oe.mean(),
+        "ori_deg_p95": np.percentile(oe, 95),
+        "ori_deg_max": oe.max(),
+    }
 
 
 STABILITY_TASKS = ("reach_butter", "lift_block_cw", "lift_cube_ccw", "angled_diag_cw")
@@ -86,8 +92,14 @@ def instability(episodes: int, steps: int = 40) -> dict:
             unstable.append({"task": task, "seed": seed, "step": e.step})
     for env in envs.values():
         env.close()
-    return {"episodes": episodes, "steps_per_episode": steps, "unstable": len(unstable),
-            "rate": len(unstable) / max(1, episodes), "unstable_runs": unstable, "seconds": time.perf_counter() - t}
+    return {
+        "episodes": episodes,
+        "steps_per_episode": steps,
+        "unstable": len(unstable),
+        "rate": len(unstable) / max(1, episodes),
+        "unstable_runs": unstable,
+        "seconds": time.perf_counter() - t,
+    }
 
 
 def main() -> None:

@@ -27,12 +27,28 @@ from pathlib import Path
 def _config(data_root: str, steps: int, batch: int):
     from duetwm.config import load_config
 
-    cfg = load_config("cpu-duet", overrides={
-        "data": {"sources": [{"format": "lerobot", "root": data_root}], "frames": 4, "fps": 7.5,
-                 "val_fraction": 0.0, "num_workers": 0},
-        "train": {"steps": steps, "batch_size": batch, "warmup_steps": 1, "anneal_steps": 1, "log_every": 1,
-                  "val_every": steps, "ckpt_every": steps, "val_clips": 0},
-    })
+    cfg = load_config(
+        "cpu-duet",
+        overrides={
+            "data": {
+                "sources": [{"format": "lerobot", "root": data_root}],
+                "frames": 4,
+                "fps": 7.5,
+                "val_fraction": 0.0,
+                "num_workers": 0,
+            },
+            "train": {
+                "steps": steps,
+                "batch_size": batch,
+                "warmup_steps": 1,
+                "anneal_steps": 1,
+                "log_every": 1,
+                "val_every": steps,
+                "ckpt_every": steps,
+                "val_clips": 0,
+            },
+        },
+    )
     return cfg
 
 
@@ -52,8 +68,12 @@ def _worker(mode: str, work: Path, steps: int, batch: int) -> dict:
     lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     per_step = [x["clips_per_s"] for x in lines if x["kind"] == "train"][1:]
     clips_per_s = len(per_step) / sum(1.0 / c for c in per_step)  # total clips / total time
-    return {"clips_per_s": clips_per_s, "peak_rss_gb": s["mem/peak_rss_gb"],
-            "flops_per_step": s["flops_per_step"], "loss": s["train"]["loss/total"]}
+    return {
+        "clips_per_s": clips_per_s,
+        "peak_rss_gb": s["mem/peak_rss_gb"],
+        "flops_per_step": s["flops_per_step"],
+        "loss": s["train"]["loss/total"],
+    }
 
 
 def main() -> int:
@@ -82,10 +102,24 @@ def main() -> int:
         write_lerobot(work / "data", lengths=(40,) * args.episodes, h=96, w=160)  # 16:9-ish frames, squashed
 
         def run(mode):
-            out = subprocess.run([sys.executable, __file__, "--worker", mode, "--work", str(work),
-                                  "--steps", str(args.steps), "--batch", str(args.batch)]
-                                 + (["--threads", str(args.threads)] if args.threads else []),
-                                 check=True, capture_output=True, text=True)
+            out = subprocess.run(
+                [
+                    sys.executable,
+                    __file__,
+                    "--worker",
+                    mode,
+                    "--work",
+                    str(work),
+                    "--steps",
+                    str(args.steps),
+                    "--batch",
+                    str(args.batch),
+                ]
+                + (["--threads", str(args.threads)] if args.threads else []),
+                check=True,
+                capture_output=True,
+                text=True,
+            )
             return json.loads(out.stdout.strip().splitlines()[-1])
 
         enc = run("encode")
@@ -93,24 +127,36 @@ def main() -> int:
         fly = run("fly")
     result = {
         "config": "cpu-duet (efficientnet-lite0 128 px, depth 4 x width 128, 4-frame clips)",
-        "steps": args.steps, "batch": args.batch, "threads": args.threads or "default",
-        "encode_s": enc["encode_s"], "cache_frames": enc["frames"],
-        "cache_clips_per_s": cache["clips_per_s"], "fly_clips_per_s": fly["clips_per_s"],
+        "steps": args.steps,
+        "batch": args.batch,
+        "threads": args.threads or "default",
+        "encode_s": enc["encode_s"],
+        "cache_frames": enc["frames"],
+        "cache_clips_per_s": cache["clips_per_s"],
+        "fly_clips_per_s": fly["clips_per_s"],
         "speedup_cache_vs_fly": cache["clips_per_s"] / fly["clips_per_s"],
-        "cache_peak_rss_gb": cache["peak_rss_gb"], "fly_peak_rss_gb": fly["peak_rss_gb"],
-        "cache_flops_per_step": cache["flops_per_step"], "fly_flops_per_step": fly["flops_per_step"],
+        "cache_peak_rss_gb": cache["peak_rss_gb"],
+        "fly_peak_rss_gb": fly["peak_rss_gb"],
+        "cache_flops_per_step": cache["flops_per_step"],
+        "fly_flops_per_step": fly["flops_per_step"],
     }
     if args.json:
         print(json.dumps(result, indent=2))
     else:
         print(f"training throughput, {result['config']}, batch {args.batch}, {args.steps} steps (CPU)")
         print(f"  {'mode':<18}{'clips/s':>10}{'peak RSS GB':>14}{'FLOPs/step':>14}")
-        print(f"  {'feature cache':<18}{cache['clips_per_s']:>10.2f}{cache['peak_rss_gb']:>14.2f}"
-              f"{cache['flops_per_step']:>14.3g}")
-        print(f"  {'encode on the fly':<18}{fly['clips_per_s']:>10.2f}{fly['peak_rss_gb']:>14.2f}"
-              f"{fly['flops_per_step']:>14.3g}")
-        print(f"  cache / on-the-fly throughput ratio: {result['speedup_cache_vs_fly']:.2f}x "
-              f"(one-off duet encode of {enc['frames']} frames x 2 views: {enc['encode_s']:.1f} s)")
+        print(
+            f"  {'feature cache':<18}{cache['clips_per_s']:>10.2f}{cache['peak_rss_gb']:>14.2f}"
+            f"{cache['flops_per_step']:>14.3g}"
+        )
+        print(
+            f"  {'encode on the fly':<18}{fly['clips_per_s']:>10.2f}{fly['peak_rss_gb']:>14.2f}"
+            f"{fly['flops_per_step']:>14.3g}"
+        )
+        print(
+            f"  cache / on-the-fly throughput ratio: {result['speedup_cache_vs_fly']:.2f}x "
+            f"(one-off duet encode of {enc['frames']} frames x 2 views: {enc['encode_s']:.1f} s)"
+        )
     return 0
 
 

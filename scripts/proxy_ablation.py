@@ -56,9 +56,12 @@ def main() -> None:
         val = s["val"]
         rows.append((name, over or "{}", val, time.perf_counter() - t0))
     keys = ("side/error_over_copy", "side/action_over_world", "wrist/error_over_copy", "wrist/action_over_world")
-    lines = [f"Variants of `{args.config}`, {args.steps} steps on `{study}` (held-out proxy):", "",
-             "| variant | overrides | val loss | " + " | ".join(keys) + " |",
-             "|:--|:--|:-:|" + ":-:|" * len(keys)]
+    lines = [
+        f"Variants of `{args.config}`, {args.steps} steps on `{study}` (held-out proxy):",
+        "",
+        "| variant | overrides | val loss | " + " | ".join(keys) + " |",
+        "|:--|:--|:-:|" + ":-:|" * len(keys),
+    ]
     for name, over, val, _ in rows:
         cells = [f"{val[k]:.3f}" if k in val else "--" for k in keys]
         lines.append(f"| {name} | `{over}` | {val['loss']:.4f} | " + " | ".join(cells) + " |")

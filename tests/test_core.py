@@ -77,7 +77,9 @@ def test_config_modules_and_the_simulator_do_not_import_torch():
     import subprocess
     import sys
 
-    code = ("import sys, duetwm.config, duetwm.core, duetwm.serve.config, duetwm.sim.tasks, duetwm.sim.collect, "
-            "duetwm.data.lerobot, duetwm.cli; duetwm.cli.build_parser(); print('torch' in sys.modules)")
+    code = (
+        "import sys, duetwm.config, duetwm.core, duetwm.serve.config, duetwm.sim.tasks, duetwm.sim.collect, "
+        "duetwm.data.lerobot, duetwm.cli; duetwm.cli.build_parser(); print('torch' in sys.modules)"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"

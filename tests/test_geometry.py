@@ -16,7 +16,9 @@ def rng():
 
 
 def random_euler(rng, n):
-    return np.stack([rng.uniform(-math.pi, math.pi, n), rng.uniform(-1.4, 1.4, n), rng.uniform(-math.pi, math.pi, n)], -1)
+    return np.stack(
+        [rng.uniform(-math.pi, math.pi, n), rng.uniform(-1.4, 1.4, n), rng.uniform(-math.pi, math.pi, n)], -1
+    )
 
 
 def test_euler_matrix_matches_scipy(rng):
@@ -45,8 +47,9 @@ def test_axis_angle_round_trip(rng):
 
 def test_actions_are_relative_rotations_across_yaw_wrap():
     # yaw goes 179 deg -> -179 deg: a +2 deg rotation about z, not -358 deg.
-    s = np.array([[0.4, 0.0, 0.3, math.pi, 0.0, math.radians(179), 0.0],
-                  [0.41, 0.0, 0.3, math.pi, 0.0, math.radians(-179), 1.0]])
+    s = np.array(
+        [[0.4, 0.0, 0.3, math.pi, 0.0, math.radians(179), 0.0], [0.41, 0.0, 0.3, math.pi, 0.0, math.radians(-179), 1.0]]
+    )
     a = g.actions_from_states(s)
     assert a.shape == (1, 7)
     np.testing.assert_allclose(a[0, :3], [0.01, 0.0, 0.0], atol=1e-12)
@@ -65,7 +68,9 @@ def test_apply_action_inverts_actions_from_states(rng):
 
 
 def test_torch_and_numpy_agree(rng):
-    states = np.concatenate([rng.normal(size=(2, 6, 3)), random_euler(rng, 12).reshape(2, 6, 3), rng.uniform(0, 1, (2, 6, 1))], -1)
+    states = np.concatenate(
+        [rng.normal(size=(2, 6, 3)), random_euler(rng, 12).reshape(2, 6, 3), rng.uniform(0, 1, (2, 6, 1))], -1
+    )
     a_np = g.actions_from_states(states)
     a_t = g.actions_from_states(torch.from_numpy(states))
     np.testing.assert_allclose(a_t.numpy(), a_np, atol=1e-9)

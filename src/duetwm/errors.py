@@ -32,7 +32,9 @@ class SimulationUnstable(DuetError):
 
     def __init__(self, step: int, task: str, seed: int | None, detail: str = ""):
         self.step, self.task, self.seed, self.detail = int(step), task, seed, detail
-        super().__init__(f"simulation unstable in step {self.step} of {task} (seed {seed}): {detail or 'diverging state'}")
+        super().__init__(
+            f"simulation unstable in step {self.step} of {task} (seed {seed}): {detail or 'diverging state'}"
+        )
 
     def __reduce__(self):  # picklable across worker processes
         return type(self), (self.step, self.task, self.seed, self.detail)

@@ -68,7 +68,6 @@ def _sqrt(x: Array) -> Array:
     return _torch().sqrt(x) if _is_torch(x) else np.sqrt(x)
 
 
-
 def _sin(x: Array) -> Array:
     return _torch().sin(x) if _is_torch(x) else np.sin(x)
 
@@ -135,9 +134,33 @@ def matrix_to_quat(m: Array) -> Array:
     # Four candidate solutions; pick the one with the largest denominator.
     cands = [
         _stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1], 1 + trace], -1),
-        _stack([1 + m00 - m11 - m22, m[..., 0, 1] + m[..., 1, 0], m[..., 0, 2] + m[..., 2, 0], m[..., 2, 1] - m[..., 1, 2]], -1),
-        _stack([m[..., 0, 1] + m[..., 1, 0], 1 - m00 + m11 - m22, m[..., 1, 2] + m[..., 2, 1], m[..., 0, 2] - m[..., 2, 0]], -1),
-        _stack([m[..., 0, 2] + m[..., 2, 0], m[..., 1, 2] + m[..., 2, 1], 1 - m00 - m11 + m22, m[..., 1, 0] - m[..., 0, 1]], -1),
+        _stack(
+            [
+                1 + m00 - m11 - m22,
+                m[..., 0, 1] + m[..., 1, 0],
+                m[..., 0, 2] + m[..., 2, 0],
+                m[..., 2, 1] - m[..., 1, 2],
+            ],
+            -1,
+        ),
+        _stack(
+            [
+                m[..., 0, 1] + m[..., 1, 0],
+                1 - m00 + m11 - m22,
+                m[..., 1, 2] + m[..., 2, 1],
+                m[..., 0, 2] - m[..., 2, 0],
+            ],
+            -1,
+        ),
+        _stack(
+            [
+                m[..., 0, 2] + m[..., 2, 0],
+                m[..., 1, 2] + m[..., 2, 1],
+                1 - m00 - m11 + m22,
+                m[..., 1, 0] - m[..., 0, 1],
+            ],
+            -1,
+        ),
     ]
     keys = _stack([trace, m00, m11, m22], -1)
     choice = keys.argmax(-1) if is_t else np.argmax(keys, axis=-1)

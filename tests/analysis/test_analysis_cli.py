@@ -27,8 +27,13 @@ def _write_clip(path, shift_at, seed):
     states = np.zeros((T, 7))
     states[:, 0] = 0.4 + 0.01 * np.arange(T)
     states[:, 3] = np.pi
-    np.savez(path, side=_frames(shift_at, seed), wrist=_frames(shift_at, seed + 1), states=states,
-             actions=actions_from_states(states))
+    np.savez(
+        path,
+        side=_frames(shift_at, seed),
+        wrist=_frames(shift_at, seed + 1),
+        states=states,
+        actions=actions_from_states(states),
+    )
     return str(path)
 
 
@@ -45,23 +50,47 @@ def workdir(tmp_path_factory):
     d = tmp_path_factory.mktemp("analysis")
     clips = [_write_clip(d / "a.npz", 3, 0), _write_clip(d / "b.npz", 2, 10)]
     torch.manual_seed(0)
-    cfg = Config(name="tiny", encoder=EncoderConfig(name="efficientnet-lite0", image_size=64),
-                 model=ModelConfig(variant="duet", depth=1, width=32, heads=2, xattn_depth=1, xattn_heads=2,
-                                   max_frames=8))
+    cfg = Config(
+        name="tiny",
+        encoder=EncoderConfig(name="efficientnet-lite0", image_size=64),
+        model=ModelConfig(variant="duet", depth=1, width=32, heads=2, xattn_depth=1, xattn_heads=2, max_frames=8),
+    )
     enc = build_encoder(cfg.encoder)
     model = build_world_model(cfg.model, enc_dim=enc.dim, patch_grid=enc.patch_grid, encoder=enc)
     run = d / "run"
-    save_checkpoint(run, 1, model_state=trainable_state_dict(model), state={"step": 1}, config_yaml=cfg.to_yaml(),
-                    meta={"encoder_fingerprint": enc.fingerprint(), "enc_dim": enc.dim,
-                          "patch_grid": list(enc.patch_grid), "image_size": enc.image_size})
+    save_checkpoint(
+        run,
+        1,
+        model_state=trainable_state_dict(model),
+        state={"step": 1},
+        config_yaml=cfg.to_yaml(),
+        meta={
+            "encoder_fingerprint": enc.fingerprint(),
+            "enc_dim": enc.dim,
+            "patch_grid": list(enc.patch_grid),
+            "image_size": enc.image_size,
+        },
+    )
     return {"dir": d, "clips": clips, "run": str(run)}
 
 
 @pytest.mark.slow
 def test_latents_end_to_end(workdir, capsys):
     out = workdir["dir"] / "lat"
-    rc = main(["analyze", "latents", "--episode", *workdir["clips"], "--checkpoint", workdir["run"],
-               "--encoder", "efficientnet-lite0@64", "--out", str(out)])
+    rc = main(
+        [
+            "analyze",
+            "latents",
+            "--episode",
+            *workdir["clips"],
+            "--checkpoint",
+            workdir["run"],
+            "--encoder",
+            "efficientnet-lite0@64",
+            "--out",
+            str(out),
+        ]
+    )
     assert rc == 0
     res = json.loads((out / "latents.json").read_text())
     enc = res["encoders"]["efficientnet-lite0@64"]
@@ -90,9 +119,27 @@ def test_latents_end_to_end(workdir, capsys):
 @pytest.mark.slow
 def test_patches_end_to_end(workdir):
     out = workdir["dir"] / "pat"
-    rc = main(["analyze", "patches", "--episode", workdir["clips"][0], "--t", "2", "--view", "wrist",
-               "--patch", "1,2", "--checkpoint", workdir["run"], "--encoder", "efficientnet-lite0@64",
-               "--out", str(out), "--json"])
+    rc = main(
+        [
+            "analyze",
+            "patches",
+            "--episode",
+            workdir["clips"][0],
+            "--t",
+            "2",
+            "--view",
+            "wrist",
+            "--patch",
+            "1,2",
+            "--checkpoint",
+            workdir["run"],
+            "--encoder",
+            "efficientnet-lite0@64",
+            "--out",
+            str(out),
+            "--json",
+        ]
+    )
     assert rc == 0
     summary = json.loads((out / "patches.json").read_text())
     assert [s["label"] for s in summary["sources"]] == ["efficientnet-lite0@64", "run"]
@@ -114,15 +161,28 @@ def test_data_module_episodes_and_clip_files(workdir):
     root = workdir["dir"] / "lerobot"
     write_lerobot(root, lengths=(9, 13), h=32, w=48)
     out = workdir["dir"] / "pat_lr"
-    rc = main(["analyze", "patches", "--episode", f"{root}#1", "--t", "2", "--pixel", "47,0",
-               "--encoder", "efficientnet-lite0@64", "--out", str(out)])
+    rc = main(
+        [
+            "analyze",
+            "patches",
+            "--episode",
+            f"{root}#1",
+            "--t",
+            "2",
+            "--pixel",
+            "47,0",
+            "--encoder",
+            "efficientnet-lite0@64",
+            "--out",
+            str(out),
+        ]
+    )
     assert rc == 0
     s = json.loads((out / "patches.json").read_text())
     assert s["frames"] == 4 and s["fps"] == pytest.approx(15 / 4)  # rows 0, 4, 8, 12
     assert s["sources"][0]["patch"] == [0, 3]
     clip = workdir["dir"] / "lr_clip.npz"
-    assert main(["data", "clip", str(root), "--episode", "1", "--start", "0", "--frames", "4",
-                 "--out", str(clip)]) == 0
+    assert main(["data", "clip", str(root), "--episode", "1", "--start", "0", "--frames", "4", "--out", str(clip)]) == 0
     lat_ep, lat_clip = workdir["dir"] / "lat_ep", workdir["dir"] / "lat_clip"
     base = ["analyze", "latents", "--encoder", "efficientnet-lite0@64", "--out"]
     assert main(base + [str(lat_ep), "--episode", f"{root}#1"]) == 0
@@ -135,15 +195,19 @@ def test_data_module_episodes_and_clip_files(workdir):
     from duetwm.data.index import build_index
 
     index = workdir["dir"] / "index.parquet"
-    build_index(root, "lerobot", out=index, cfg=IndexConfig(frames=4, check_decode=False, filters=("length",)),
-                progress=False)
+    build_index(
+        root, "lerobot", out=index, cfg=IndexConfig(frames=4, check_decode=False, filters=("length",)), progress=False
+    )
     lat_ix = workdir["dir"] / "lat_ix"
     assert main(base + [str(lat_ix), "--episode", f"{index}#0"]) == 0
     c = json.loads((lat_ix / "latents.json").read_text())
     assert c["episodes"][0]["rows"] == [0, 4, 8, 12]
     for v in ("side", "wrist"):
-        np.testing.assert_allclose(c["encoders"]["efficientnet-lite0@64"]["curves"][v]["mean"],
-                                   a["encoders"]["efficientnet-lite0@64"]["curves"][v]["mean"], rtol=1e-5)
+        np.testing.assert_allclose(
+            c["encoders"]["efficientnet-lite0@64"]["curves"][v]["mean"],
+            a["encoders"]["efficientnet-lite0@64"]["curves"][v]["mean"],
+            rtol=1e-5,
+        )
     for v in ("side", "wrist"):
         ca = a["encoders"]["efficientnet-lite0@64"]["curves"][v]["mean"]
         cb = b["encoders"]["efficientnet-lite0@64"]["curves"][v]["mean"]
@@ -151,30 +215,60 @@ def test_data_module_episodes_and_clip_files(workdir):
         assert min(ca) > 0  # the row-coded frames change every step
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["--t", "2", "--view", "wrist", "--patch", "4,0"], "outside the 4x4 patch grid"),
-    (["--t", str(T - 1), "--view", "wrist", "--patch", "0,0"], "last frame"),
-    (["--t", "1", "--view", "top", "--patch", "0,0"], "unknown view 'top'"),
-    (["--t", "1", "--view", "side", "--patch", "a,b"], "comma-separated"),
-])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--t", "2", "--view", "wrist", "--patch", "4,0"], "outside the 4x4 patch grid"),
+        (["--t", str(T - 1), "--view", "wrist", "--patch", "0,0"], "last frame"),
+        (["--t", "1", "--view", "top", "--patch", "0,0"], "unknown view 'top'"),
+        (["--t", "1", "--view", "side", "--patch", "a,b"], "comma-separated"),
+    ],
+)
 def test_patches_bad_arguments(workdir, capsys, argv, message):
-    rc = main(["analyze", "patches", "--episode", workdir["clips"][0], "--encoder", "efficientnet-lite0@64",
-               "--out", str(workdir["dir"] / "bad"), *argv])
+    rc = main(
+        [
+            "analyze",
+            "patches",
+            "--episode",
+            workdir["clips"][0],
+            "--encoder",
+            "efficientnet-lite0@64",
+            "--out",
+            str(workdir["dir"] / "bad"),
+            *argv,
+        ]
+    )
     assert rc == 2
     assert message in capsys.readouterr().err
 
 
 def test_bad_episode_and_encoder_spec(workdir, capsys):
-    assert main(["analyze", "latents", "--episode", str(workdir["dir"] / "nope.npz"), "--out",
-                 str(workdir["dir"] / "x")]) == 2
+    assert (
+        main(["analyze", "latents", "--episode", str(workdir["dir"] / "nope.npz"), "--out", str(workdir["dir"] / "x")])
+        == 2
+    )
     assert "does not exist" in capsys.readouterr().err
     bad = workdir["dir"] / "bad.npz"
-    np.savez(bad, side=np.zeros((3, 8, 8, 3), np.uint8), wrist=np.zeros((2, 8, 8, 3), np.uint8),
-             states=np.zeros((3, 7)))
+    np.savez(
+        bad, side=np.zeros((3, 8, 8, 3), np.uint8), wrist=np.zeros((2, 8, 8, 3), np.uint8), states=np.zeros((3, 7))
+    )
     assert main(["analyze", "latents", "--episode", str(bad), "--out", str(workdir["dir"] / "x")]) == 2
     assert "must agree on T" in capsys.readouterr().err
-    assert main(["analyze", "latents", "--episode", workdir["clips"][0], "--encoder", "resnet50",
-                 "--out", str(workdir["dir"] / "x")]) == 2
+    assert (
+        main(
+            [
+                "analyze",
+                "latents",
+                "--episode",
+                workdir["clips"][0],
+                "--encoder",
+                "resnet50",
+                "--out",
+                str(workdir["dir"] / "x"),
+            ]
+        )
+        == 2
+    )
     assert "NAME[@SIZE][=PATH]" in capsys.readouterr().err
 
 
@@ -182,8 +276,9 @@ def test_out_that_is_a_file_is_a_clear_error(workdir, capsys):
     f = workdir["dir"] / "not_a_dir"
     f.write_text("x")
     for cmd in (["latents"], ["patches", "--t", "1", "--view", "wrist", "--patch", "0,0"]):
-        rc = main(["analyze", *cmd, "--episode", workdir["clips"][0], "--encoder", "efficientnet-lite0@64",
-                   "--out", str(f)])
+        rc = main(
+            ["analyze", *cmd, "--episode", workdir["clips"][0], "--encoder", "efficientnet-lite0@64", "--out", str(f)]
+        )
         assert rc == 2
         assert "is not a directory" in capsys.readouterr().err
     assert f.read_text() == "x"

@@ -131,15 +131,20 @@ def test_one_step_predictions_match_real_rollout():
     pred = one_step_predictions(model, z, states, actions, context=1)
     with torch.no_grad():
         for t in range(T - 1):
-            ref = model.rollout({v: z[v][t:t + 1] for v in model.views}, states[t:t + 1], actions[None, t:t + 1])
+            ref = model.rollout({v: z[v][t : t + 1] for v in model.views}, states[t : t + 1], actions[None, t : t + 1])
             for v in model.views:
                 torch.testing.assert_close(pred[v][t], ref[v][0, 0], atol=1e-5, rtol=1e-4)
 
 
 def test_bad_view_and_time():
-    ep = AnalysisEpisode(name="e", side=np.zeros((3, 8, 8, 3), np.uint8), wrist=np.zeros((3, 8, 8, 3), np.uint8),
-                         states=np.zeros((3, 7), np.float32), actions=np.zeros((2, 7), np.float32),
-                         rows=np.arange(3))
+    ep = AnalysisEpisode(
+        name="e",
+        side=np.zeros((3, 8, 8, 3), np.uint8),
+        wrist=np.zeros((3, 8, 8, 3), np.uint8),
+        states=np.zeros((3, 7), np.float32),
+        actions=np.zeros((2, 7), np.float32),
+        rows=np.arange(3),
+    )
     with pytest.raises(DataError, match="unknown view 'top'"):
         check_view("top")
     with pytest.raises(DataError, match="last frame"):

@@ -44,7 +44,9 @@ def test_corrupt_and_truncated_mp4(good, tmp_path):
     data = bytearray(wrist.read_bytes())
     data[:64] = b"\x00garbage" * 8
     wrist.write_bytes(bytes(data))
-    with pytest.raises(DataError, match="33333333.mp4.*unreadable video|33333333.mp4.*no frames|33333333.mp4.*no video"):
+    with pytest.raises(
+        DataError, match="33333333.mp4.*unreadable video|33333333.mp4.*no frames|33333333.mp4.*no video"
+    ):
         read_episode(d, "droid-raw")
     side = mp4(d, "22222222")  # the right camera
     side.write_bytes(side.read_bytes()[: side.stat().st_size // 2])
@@ -212,8 +214,15 @@ def test_index_skips_and_records_reasons(tmp_path):
     out = tmp_path / "idx.parquet"
     rows, meta = build_index(root, "droid-raw", out=out, cfg=cfg, progress=False)
     status = {r["path"].rsplit("/", 1)[1]: r["status"] for r in rows}
-    assert status == {"ok1": "ok", "ok2": "failure", "short": "too_short", "idle": "idle", "nocam": "missing_camera",
-                      "badh5": "unreadable", "badvid": "unreadable"}
+    assert status == {
+        "ok1": "ok",
+        "ok2": "failure",
+        "short": "too_short",
+        "idle": "idle",
+        "nocam": "missing_camera",
+        "badh5": "unreadable",
+        "badvid": "unreadable",
+    }
     assert meta["counts"] == {"ok": 1, "failure": 1, "too_short": 1, "idle": 1, "missing_camera": 1, "unreadable": 2}
     detail = {r["path"].rsplit("/", 1)[1]: r["detail"] for r in rows}
     assert "trajectory.h5" in detail["badh5"] and "22222222.mp4" in detail["badvid"]
@@ -222,8 +231,9 @@ def test_index_skips_and_records_reasons(tmp_path):
     ok = [r for r in loaded if r["status"] == "ok"][0]
     assert ok["length"] == 19 and ok["side_video"].endswith("22222222.mp4") and ok["success"] is True
     # filters are configurable: without "success" the failure is kept, without "motion" idle too
-    rows2, _ = build_index(root, "droid-raw", cfg=IndexConfig(frames=4, filters=("length",), include_failures=False),
-                           progress=False)
+    rows2, _ = build_index(
+        root, "droid-raw", cfg=IndexConfig(frames=4, filters=("length",), include_failures=False), progress=False
+    )
     assert {r["path"].rsplit("/", 1)[1] for r in rows2 if r["status"] == "ok"} == {"ok1", "ok2", "idle"}
     with pytest.raises(ConfigError, match="index.filters"):
         IndexConfig(filters=("length", "colour"))

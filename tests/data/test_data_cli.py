@@ -15,7 +15,9 @@ def test_index_inspect_clip(tmp_path, capsys):
     T.write_roboarena(root / "s1", policy="octo", n=6)  # too short for 4 frames at 4 fps
     T.write_roboarena(root / "s2", policy="pi0", n=20, cameras=("left", "wrist"))  # no right camera
     out = tmp_path / "index" / "ra.parquet"
-    assert main(["data", "index", str(root), "--format", "roboarena", "--out", str(out), "--frames", "4", "--quiet"]) == 0
+    assert (
+        main(["data", "index", str(root), "--format", "roboarena", "--out", str(out), "--frames", "4", "--quiet"]) == 0
+    )
     text = capsys.readouterr().out
     assert "3 episodes, 1 usable" in text and "too_short" in text and "missing_camera" in text
     summary = json.loads(out.with_suffix(".json").read_text())
@@ -31,8 +33,25 @@ def test_index_inspect_clip(tmp_path, capsys):
     assert "roboarena, 2 episodes" in capsys.readouterr().out
 
     clip = tmp_path / "clip.npz"
-    rc = main(["data", "clip", str(root / "s1"), "--format", "roboarena", "--episode", "1", "--start", "3",
-               "--frames", "4", "--fps", "5", "--out", str(clip)])
+    rc = main(
+        [
+            "data",
+            "clip",
+            str(root / "s1"),
+            "--format",
+            "roboarena",
+            "--episode",
+            "1",
+            "--start",
+            "3",
+            "--frames",
+            "4",
+            "--fps",
+            "5",
+            "--out",
+            str(clip),
+        ]
+    )
     assert rc == 0
     z = np.load(clip)
     rows = 3 + 3 * np.arange(4)  # 15 Hz at 5 FPS -> every 3rd row
@@ -50,14 +69,32 @@ def test_cli_errors_exit_2(tmp_path, capsys):
     assert main(["data", "inspect", str(tmp_path)]) == 2
     assert "cannot tell the dataset format" in capsys.readouterr().err
     T.write_lerobot(tmp_path / "lr", lengths=(10,))
-    assert main(["data", "clip", str(tmp_path / "lr"), "--episode", "3", "--start", "0", "--out", str(tmp_path / "c.npz")]) == 2
+    assert (
+        main(["data", "clip", str(tmp_path / "lr"), "--episode", "3", "--start", "0", "--out", str(tmp_path / "c.npz")])
+        == 2
+    )
     assert "--episode 3 out of range" in capsys.readouterr().err
     assert main(["data", "clip", str(tmp_path / "lr"), "--start", "5", "--out", str(tmp_path / "c.npz")]) == 2
     assert "clip start 5" in capsys.readouterr().err
     for bad in (["--fps", "0"], ["--fps", "-4"], ["--frames", "1"]):  # no ZeroDivisionError, no 1-frame clip
         assert main(["data", "clip", str(tmp_path / "lr"), "--start", "0", *bad, "--out", str(tmp_path / "c.npz")]) == 2
         assert "frames >= 2 and fps > 0" in capsys.readouterr().err
-    assert main(["data", "index", str(tmp_path / "lr"), "--format", "lerobot", "--out", str(tmp_path / "i.parquet"),
-                 "--filters", "length,colour", "--quiet"]) == 2
+    assert (
+        main(
+            [
+                "data",
+                "index",
+                str(tmp_path / "lr"),
+                "--format",
+                "lerobot",
+                "--out",
+                str(tmp_path / "i.parquet"),
+                "--filters",
+                "length,colour",
+                "--quiet",
+            ]
+        )
+        == 2
+    )
     assert "colour" in capsys.readouterr().err
     assert not (tmp_path / "c.npz").exists()

@@ -66,7 +66,9 @@ def test_resize_squash_and_crop():
     cr = resize_frames(f, 10, channels="first", mode="crop")
     assert sq.shape == cr.shape == (1, 3, 10, 10) and sq.dtype == torch.uint8
     last = resize_frames(f, (5, 10), channels="last")
-    assert last.shape == (1, 5, 10, 3) and torch.equal(last.permute(0, 3, 1, 2), resize_frames(f, (5, 10), channels="first"))
+    assert last.shape == (1, 5, 10, 3) and torch.equal(
+        last.permute(0, 3, 1, 2), resize_frames(f, (5, 10), channels="first")
+    )
     assert sq[0, 0, :, :2].float().mean() > 150  # squash keeps the left quarter (2.5 of 10 columns)
     assert cr.float().max() == 0  # the centre square (columns 10..30) is dark
     with pytest.raises(DataError):
@@ -93,7 +95,9 @@ def test_dataset_items_match_index_and_grid(data):
     assert [T.decode_row(f.permute(1, 2, 0).numpy()) for f in fr["side"]] == [(0, 1), (8, 1)]
     nofr = ClipDataset(data / "droid.parquet", frames=4, fps=4.0, load_images=False)
     it = nofr[3]
-    assert "side" not in it and torch.equal(it["states"], ds[3]["states"]) and torch.equal(it["actions"], ds[3]["actions"])
+    assert (
+        "side" not in it and torch.equal(it["states"], ds[3]["states"]) and torch.equal(it["actions"], ds[3]["actions"])
+    )
     all_starts = ClipDataset(data / "droid.parquet", frames=4, fps=4.0, start_grid=1, load_images=False)
     assert len(all_starts) == (29 - 13 + 1) + (20 - 13 + 1)
 
@@ -111,8 +115,14 @@ def test_mixture_is_deterministic_weighted_and_worker_safe(data):
     ds.set_epoch(1)
     assert [ds[i]["rows"].tolist() for i in range(50)] != [again[i]["rows"].tolist() for i in range(50)]
     # decoding in 2 DataLoader workers gives exactly the items of the main process
-    img = ClipDataset([(data / "lr.parquet", 1.0), (data / "droid.parquet", 1.0)], frames=4, fps=4.0, image_size=16,
-                      samples_per_epoch=12, seed=1)
+    img = ClipDataset(
+        [(data / "lr.parquet", 1.0), (data / "droid.parquet", 1.0)],
+        frames=4,
+        fps=4.0,
+        image_size=16,
+        samples_per_epoch=12,
+        seed=1,
+    )
     _ = img[0]  # the parent holds open files before forking
     ref = [img[i] for i in range(12)]
     loader = torch.utils.data.DataLoader(img, batch_size=3, num_workers=2, shuffle=False)
@@ -132,8 +142,13 @@ def test_split_by_episode_and_config(data):
     assert ids_tr.isdisjoint(ids_va) and ids_tr | ids_va == {r["episode_id"] for r in full.episodes()}
     assert all(split_of(i, 0.5) == "val" for i in ids_va)
     assert len(tr) + len(va) == len(full)
-    cfg = DataConfig(sources=[SourceConfig(format="lerobot", root=str(data / "lr"), weight=2.0),
-                              SourceConfig(format="droid-raw", index=str(data / "droid.parquet"))], frames=4)
+    cfg = DataConfig(
+        sources=[
+            SourceConfig(format="lerobot", root=str(data / "lr"), weight=2.0),
+            SourceConfig(format="droid-raw", index=str(data / "droid.parquet")),
+        ],
+        frames=4,
+    )
     ds = ClipDataset.from_config(cfg, image_size=16, split="train", samples_per_epoch=20)
     assert len(ds.sources) == 2 and ds[0]["side"].shape == (4, 3, 16, 16)
     with pytest.raises(ConfigError, match="data.resize"):

@@ -23,7 +23,11 @@ def test_writer_layout_is_v3(tmp_path):
     assert info["data_path"] == "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
     assert info["video_path"] == "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
     feats = info["features"]
-    assert feats["observation.images.side"]["dtype"] == "video" and feats["observation.images.side"]["shape"] == [H, W, 3]
+    assert feats["observation.images.side"]["dtype"] == "video" and feats["observation.images.side"]["shape"] == [
+        H,
+        W,
+        3,
+    ]
     assert feats["observation.state"]["shape"] == [7] and feats["observation.state"]["names"][5] == "yaw"
     for key in ("timestamp", "frame_index", "episode_index", "index", "task_index"):
         assert key in feats
@@ -84,7 +88,9 @@ def test_float32_states_and_explicit_actions(tmp_path):
 def test_resume_appends_and_exposes_extras(tmp_path):
     with LeRobotWriter(tmp_path, fps=15, image_size=(H, W)) as w:
         for seed in (11, 12):
-            w.add_episode(T.row_frames(6, 1), T.row_frames(6, 3), T.known_states(6, seed=seed), extra={"seed": np.int64(seed)})
+            w.add_episode(
+                T.row_frames(6, 1), T.row_frames(6, 3), T.known_states(6, seed=seed), extra={"seed": np.int64(seed)}
+            )
     w = LeRobotWriter(tmp_path, fps=15, image_size=(H, W))
     assert w.num_episodes == 2 and [e["seed"] for e in w.episode_extras()] == [11, 12]
     assert w.add_episode(T.row_frames(7, 1), T.row_frames(7, 3), T.known_states(7, seed=13), extra={"seed": 13}) == 2
@@ -134,7 +140,7 @@ def test_writer_rejects_bad_input(tmp_path):
         w.add_episode(T.row_frames(4, 1), T.row_frames(4, 3), s, extra={"x": object()})
     assert w.num_episodes == 0
     (tmp_path / "old" / "meta").mkdir(parents=True)  # appending to a dataset whose info.json is damaged
-    for text, msg in (("{\"fps\": 15", "unreadable info.json"), ("[15]", "not a LeRobot info object")):
+    for text, msg in (('{"fps": 15', "unreadable info.json"), ("[15]", "not a LeRobot info object")):
         (tmp_path / "old" / "meta" / "info.json").write_text(text)
         with pytest.raises(DataError, match=msg):
             LeRobotWriter(tmp_path / "old", fps=15, image_size=(H, W))

@@ -20,7 +20,9 @@ def test_droid_raw_right_camera_is_smaller_y(tmp_path, ext1_y, ext2_y):
     ep = read_episode(tmp_path / "traj", format="droid-raw")  # default side_camera="right"
     assert rows_and_cams(ep.side_frames([0, 7, 18])) == [(0, right), (7, right), (18, right)]
     assert rows_and_cams(ep.wrist_frames([5])) == [(5, T.CAMERA_IDS["wrist"])]
-    assert rows_and_cams(read_episode(tmp_path / "traj", "droid-raw", side_camera="left").side_frames([3])) == [(3, left)]
+    assert rows_and_cams(read_episode(tmp_path / "traj", "droid-raw", side_camera="left").side_frames([3])) == [
+        (3, left)
+    ]
     assert rows_and_cams(read_episode(tmp_path / "traj", "droid-raw", side_camera="ext1").side_frames([3])) == [(3, 1)]
     assert rows_and_cams(read_episode(tmp_path / "traj", "droid-raw", side_camera="ext2").side_frames([3])) == [(3, 2)]
 
@@ -91,9 +93,15 @@ def test_lerobot_reads_droid_port_keys(tmp_path):
 
     n = 12
     states = T.known_states(n)
-    w = LeRobotWriter(tmp_path, fps=15, image_size=(32, 48), pix_fmt="yuv444p", crf=0,
-                      camera_keys=("observation.images.exterior_1_left", "observation.images.wrist_left"),
-                      state_key="observation.state.cartesian_position_full")
+    w = LeRobotWriter(
+        tmp_path,
+        fps=15,
+        image_size=(32, 48),
+        pix_fmt="yuv444p",
+        crf=0,
+        camera_keys=("observation.images.exterior_1_left", "observation.images.wrist_left"),
+        state_key="observation.state.cartesian_position_full",
+    )
     w.add_episode(T.row_frames(n, 1), T.row_frames(n, 3), states, task="open the drawer")
     w.close()
     # Rewrite the frame table the way the port stores it: a 6-D pose and a 1-D gripper column.
@@ -101,20 +109,35 @@ def test_lerobot_reads_droid_port_keys(tmp_path):
     t = pq.read_table(path)
     full = np.asarray(t.column("observation.state.cartesian_position_full").to_pylist())
     t = t.drop(["observation.state.cartesian_position_full"])
-    t = t.append_column("observation.state.cartesian_position", pa.array(list(full[:, :6]), type=pa.list_(pa.float32(), 6)))
-    t = t.append_column("observation.state.gripper_position", pa.array(list(full[:, 6:]), type=pa.list_(pa.float32(), 1)))
+    t = t.append_column(
+        "observation.state.cartesian_position", pa.array(list(full[:, :6]), type=pa.list_(pa.float32(), 6))
+    )
+    t = t.append_column(
+        "observation.state.gripper_position", pa.array(list(full[:, 6:]), type=pa.list_(pa.float32(), 1))
+    )
     pq.write_table(t, path)
     info = json.loads((tmp_path / "meta/info.json").read_text())
     info["features"]["observation.state.cartesian_position"] = {"dtype": "float32", "shape": [6], "names": None}
     info["features"]["observation.state.gripper_position"] = {"dtype": "float32", "shape": [1], "names": None}
     (tmp_path / "meta/info.json").write_text(json.dumps(info))
-    ep = read_episode(tmp_path, "lerobot", episode=0, side_camera="observation.images.exterior_1_left",
-                      wrist_key="observation.images.wrist_left", state_key="observation.state.cartesian_position",
-                      gripper_key="observation.state.gripper_position")
+    ep = read_episode(
+        tmp_path,
+        "lerobot",
+        episode=0,
+        side_camera="observation.images.exterior_1_left",
+        wrist_key="observation.images.wrist_left",
+        state_key="observation.state.cartesian_position",
+        gripper_key="observation.state.gripper_position",
+    )
     np.testing.assert_array_equal(ep.states, states.astype(np.float32).astype(np.float64))
     assert rows_and_cams(ep.side_frames([0, 11])) == [(0, 1), (11, 1)]
     assert rows_and_cams(ep.wrist_frames([6])) == [(6, 3)]
     assert ep.meta["task"] == "open the drawer"
     with pytest.raises(DataError, match="gripper_key"):
-        read_episode(tmp_path, "lerobot", side_camera="observation.images.exterior_1_left",
-                     wrist_key="observation.images.wrist_left", state_key="observation.state.cartesian_position")
+        read_episode(
+            tmp_path,
+            "lerobot",
+            side_camera="observation.images.exterior_1_left",
+            wrist_key="observation.images.wrist_left",
+            state_key="observation.state.cartesian_position",
+        )

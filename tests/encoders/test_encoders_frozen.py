@@ -24,10 +24,19 @@ def _images(n, h=72, w=96, seed=0):
 @pytest.fixture(scope="module")
 def tiny_dinov3_dir(tmp_path_factory):
     from transformers import DINOv3ViTConfig, DINOv3ViTModel
+
     torch.manual_seed(0)
-    cfg = DINOv3ViTConfig(hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=2,
-                          num_register_tokens=3, patch_size=16, image_size=64, use_gated_mlp=True,
-                          hidden_act="silu")
+    cfg = DINOv3ViTConfig(
+        hidden_size=32,
+        intermediate_size=64,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        num_register_tokens=3,
+        patch_size=16,
+        image_size=64,
+        use_gated_mlp=True,
+        hidden_act="silu",
+    )
     d = tmp_path_factory.mktemp("dinov3")
     DINOv3ViTModel(cfg).eval().save_pretrained(d)
     return d
@@ -36,10 +45,19 @@ def tiny_dinov3_dir(tmp_path_factory):
 @pytest.fixture(scope="module")
 def tiny_vjepa2_dir(tmp_path_factory):
     from transformers import VJEPA2Config, VJEPA2Model
+
     torch.manual_seed(0)
-    cfg = VJEPA2Config(hidden_size=32, num_hidden_layers=2, num_attention_heads=2, mlp_ratio=2.0, crop_size=64,
-                       frames_per_clip=4, pred_hidden_size=32, pred_num_attention_heads=2,
-                       pred_num_hidden_layers=1)
+    cfg = VJEPA2Config(
+        hidden_size=32,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        mlp_ratio=2.0,
+        crop_size=64,
+        frames_per_clip=4,
+        pred_hidden_size=32,
+        pred_num_attention_heads=2,
+        pred_num_hidden_layers=1,
+    )
     d = tmp_path_factory.mktemp("vjepa2")
     VJEPA2Model(cfg).eval().save_pretrained(d)
     return d
@@ -52,6 +70,7 @@ def effnet():
 
 def test_dinov3_roundtrip_drops_cls_and_registers(tiny_dinov3_dir):
     from transformers import DINOv3ViTModel
+
     enc = build_encoder(EncoderConfig(name="dinov3", path=str(tiny_dinov3_dir), image_size=64))
     assert (enc.dim, enc.patch_grid, enc.num_patches) == (32, (4, 4), 16)
     imgs = _images(2)
@@ -61,7 +80,7 @@ def test_dinov3_roundtrip_drops_cls_and_registers(tiny_dinov3_dir):
     with torch.no_grad():
         h = raw(pixel_values=_reference_preprocess(imgs, 64)).last_hidden_state
     assert h.shape[1] == 1 + 3 + 16
-    torch.testing.assert_close(z, h[:, 1 + 3:], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(z, h[:, 1 + 3 :], atol=1e-5, rtol=1e-5)
     # a larger image size is a larger patch grid (RoPE positions)
     enc96 = build_encoder(EncoderConfig(name="dinov3", path=str(tiny_dinov3_dir), image_size=96))
     assert enc96.encode(imgs).shape == (2, 36, 32)
@@ -70,6 +89,7 @@ def test_dinov3_roundtrip_drops_cls_and_registers(tiny_dinov3_dir):
 
 def test_vjepa2_roundtrip_tubelet_and_crop_size(tiny_vjepa2_dir):
     from transformers import VJEPA2Model
+
     enc = build_encoder(EncoderConfig(name="vjepa2", path=str(tiny_vjepa2_dir), image_size=64))
     imgs = _images(2)
     z = enc.encode(imgs)
@@ -102,7 +122,7 @@ def test_uint8_float_numpy_agree_and_chunking(effnet):
     torch.testing.assert_close(effnet.encode(imgs.numpy()), z_u8)
     one = build_encoder(EncoderConfig(name="efficientnet-lite0", image_size=64, batch_size=64))
     torch.testing.assert_close(one.encode(imgs), z_u8, atol=1e-4, rtol=1e-4)  # batch_size 3 chunks vs one batch
-    per_image = torch.cat([effnet.encode(imgs[i:i + 1]) for i in range(7)])
+    per_image = torch.cat([effnet.encode(imgs[i : i + 1]) for i in range(7)])
     torch.testing.assert_close(per_image, z_u8, atol=1e-4, rtol=1e-4)
 
 
@@ -188,6 +208,7 @@ def test_bfloat16_runs_and_returns_float32():
 
 def test_corrupt_or_missing_weights_are_checkpoint_errors(tiny_dinov3_dir, tmp_path):
     import shutil
+
     d = tmp_path / "ckpt"
     shutil.copytree(tiny_dinov3_dir, d)
     weights = next(d.glob("*.safetensors"))

@@ -10,11 +10,27 @@ from duetwm.cli import main
 @pytest.mark.slow
 def test_duet_eval_baselines_on_real_sim(tmp_path, capsys):
     out = tmp_path / "res"
-    args = ["eval", "--planner", "zero", "--planner", "oracle", "--suite", "reach", "--tasks", "reach_apple",
-            "--runs", "1", "--max-steps", "8", "--out", str(out), "--json"]
+    args = [
+        "eval",
+        "--planner",
+        "zero",
+        "--planner",
+        "oracle",
+        "--suite",
+        "reach",
+        "--tasks",
+        "reach_apple",
+        "--runs",
+        "1",
+        "--max-steps",
+        "8",
+        "--out",
+        str(out),
+        "--json",
+    ]
     assert main(args) == 0
     printed = capsys.readouterr().out
-    ent = json.loads(printed[printed.index("{"):])
+    ent = json.loads(printed[printed.index("{") :])
     assert ent == json.loads((out / "results.json").read_text())["entries"]
     assert ent["oracle"]["overall"]["sr"] == 100.0 and ent["zero"]["overall"]["sr"] == 0.0
     assert ent["oracle"]["overall"]["fpe_mean"] < 5.0 < ent["zero"]["overall"]["fpe_mean"]
@@ -23,13 +39,16 @@ def test_duet_eval_baselines_on_real_sim(tmp_path, capsys):
     assert run["steps"] == 8 and run["seed"] == 0
 
 
-@pytest.mark.parametrize("argv, msg", [
-    (["--planner", "cem"], "needs at least one --checkpoint"),
-    ([], "needs --checkpoint"),
-    (["--planner", "zero", "--tasks", "reach_nothing"], "not in suite"),
-    (["--planner", "zero", "--shard", "3/2"], "--shard"),
-    (["--planner", "zero", "--max-steps", "0"], "--max-steps 0"),
-])
+@pytest.mark.parametrize(
+    "argv, msg",
+    [
+        (["--planner", "cem"], "needs at least one --checkpoint"),
+        ([], "needs --checkpoint"),
+        (["--planner", "zero", "--tasks", "reach_nothing"], "not in suite"),
+        (["--planner", "zero", "--shard", "3/2"], "--shard"),
+        (["--planner", "zero", "--max-steps", "0"], "--max-steps 0"),
+    ],
+)
 def test_duet_eval_argument_errors(tmp_path, capsys, argv, msg):
     rc = main(["eval", "--suite", "reach", "--out", str(tmp_path), *argv])
     assert rc == 2 and msg in capsys.readouterr().err

@@ -22,8 +22,10 @@ def captured(monkeypatch):
     return calls
 
 
-@pytest.mark.parametrize("suite, cases, runs", [("reach", 10, 10), ("angled_reach", 4, 10), ("lift", 4, 10),
-                                                ("shifts", 100, 1), ("camera", 30, 1)])
+@pytest.mark.parametrize(
+    "suite, cases, runs",
+    [("reach", 10, 10), ("angled_reach", 4, 10), ("lift", 4, 10), ("shifts", 100, 1), ("camera", 30, 1)],
+)
 def test_each_suite_gets_the_papers_run_count(tmp_path, captured, suite, cases, runs):
     assert main(["eval", "--planner", "zero", "--suite", suite, "--out", str(tmp_path)]) == 0
     assert (len(captured["tasks"]), captured["runs"]) == (cases, runs)
@@ -31,12 +33,46 @@ def test_each_suite_gets_the_papers_run_count(tmp_path, captured, suite, cases, 
 
 
 def test_runs_device_and_hardware_budget_are_passed_on(tmp_path, captured):
-    assert main(["eval", "--planner", "zero", "--suite", "reach", "--runs", "3", "--plan", "paper-hardware",
-                 "--device", "cpu", "--out", str(tmp_path)]) == 0
+    assert (
+        main(
+            [
+                "eval",
+                "--planner",
+                "zero",
+                "--suite",
+                "reach",
+                "--runs",
+                "3",
+                "--plan",
+                "paper-hardware",
+                "--device",
+                "cpu",
+                "--out",
+                str(tmp_path),
+            ]
+        )
+        == 0
+    )
     assert captured["runs"] == 3 and captured["max_steps"] == 15  # the paper's 15 planning steps on hardware
     assert captured["entries"][0].plan.samples == 500 and captured["entries"][0].plan.iterations == 1
-    assert main(["eval", "--planner", "zero", "--suite", "reach", "--plan", "paper-hardware", "--max-steps", "7",
-                 "--out", str(tmp_path)]) == 0
+    assert (
+        main(
+            [
+                "eval",
+                "--planner",
+                "zero",
+                "--suite",
+                "reach",
+                "--plan",
+                "paper-hardware",
+                "--max-steps",
+                "7",
+                "--out",
+                str(tmp_path),
+            ]
+        )
+        == 0
+    )
     assert captured["max_steps"] == 7
 
 

@@ -54,8 +54,11 @@ def point_env(monkeypatch):
     runner._ENVS.clear()
     PointEnv.resets = []
     monkeypatch.setattr(runner, "get_env", lambda case, image_size, render=True: PointEnv(case["task"]))
-    monkeypatch.setattr(runner, "oracle_fn", lambda env: (lambda obs, goal: np.r_[
-        np.clip(goal["state"][:3] - obs["state"][:3], -0.05, 0.05), np.zeros(4)]))
+    monkeypatch.setattr(
+        runner,
+        "oracle_fn",
+        lambda env: (lambda obs, goal: np.r_[np.clip(goal["state"][:3] - obs["state"][:3], -0.05, 0.05), np.zeros(4)]),
+    )
     return PointEnv
 
 
@@ -123,8 +126,15 @@ def test_resume_with_different_settings_is_refused(point_env, tmp_path):
     with pytest.raises(ConfigError, match="seed"):
         evaluate([Entry("zero", "zero")], ["t0"], runs=1, seed=1, out=tmp_path, progress=False, max_steps=3)
     with pytest.raises(ConfigError, match="'zero' resumes with a different plan"):
-        evaluate([Entry("zero", "zero", plan=PlanConfig(samples=10, topk=5))], ["t0"], runs=1, seed=0,
-                 out=tmp_path, progress=False, max_steps=3)
+        evaluate(
+            [Entry("zero", "zero", plan=PlanConfig(samples=10, topk=5))],
+            ["t0"],
+            runs=1,
+            seed=0,
+            out=tmp_path,
+            progress=False,
+            max_steps=3,
+        )
     # adding an entry next to finished ones is fine, and both stay in the saved config
     evaluate([Entry("random", "random")], ["t0"], runs=1, seed=0, out=tmp_path, progress=False, max_steps=3)
     saved = json.loads((tmp_path / "eval_config.json").read_text())

@@ -53,8 +53,9 @@ def test_rollout_is_exact_for_the_pose_it_reaches(scene):
     truth = _latents(model, env.observe_at(geometry.rollout_states(s0, a)[0, -1].numpy()))
     for v in model.views:
         torch.testing.assert_close(pred[v][0, -1], truth[v], rtol=1e-5, atol=1e-5)
-    zero = model.rollout({v: z[v][None] for v in model.views}, torch.as_tensor(obs["state"])[None].float(),
-                         torch.zeros(1, 1, 7))
+    zero = model.rollout(
+        {v: z[v][None] for v in model.views}, torch.as_tensor(obs["state"])[None].float(), torch.zeros(1, 1, 7)
+    )
     for v in model.views:  # zero actions: the current latents, without rendering
         torch.testing.assert_close(zero[v][0, -1], z[v])
 
@@ -69,10 +70,16 @@ def test_cem_with_the_simulator_moves_towards_the_goal(scene):
     env, model = scene
     obs = env.reset(5)
     goal = env.goal_observation()
-    cfg = replace(PlanConfig(), samples=16, topk=4, iterations=2, temperature=0.1,
-                  init_std=(0.04, 0.04, 0.04, 0.0, 0.0, 0.0, 0.0))
-    res = CEMPlanner(cfg).plan(model, _latents(model, obs), torch.as_tensor(obs["state"]).float(),
-                               _latents(model, goal), torch.Generator().manual_seed(0))
+    cfg = replace(
+        PlanConfig(), samples=16, topk=4, iterations=2, temperature=0.1, init_std=(0.04, 0.04, 0.04, 0.0, 0.0, 0.0, 0.0)
+    )
+    res = CEMPlanner(cfg).plan(
+        model,
+        _latents(model, obs),
+        torch.as_tensor(obs["state"]).float(),
+        _latents(model, goal),
+        torch.Generator().manual_seed(0),
+    )
     from duetwm import geometry
 
     end = geometry.apply_action(obs["state"], res.actions[0].double().numpy())

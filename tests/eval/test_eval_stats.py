@@ -40,8 +40,13 @@ def test_paired_comparison_counts_only_shared_runs():
     def rec(ok, fpe_cm):
         return {"success": ok, "final_position_error": fpe_cm / 100.0}
 
-    a = {("t", 0): rec(True, 2.0), ("t", 1): rec(True, 3.0), ("t", 2): rec(False, 20.0), ("t", 3): rec(True, 4.0),
-         ("u", 0): rec(True, 1.0)}  # ("u", 0) has no partner
+    a = {
+        ("t", 0): rec(True, 2.0),
+        ("t", 1): rec(True, 3.0),
+        ("t", 2): rec(False, 20.0),
+        ("t", 3): rec(True, 4.0),
+        ("u", 0): rec(True, 1.0),
+    }  # ("u", 0) has no partner
     b = {("t", 0): rec(False, 12.0), ("t", 1): rec(True, 3.2), ("t", 2): rec(False, 10.0), ("t", 3): rec(False, 9.0)}
     c = paired_comparison(a, b)
     assert c["pairs"] == 4

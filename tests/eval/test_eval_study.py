@@ -58,8 +58,10 @@ def test_paired_tables_read_the_per_run_files(tmp_path):
     from duetwm.eval.runner import run_path
 
     def put(entry, run, ok, fpe):
-        write_json(run_path(tmp_path, entry, "reach_apple", run),
-                   {"task": "reach_apple", "run": run, "success": ok, "final_position_error": fpe})
+        write_json(
+            run_path(tmp_path, entry, "reach_apple", run),
+            {"task": "reach_apple", "run": run, "success": ok, "final_position_error": fpe},
+        )
 
     for r, (a, b) in enumerate([(True, False), (True, False), (True, True), (False, False)]):
         put("DUET", r, a, 0.02 if a else 0.3)
@@ -73,8 +75,13 @@ def test_paired_tables_read_the_per_run_files(tmp_path):
 
 def run_quick(out: Path) -> dict:
     env = dict(os.environ)
-    proc = subprocess.run([sys.executable, "-m", "duetwm.cli", "study", "--preset", "cpu", "--quick", "--json",
-                           "--out", str(out)], capture_output=True, text=True, env=env, timeout=900)
+    proc = subprocess.run(
+        [sys.executable, "-m", "duetwm.cli", "study", "--preset", "cpu", "--quick", "--json", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=900,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     return json.loads(proc.stdout)  # --json: stdout holds only the JSON object
 

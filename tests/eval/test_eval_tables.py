@@ -8,13 +8,22 @@ from duetwm.eval import tables
 
 
 def _rec(task, success, fpe_m, fae_deg, stages=None):
-    return {"task": task, "success": success, "final_position_error": fpe_m, "final_orientation_error": fae_deg,
-            "stages": stages or {}}
+    return {
+        "task": task,
+        "success": success,
+        "final_position_error": fpe_m,
+        "final_orientation_error": fae_deg,
+        "stages": stages or {},
+    }
 
 
 def test_summarize_known_numbers():
-    recs = [_rec("a", True, 0.02, 10.0), _rec("a", False, 0.10, 30.0), _rec("b", True, 0.03, 20.0),
-            _rec("b", True, 0.05, 20.0)]
+    recs = [
+        _rec("a", True, 0.02, 10.0),
+        _rec("a", False, 0.10, 30.0),
+        _rec("b", True, 0.03, 20.0),
+        _rec("b", True, 0.05, 20.0),
+    ]
     m = tables.summarize(recs)
     assert m["runs"] == 4 and m["sr"] == pytest.approx(75.0)
     assert m["fpe_mean"] == pytest.approx(5.0) and m["fpe_std"] == pytest.approx(math.sqrt((9 + 25 + 4 + 0) / 4))
@@ -23,8 +32,10 @@ def test_summarize_known_numbers():
 
 def test_aggregate_and_markdown_layout():
     recs = {
-        "DUET": [_rec("reach_mug", True, 0.02, 5.0, {"reach": True, "grasp": True, "lift": False}),
-                 _rec("reach_can", False, 0.08, 15.0, {"reach": True, "grasp": False, "lift": False})],
+        "DUET": [
+            _rec("reach_mug", True, 0.02, 5.0, {"reach": True, "grasp": True, "lift": False}),
+            _rec("reach_can", False, 0.08, 15.0, {"reach": True, "grasp": False, "lift": False}),
+        ],
         "zero": [_rec("reach_mug", False, 0.25, 0.0), _rec("reach_can", False, 0.35, 0.0)],
     }
     res = tables.aggregate(recs, {"DUET": {"views": ["side", "wrist"]}, "zero": {"views": []}})
@@ -34,7 +45,9 @@ def test_aggregate_and_markdown_layout():
     lines = md.splitlines()
     assert lines[0] == "## Reach"
     header = lines[2]
-    assert header.startswith("| Side | Wrist | Predictor | Runs | SR (%) [95% CI] ↑ | FPE (cm) ↓ | FAE (°) ↓ | Unstable")
+    assert header.startswith(
+        "| Side | Wrist | Predictor | Runs | SR (%) [95% CI] ↑ | FPE (cm) ↓ | FAE (°) ↓ | Unstable"
+    )
     assert "grasp SR (%)" in header and "lift SR (%)" in header
     duet_row = next(line for line in lines if line.startswith("| ✓ | ✓ | DUET |"))
     assert "| 50.0% [9, 91] | 5.0 ± 3.0 | 10.0 ± 5.0 | 0 |" in duet_row  # 1 of 2: Wilson 9.5-90.5%

@@ -46,10 +46,24 @@ def test_unstable_step_ends_the_episode_as_a_failure():
 
 
 def test_tables_count_unstable_runs_as_failures_and_leave_them_out_of_fpe():
-    recs = [{"task": "t", "run": 0, "success": True, "final_position_error": 0.02, "final_orientation_error": 1.0,
-             "unstable_step": None},
-            {"task": "t", "run": 1, "success": False, "final_position_error": 3.0, "final_orientation_error": 90.0,
-             "unstable_step": 7}]
+    recs = [
+        {
+            "task": "t",
+            "run": 0,
+            "success": True,
+            "final_position_error": 0.02,
+            "final_orientation_error": 1.0,
+            "unstable_step": None,
+        },
+        {
+            "task": "t",
+            "run": 1,
+            "success": False,
+            "final_position_error": 3.0,
+            "final_orientation_error": 90.0,
+            "unstable_step": 7,
+        },
+    ]
     m = tables.summarize(recs)
     assert m["runs"] == 2 and m["sr"] == 50.0 and m["unstable"] == 1
     assert m["fpe_mean"] == 2.0 and m["fae_mean"] == 1.0  # only the stable run (2 cm, 1 deg)

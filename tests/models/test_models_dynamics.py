@@ -7,8 +7,13 @@ from wm_tiny_helpers import tiny_clip, tiny_model
 from duetwm import geometry
 from duetwm.models.world_model import join_single_view
 
-VARIANTS = [("duet", ("side", "wrist")), ("noxattn", ("side", "wrist")),
-            ("independent", ("side", "wrist")), ("single", ("wrist",)), ("single", ("side",))]
+VARIANTS = [
+    ("duet", ("side", "wrist")),
+    ("noxattn", ("side", "wrist")),
+    ("independent", ("side", "wrist")),
+    ("single", ("wrist",)),
+    ("single", ("side",)),
+]
 
 
 @pytest.mark.parametrize("variant,views", VARIANTS)
@@ -44,9 +49,15 @@ def test_changing_an_action_changes_that_step_prediction():
         assert (out[v][:, 1] - base[v][:, 1]).abs().max() > 1e-3
 
 
-@pytest.mark.parametrize("variant,views,coupled", [
-    ("duet", ("side", "wrist"), True), ("noxattn", ("side", "wrist"), False),
-    ("independent", ("side", "wrist"), False), ("single", ("side",), False)])
+@pytest.mark.parametrize(
+    "variant,views,coupled",
+    [
+        ("duet", ("side", "wrist"), True),
+        ("noxattn", ("side", "wrist"), False),
+        ("independent", ("side", "wrist"), False),
+        ("single", ("side",), False),
+    ],
+)
 def test_wrist_input_changes_side_prediction_only_in_duet(variant, views, coupled):
     model = tiny_model(variant, views).eval()
     z, s, a = tiny_clip(("side", "wrist"))
@@ -81,7 +92,7 @@ def test_rollout_equals_manual_one_step_calls_fed_their_own_predictions(variant,
             # one teacher-forced call on the frames so far (+ a placeholder next frame), its last prediction
             seq = {v: torch.stack(frames[v] + [torch.zeros_like(z0[v])], 1) for v in views}
             st = torch.stack(states + [torch.zeros_like(states[0])], 1)
-            pred = model.forward_clip(seq, st, a[:, :k + 1])
+            pred = model.forward_clip(seq, st, a[:, : k + 1])
             for v in views:
                 frames[v].append(pred[v][:, -1])
             states.append(geometry.apply_action(states[-1], a[:, k]))

@@ -13,8 +13,11 @@ from wm_tiny_helpers import tiny_clip, tiny_model
 
 from duetwm.train.trainer import model_flops_per_clip
 
-CASES = [("duet", ("side", "wrist"), {}), ("single", ("side",), {}),
-         ("duet", ("side", "wrist"), {"rope": "vjepa2", "xattn_depth": 2, "state_encoding": "sincos"})]
+CASES = [
+    ("duet", ("side", "wrist"), {}),
+    ("single", ("side",), {}),
+    ("duet", ("side", "wrist"), {"rope": "vjepa2", "xattn_depth": 2, "state_encoding": "sincos"}),
+]
 
 
 def counted(fn) -> int:

@@ -55,10 +55,21 @@ def test_every_preset_loads_and_builds_on_meta():
 
     presets = sorted(CONFIG_DIR.glob("*.yaml"))
     names = {p.stem for p in presets}
-    for want in ("paper-duet-dino", "paper-duet-vjepa", "paper-single-side-dino", "paper-single-wrist-dino",
-                 "paper-single-side-vjepa", "paper-single-wrist-vjepa", "paper-independent-dino",
-                 "paper-independent-vjepa", "paper-duet-dino-noxattn", "cpu-duet", "cpu-single-wrist",
-                 "cpu-single-side", "cpu-noxattn"):
+    for want in (
+        "paper-duet-dino",
+        "paper-duet-vjepa",
+        "paper-single-side-dino",
+        "paper-single-wrist-dino",
+        "paper-single-side-vjepa",
+        "paper-single-wrist-vjepa",
+        "paper-independent-dino",
+        "paper-independent-vjepa",
+        "paper-duet-dino-noxattn",
+        "cpu-duet",
+        "cpu-single-wrist",
+        "cpu-single-side",
+        "cpu-noxattn",
+    ):
         assert want in names
     for p in presets:
         cfg = load_config(p)
@@ -70,17 +81,20 @@ def test_every_preset_loads_and_builds_on_meta():
             build_world_model(cfg.model, enc["dim"], tuple(enc["patch_grid"]))
 
 
-@pytest.mark.parametrize("model,field", [
-    ({"variant": "bad"}, "model.variant"),
-    ({"variant": "single", "views": ["side", "wrist"]}, "model.views"),
-    ({"variant": "duet", "views": ["wrist"]}, "model.views"),
-    ({"views": ["side", "top"]}, "model.views"),
-    ({"width": 100, "heads": 16}, "model.width"),
-    ({"width": 64, "heads": 16}, "model.heads"),
-    ({"variant": "duet", "xattn_depth": 0}, "model.xattn_depth"),
-    ({"depth": 0}, "model.depth"),
-    ({"wdith": 64}, "model.wdith"),
-])
+@pytest.mark.parametrize(
+    "model,field",
+    [
+        ({"variant": "bad"}, "model.variant"),
+        ({"variant": "single", "views": ["side", "wrist"]}, "model.views"),
+        ({"variant": "duet", "views": ["wrist"]}, "model.views"),
+        ({"views": ["side", "top"]}, "model.views"),
+        ({"width": 100, "heads": 16}, "model.width"),
+        ({"width": 64, "heads": 16}, "model.heads"),
+        ({"variant": "duet", "xattn_depth": 0}, "model.xattn_depth"),
+        ({"depth": 0}, "model.depth"),
+        ({"wdith": 64}, "model.wdith"),
+    ],
+)
 def test_config_errors_name_the_field(model, field):
     with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
         load_config({"model": model})

@@ -16,8 +16,7 @@ def make(seed=0):
 
 def inputs(B=2, T=4, seed=0):
     g = torch.Generator().manual_seed(seed)
-    return (torch.randn(B, T, 12, D, generator=g), torch.randn(B, T, 7, generator=g),
-            torch.randn(B, T, 7, generator=g))
+    return (torch.randn(B, T, 12, D, generator=g), torch.randn(B, T, 7, generator=g), torch.randn(B, T, 7, generator=g))
 
 
 def test_rope_layout_time_on_all_tokens_space_on_patches_only():
@@ -39,7 +38,10 @@ def test_rope_scores_depend_on_relative_position_only():
     freqs = torch.rand(4, generator=g)
 
     def score(pq, pk):
-        rq, rk = apply_rope(q, (pq * freqs).cos(), (pq * freqs).sin()), apply_rope(k, (pk * freqs).cos(), (pk * freqs).sin())
+        rq, rk = (
+            apply_rope(q, (pq * freqs).cos(), (pq * freqs).sin()),
+            apply_rope(k, (pk * freqs).cos(), (pk * freqs).sin()),
+        )
         return (rq * rk).sum()
 
     torch.testing.assert_close(score(3.0, 1.0), score(7.0, 5.0))

@@ -89,8 +89,12 @@ class StandInEncoder(nn.Module):
 def test_optimizer_step_leaves_encoder_untouched_and_updates_crossview(normalize):
     torch.manual_seed(0)
     enc = StandInEncoder()
-    model = build_world_model(ModelConfig(depth=1, width=24, heads=2, xattn_depth=1, xattn_heads=2,
-                                          normalize_targets=normalize), ENC_DIM, GRID, encoder=enc)
+    model = build_world_model(
+        ModelConfig(depth=1, width=24, heads=2, xattn_depth=1, xattn_heads=2, normalize_targets=normalize),
+        ENC_DIM,
+        GRID,
+        encoder=enc,
+    )
     assert model.encoder is enc
     assert not any(k.startswith("_encoder") or "conv" in k for k in model.state_dict())
     enc_ids = {id(p) for p in enc.parameters()}

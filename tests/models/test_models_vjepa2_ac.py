@@ -55,9 +55,18 @@ def reference():
 
 def make_reference(ac, grid=(4, 4), frames=4, enc=24, width=48, depth=3, heads=4, seed=0):
     torch.manual_seed(seed)
-    ref = ac.vit_ac_predictor(img_size=(16 * grid[0], 16 * grid[1]), patch_size=16, num_frames=2 * frames,
-                              tubelet_size=2, embed_dim=enc, predictor_embed_dim=width, depth=depth,
-                              num_heads=heads, use_rope=True, action_embed_dim=7)
+    ref = ac.vit_ac_predictor(
+        img_size=(16 * grid[0], 16 * grid[1]),
+        patch_size=16,
+        num_frames=2 * frames,
+        tubelet_size=2,
+        embed_dim=enc,
+        predictor_embed_dim=width,
+        depth=depth,
+        num_heads=heads,
+        use_rope=True,
+        action_embed_dim=7,
+    )
     with torch.no_grad():  # random, not the init's zero biases / unit norms, so every tensor matters
         for p in ref.parameters():
             p.copy_(torch.randn_like(p) * 0.2)
@@ -88,7 +97,7 @@ def test_imported_predictor_equals_the_official_forward(reference, grid, heads):
     with torch.no_grad():
         steps, cache = [], None
         for t in range(T):
-            out, cache = ours(z[:, t:t + 1], a[:, t:t + 1], s[:, t:t + 1], cache=cache, use_cache=True)
+            out, cache = ours(z[:, t : t + 1], a[:, t : t + 1], s[:, t : t + 1], cache=cache, use_cache=True)
             steps.append(out)
     assert (torch.cat(steps, 1) - want).abs().max().item() < 1e-5
 
@@ -98,8 +107,15 @@ def test_duet_rope_does_not_reproduce_the_official_forward(reference):
     ref = make_reference(reference)
     sd = ref.state_dict()
     n = infer_sizes(sd, heads=4)
-    cfg = ModelConfig(variant="single", views=("side",), depth=n["depth"], width=n["width"], heads=4, rope="duet",
-                      normalize_predictions=False)
+    cfg = ModelConfig(
+        variant="single",
+        views=("side",),
+        depth=n["depth"],
+        width=n["width"],
+        heads=4,
+        rope="duet",
+        normalize_predictions=False,
+    )
     from duetwm.models.predictor import ActionConditionedPredictor
 
     head = ActionConditionedPredictor(cfg, n["enc_dim"], (4, 4)).eval()
@@ -114,8 +130,15 @@ def test_infer_sizes_and_ignored_extrinsics(reference):
     sd = {f"backbone.{k}": v for k, v in ref.state_dict().items()}
     assert any("extrinsics_encoder" in k for k in sd)
     n = infer_sizes(sd)
-    assert n == {"width": 128, "depth": 2, "heads": 2, "mlp_ratio": 4.0, "enc_dim": 24, "action_dim": 7,
-                 "state_dim": 7}  # heads = width / 64, V-JEPA 2's head dim
+    assert n == {
+        "width": 128,
+        "depth": 2,
+        "heads": 2,
+        "mlp_ratio": 4.0,
+        "enc_dim": 24,
+        "action_dim": 7,
+        "state_dim": 7,
+    }  # heads = width / 64, V-JEPA 2's head dim
     assert not any(k.startswith("extrinsics") for k in convert_state_dict(sd))
 
 
@@ -134,8 +157,9 @@ def test_importer_errors_name_the_key(reference):
 
 def test_vjepa2_rope_keeps_the_kv_cached_world_model_rollout_exact():
     torch.manual_seed(0)
-    cfg = ModelConfig(variant="duet", depth=2, width=24, heads=2, xattn_depth=1, xattn_heads=2, max_frames=16,
-                      rope="vjepa2")
+    cfg = ModelConfig(
+        variant="duet", depth=2, width=24, heads=2, xattn_depth=1, xattn_heads=2, max_frames=16, rope="vjepa2"
+    )
     model = build_world_model(cfg, 16, (2, 3)).eval()
     g = torch.Generator().manual_seed(1)
     z0 = {v: torch.randn(3, 6, 16, generator=g) for v in ("side", "wrist")}

@@ -24,8 +24,7 @@ class SequenceModel:
         return {"side": (actions / self.scale).unsqueeze(1).expand(B, H, H, 7)}
 
 
-TARGET = torch.tensor([[0.03, -0.02, 0.01, 0.1, -0.15, 0.2, 0.3],
-                       [-0.01, 0.04, -0.03, -0.2, 0.05, 0.1, -0.4]])
+TARGET = torch.tensor([[0.03, -0.02, 0.01, 0.1, -0.15, 0.2, 0.3], [-0.01, 0.04, -0.03, -0.2, 0.05, 0.1, -0.4]])
 
 
 def _plan(cfg, seed=0, model=None, goal=None):
@@ -36,8 +35,9 @@ def _plan(cfg, seed=0, model=None, goal=None):
 
 
 def test_cem_finds_known_minimum():
-    cfg = PlanConfig(samples=400, topk=40, iterations=12, horizon=2, temperature=0.1,
-                     init_std=(0.05, 0.05, 0.05, 0.2, 0.2, 0.2, 0.5))
+    cfg = PlanConfig(
+        samples=400, topk=40, iterations=12, horizon=2, temperature=0.1, init_std=(0.05, 0.05, 0.05, 0.2, 0.2, 0.2, 0.5)
+    )
     res = _plan(cfg)
     assert res.actions.shape == (2, 7)
     assert torch.allclose(res.actions, TARGET, atol=0.01), res.actions - TARGET
@@ -47,8 +47,13 @@ def test_cem_finds_known_minimum():
 
 def test_mppi_improves_on_zero_plan():
     cfg = PlanConfig(optimizer="mppi", samples=400, iterations=8, horizon=2, temperature=0.1)
-    res = CEMPlanner(cfg).plan(SequenceModel(), {"side": torch.zeros(2, 7)}, torch.zeros(7),
-                               {"side": TARGET / SequenceModel.scale}, torch.Generator().manual_seed(0))
+    res = CEMPlanner(cfg).plan(
+        SequenceModel(),
+        {"side": torch.zeros(2, 7)},
+        torch.zeros(7),
+        {"side": TARGET / SequenceModel.scale},
+        torch.Generator().manual_seed(0),
+    )
     assert res.cost < 0.5
 
 
@@ -114,7 +119,8 @@ def test_analytic_model_plans_toward_goal_pose():
     s = torch.tensor([0.5, 0.0, 0.3, 3.1, 0.0, 0.2, 0.0])
     g = geometry.apply_action(s, torch.tensor([0.04, -0.03, 0.02, 0.0, 0.0, 0.2, 0.0]))
     res = CEMPlanner(plan_preset("cpu", samples=200, iterations=3)).plan(
-        model, model.latents_from_states(s), s, model.latents_from_states(g), torch.Generator().manual_seed(0))
+        model, model.latents_from_states(s), s, model.latents_from_states(g), torch.Generator().manual_seed(0)
+    )
     before = float(geometry.position_error(s[:3], g[:3]))
     after = float(geometry.position_error(geometry.apply_action(s, res.actions[0])[:3], g[:3]))
     assert after < 0.3 * before and res.cost < 0.5
@@ -126,7 +132,8 @@ def test_warm_start_shift_and_bad_init_mean():
     assert torch.equal(shifted[:2], plan[1:]) and torch.equal(shifted[2], torch.zeros(7))
     with pytest.raises(ConfigError, match="init_mean"):
         CEMPlanner(PlanConfig(samples=8, topk=2, horizon=2)).plan(
-            SequenceModel(), {"side": torch.zeros(2, 7)}, torch.zeros(7), {"side": TARGET}, init_mean=torch.zeros(3, 7))
+            SequenceModel(), {"side": torch.zeros(2, 7)}, torch.zeros(7), {"side": TARGET}, init_mean=torch.zeros(3, 7)
+        )
 
 
 def test_config_validation_names_field():

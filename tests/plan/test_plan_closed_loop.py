@@ -28,8 +28,14 @@ def reach_env():
 def test_analytic_model_reaches_goal_in_sim(reach_env, tmp_path):
     limits = tuple(float(x) for x in reach_env.action_limits[1])
     cfg = plan_preset("cpu", samples=64, iterations=2, max_action=limits, warm_start=True)
-    rec = run_episode(reach_env, PlannerPolicy(AnalyticWorldModel(), cfg, seed=0), seed=0, max_steps=25,
-                      stop_on_success=True, log_path=tmp_path / "run.json")
+    rec = run_episode(
+        reach_env,
+        PlannerPolicy(AnalyticWorldModel(), cfg, seed=0),
+        seed=0,
+        max_steps=25,
+        stop_on_success=True,
+        log_path=tmp_path / "run.json",
+    )
     first = rec["log"][0]["position_error"]
     assert rec["success"], [round(e["position_error"], 3) for e in rec["log"]]
     assert rec["final_position_error"] <= 0.05 < first

@@ -66,8 +66,12 @@ def test_stage_change_reencodes_goal_and_budget_is_respected(tmp_path):
     assert [g[0] for g in pol.goals] == [0.5, 0.4]  # goal A at reset, goal B after the stage changed
     assert rec["stages"] == {"a": True, "b": False}
     # the errors at the end are measured against the final stage's goal
-    assert abs(rec["final_position_error"] - geometry.position_error(np.array([0.45, 0, 0.25]),
-                                                                      TwoStageEnv.goals["b"][:3])) < 1e-9
+    assert (
+        abs(
+            rec["final_position_error"] - geometry.position_error(np.array([0.45, 0, 0.25]), TwoStageEnv.goals["b"][:3])
+        )
+        < 1e-9
+    )
     assert json.loads((tmp_path / "r.json").read_text())["log"][0]["cost"] == 1.0
 
 

@@ -11,8 +11,9 @@ from duetwm.plan.config import PlanConfig
 
 def _duet(variant="duet", views=("side", "wrist"), seed=0):
     torch.manual_seed(seed)
-    cfg = ModelConfig(variant=variant, views=views, depth=2, width=32, heads=2, xattn_depth=1, xattn_heads=2,
-                      max_frames=8)
+    cfg = ModelConfig(
+        variant=variant, views=views, depth=2, width=32, heads=2, xattn_depth=1, xattn_heads=2, max_frames=8
+    )
     return build_world_model(cfg, enc_dim=16, patch_grid=(2, 3)).eval()
 
 

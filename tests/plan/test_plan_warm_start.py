@@ -48,8 +48,9 @@ class LinearModel:
 
 def _plan(init_mean, cfg):
     z, goal = {"side": torch.zeros(1, 7)}, {"side": torch.full((1, 7), 0.3)}
-    return CEMPlanner(cfg).plan(LinearModel(), z, torch.zeros(7), goal, torch.Generator().manual_seed(0),
-                                init_mean=init_mean)
+    return CEMPlanner(cfg).plan(
+        LinearModel(), z, torch.zeros(7), goal, torch.Generator().manual_seed(0), init_mean=init_mean
+    )
 
 
 def test_init_mean_is_where_cem_starts():

@@ -29,19 +29,27 @@ def write_tiny_checkpoint(run_dir: Path) -> Path:
     from duetwm.models.world_model import build_world_model
     from duetwm.train.checkpoint import save_checkpoint, trainable_state_dict
 
-    cfg = load_config({
-        "name": "tiny-serve",
-        "encoder": {"name": "efficientnet-lite0", "image_size": IMAGE, "block": 10},
-        "model": {"variant": "duet", "depth": 1, "width": 32, "heads": 2, "xattn_depth": 1, "xattn_heads": 4,
-                  "max_frames": 8},
-        "plan": {"samples": 16, "topk": 4, "iterations": 1, "horizon": 1, "chunk_size": 16},
-    })
+    cfg = load_config(
+        {
+            "name": "tiny-serve",
+            "encoder": {"name": "efficientnet-lite0", "image_size": IMAGE, "block": 10},
+            "model": {
+                "variant": "duet",
+                "depth": 1,
+                "width": 32,
+                "heads": 2,
+                "xattn_depth": 1,
+                "xattn_heads": 4,
+                "max_frames": 8,
+            },
+            "plan": {"samples": 16, "topk": 4, "iterations": 1, "horizon": 1, "chunk_size": 16},
+        }
+    )
     enc = build_encoder(cfg.encoder)
     torch.manual_seed(0)
     model = build_world_model(cfg.model, enc_dim=enc.dim, patch_grid=enc.patch_grid)
     meta = {"encoder_fingerprint": enc.fingerprint(), "enc_dim": enc.dim, "patch_grid": list(enc.patch_grid)}
-    save_checkpoint(run_dir, 1, model_state=trainable_state_dict(model), state={}, config_yaml=cfg.to_yaml(),
-                    meta=meta)
+    save_checkpoint(run_dir, 1, model_state=trainable_state_dict(model), state={}, config_yaml=cfg.to_yaml(), meta=meta)
     return run_dir
 
 
@@ -62,8 +70,9 @@ def home_state() -> np.ndarray:
     return PandaKinematics().fk_state(HOME_Q)
 
 
-def analytic_policy(goal_state: np.ndarray | None, *, samples: int = 64, safety: dict | None = None,
-                    log_path=None, **serve_kw) -> Policy:
+def analytic_policy(
+    goal_state: np.ndarray | None, *, samples: int = 64, safety: dict | None = None, log_path=None, **serve_kw
+) -> Policy:
     """The analytic (pose-based) world model behind a real CEM planner and the Panda model."""
     model = AnalyticWorldModel()
     plan_cfg = PlanConfig(samples=samples, topk=max(4, samples // 8), iterations=2, temperature=0.1)

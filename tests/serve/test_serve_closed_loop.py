@@ -33,11 +33,18 @@ def test_sim_franka_reaches_goal_through_the_server():
         goal_state = env.goal_state.copy()
         start_error = np.linalg.norm(obs["state"][:3] - goal_state[:3])
         assert start_error > 0.08  # a real reach, not already there
-        safety = SafetyConfig(workspace_min=tuple(T.WORKSPACE_LOW), workspace_max=tuple(T.WORKSPACE_HIGH),
-                              table_height=float(T.TABLE_Z_BASE), table_margin=0.02)
-        policy = Policy(AnalyticWorldModel(), PlanConfig(samples=96, topk=12, iterations=2, temperature=0.1,
-                                                         max_action=PLAN_LIMITS),
-                        ServeConfig(safety=safety), goal=Goal({}, goal_state))
+        safety = SafetyConfig(
+            workspace_min=tuple(T.WORKSPACE_LOW),
+            workspace_max=tuple(T.WORKSPACE_HIGH),
+            table_height=float(T.TABLE_Z_BASE),
+            table_margin=0.02,
+        )
+        policy = Policy(
+            AnalyticWorldModel(),
+            PlanConfig(samples=96, topk=12, iterations=2, temperature=0.1, max_action=PLAN_LIMITS),
+            ServeConfig(safety=safety),
+            goal=Goal({}, goal_state),
+        )
         kin = PandaKinematics()
         img = np.zeros((64, 64, 3), np.uint8)
         statuses, errors = [], []
@@ -46,12 +53,15 @@ def test_sim_franka_reaches_goal_through_the_server():
             assert client.get_server_metadata()["action_space"] == "joint_position"
             for _ in range(25):
                 s = env.state()
-                out = client.infer({
-                    "observation/exterior_image_1_left": img, "observation/wrist_image_left": img,
-                    "observation/joint_position": env.joint_positions(),
-                    "observation/gripper_position": np.array([s[6]]),
-                    "observation/cartesian_position": s[:6],
-                })
+                out = client.infer(
+                    {
+                        "observation/exterior_image_1_left": img,
+                        "observation/wrist_image_left": img,
+                        "observation/joint_position": env.joint_positions(),
+                        "observation/gripper_position": np.array([s[6]]),
+                        "observation/cartesian_position": s[:6],
+                    }
+                )
                 statuses.append(out["status"])
                 assert out["status"] != "stopped", out["reason"]
                 q_target = out["actions"][-1, :7]  # end of the 0.25 s planning step (4 control steps)

@@ -57,12 +57,30 @@ def test_openpi_client_against_duet_serve(tmp_path):
     goal = write_goal_dir(tmp_path / "goal")
     log = tmp_path / "decisions.jsonl"
     serve_yaml = tmp_path / "serve.yaml"  # the Panda home pose sits 5 cm above the base: a table below it
-    serve_yaml.write_text(yaml.safe_dump({"safety": {k: list(v) if isinstance(v, tuple) else v
-                                                     for k, v in SIM_SAFETY.items()}}))
+    serve_yaml.write_text(
+        yaml.safe_dump({"safety": {k: list(v) if isinstance(v, tuple) else v for k, v in SIM_SAFETY.items()}})
+    )
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "DUET_API_KEY": "k3y"}
-    cmd = [sys.executable, "-m", "duetwm.cli", "serve", "--checkpoint", str(run), "--goal", str(goal),
-           "--port", "0", "--samples", "16", "--iterations", "1", "--log", str(log),
-           "--config", str(serve_yaml)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "duetwm.cli",
+        "serve",
+        "--checkpoint",
+        str(run),
+        "--goal",
+        str(goal),
+        "--port",
+        "0",
+        "--samples",
+        "16",
+        "--iterations",
+        "1",
+        "--log",
+        str(log),
+        "--config",
+        str(serve_yaml),
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=tmp_path)
     try:
         port, deadline, lines = None, time.time() + 120, []
@@ -91,9 +109,13 @@ def test_openpi_client_against_duet_serve(tmp_path):
         assert 0.0 <= out["actions"][:, 7].min() and out["actions"][:, 7].max() <= 1.0  # gripper in [0, 1]
         client.reset()  # the openpi client's reset is local; the server's reset is an endpoint:
         rng = np.random.default_rng(5)
-        reply = client.infer({"endpoint": "reset",
-                              "goal/side_image": rng.integers(0, 255, (IMAGE, IMAGE, 3), dtype=np.uint8),
-                              "goal/wrist_image": rng.integers(0, 255, (IMAGE, IMAGE, 3), dtype=np.uint8)})
+        reply = client.infer(
+            {
+                "endpoint": "reset",
+                "goal/side_image": rng.integers(0, 255, (IMAGE, IMAGE, 3), dtype=np.uint8),
+                "goal/wrist_image": rng.integers(0, 255, (IMAGE, IMAGE, 3), dtype=np.uint8),
+            }
+        )
         assert reply["status"] == "reset" and reply["episode"] == 1
         out2 = client.infer(droid_request(HOME_Q, seed=1))
         assert out2["info"]["episode"] == 1 and out2["info"]["step"] == 0
@@ -155,19 +177,39 @@ def _bad_requests():
         ("text frame", "hello", "text frame"),
         ("not a map", codec.packb([1, 2, 3]), "must be a msgpack map"),
         ("missing key", codec.packb(missing), "missing key 'observation/wrist_image_left'"),
-        ("channel-first image", codec.packb({**req, "observation/wrist_image_left": img.transpose(2, 0, 1).copy()}),
-         "expected [H, W, 3]"),
-        ("float image", codec.packb({**req, "observation/exterior_image_1_left": img.astype(np.float32)}),
-         "dtype float32"),
+        (
+            "channel-first image",
+            codec.packb({**req, "observation/wrist_image_left": img.transpose(2, 0, 1).copy()}),
+            "expected [H, W, 3]",
+        ),
+        (
+            "float image",
+            codec.packb({**req, "observation/exterior_image_1_left": img.astype(np.float32)}),
+            "dtype float32",
+        ),
         ("NaN state", codec.packb({**req, "observation/joint_position": nan_q}), "NaN"),
         ("short state", codec.packb({**req, "observation/joint_position": HOME_Q[:6]}), "expected 7"),
         ("unknown endpoint", codec.packb({"endpoint": "load_checkpoint", "path": "/etc/passwd"}), "unknown endpoint"),
-        ("goal as a path", codec.packb({"endpoint": "reset", "goal/side_image": "/tmp/x.png",
-                                        "goal/wrist_image": "/tmp/y.png"}), "must be a uint8 image"),
+        (
+            "goal as a path",
+            codec.packb({"endpoint": "reset", "goal/side_image": "/tmp/x.png", "goal/wrist_image": "/tmp/y.png"}),
+            "must be a uint8 image",
+        ),
         ("truncated msgpack", codec.packb(req)[:-7], "not a valid msgpack"),
-        ("object dtype", msgpack.packb({"observation/joint_position": {b"__ndarray__": True, b"data": b"\0" * 8,
-                                                                       b"dtype": "|O", b"shape": [1]}}),
-         "is not allowed"),
+        (
+            "object dtype",
+            msgpack.packb(
+                {
+                    "observation/joint_position": {
+                        b"__ndarray__": True,
+                        b"data": b"\0" * 8,
+                        b"dtype": "|O",
+                        b"shape": [1],
+                    }
+                }
+            ),
+            "is not allowed",
+        ),
     ]
 
 

@@ -36,8 +36,9 @@ def test_eef_deltas_chain_to_the_targets():
     s0 = home_state()
     step = policy.new_session().infer(Observation({}, None, 0.0, s0[:6].copy()))  # pose only, no joints
     assert step.status == "ok" and step.actions.shape == (4, 7)
-    chained = G.rollout_states(np.concatenate([s0[:6], [0.0]]), np.concatenate([step.actions[:, :6],
-                                                                                np.zeros((4, 1))], 1))
+    chained = G.rollout_states(
+        np.concatenate([s0[:6], [0.0]]), np.concatenate([step.actions[:, :6], np.zeros((4, 1))], 1)
+    )
     np.testing.assert_allclose(chained[:, :6], step.targets[:, :6], atol=1e-9)
 
 
@@ -55,8 +56,9 @@ def test_learned_model_encodes_the_goal_once(tmp_path):
     model.encode = counting_encode
     rng = np.random.default_rng(0)
     img = lambda: rng.integers(0, 255, (IMAGE, IMAGE, 3), dtype=np.uint8)  # noqa: E731
-    policy = Policy(model, cfg.plan, ServeConfig(safety=SafetyConfig(enabled=False)),
-                    goal=Goal({"side": img(), "wrist": img()}))
+    policy = Policy(
+        model, cfg.plan, ServeConfig(safety=SafetyConfig(enabled=False)), goal=Goal({"side": img(), "wrist": img()})
+    )
     assert len(calls) == 1  # the goal, at start
     session = policy.new_session()
     for _ in range(3):
@@ -93,8 +95,16 @@ class SpyPlanner:
 
 
 def test_warm_start_and_seeded_sessions_are_reproducible():
-    plan = PlanConfig(samples=32, topk=4, iterations=2, temperature=0.1, horizon=3, execute=1, warm_start=True,
-                      max_action=(0.06, 0.06, 0.06, 0.3, 0.3, 0.3, 1.0))
+    plan = PlanConfig(
+        samples=32,
+        topk=4,
+        iterations=2,
+        temperature=0.1,
+        horizon=3,
+        execute=1,
+        warm_start=True,
+        max_action=(0.06, 0.06, 0.06, 0.3, 0.3, 0.3, 1.0),
+    )
     from duetwm.plan.analytic import AnalyticWorldModel
     from duetwm.plan.cem import shift_plan
 

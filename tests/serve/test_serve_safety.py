@@ -14,8 +14,15 @@ from duetwm.serve.safety import SafetyFilter
 from duetwm.sim.kinematics import HOME_Q, PandaKinematics
 
 # Everything wide open except the check under test.
-OPEN = dict(workspace_min=(-2, -2, -2), workspace_max=(2, 2, 2), table_height=-2.0, max_translation_per_step=5.0,
-            max_rotation_per_step=5.0, max_joint_step=3.0, min_manipulability=0.0)
+OPEN = dict(
+    workspace_min=(-2, -2, -2),
+    workspace_max=(2, 2, 2),
+    table_height=-2.0,
+    max_translation_per_step=5.0,
+    max_rotation_per_step=5.0,
+    max_joint_step=3.0,
+    min_manipulability=0.0,
+)
 
 
 @pytest.fixture(scope="module")
@@ -33,8 +40,9 @@ def _moved(pose, dxyz=(0, 0, 0), drot=(0, 0, 0)):
 
 
 def test_a_small_move_is_accepted_with_matching_joint_targets(kin):
-    f = SafetyFilter(SafetyConfig(workspace_min=(0.2, -0.5, -0.15), workspace_max=(0.8, 0.5, 0.6),
-                                  table_height=-0.15), kin)
+    f = SafetyFilter(
+        SafetyConfig(workspace_min=(0.2, -0.5, -0.15), workspace_max=(0.8, 0.5, 0.6), table_height=-0.15), kin
+    )
     s0 = kin.fk_state(HOME_Q)
     targets = interpolate_plan(s0, np.array([[0.03, -0.02, 0.02, 0.0, 0.0, 0.1, 0.0]]), 4)
     v = f.check(s0, targets, HOME_Q, substeps=4, need_joints=True)
@@ -155,8 +163,9 @@ def test_session_holds_then_stops_and_logs_every_decision(tmp_path):
     s0 = home_state()
     goal = s0 + np.array([0.0, 0.0, -0.3, 0, 0, 0, 0])  # straight down through the table
     log = tmp_path / "decisions.jsonl"
-    policy = analytic_policy(goal, samples=32, safety={"table_height": 0.0, "table_margin": 0.02,
-                                                                       "max_joint_step": 1.0}, log_path=log)
+    policy = analytic_policy(
+        goal, samples=32, safety={"table_height": 0.0, "table_margin": 0.02, "max_joint_step": 1.0}, log_path=log
+    )
     session = policy.new_session("test")
     obs = Observation({}, HOME_Q.copy(), 0.0, None)
     statuses = [session.infer(obs) for _ in range(4)]

@@ -45,9 +45,17 @@ def test_remote_agent_act(mode):
     try:
         remote = _remote(server.port)
         img = np.zeros((96, 96, 3), np.uint8)
-        obs = Obs(obs={"right": SingleObs(cameras={"rgb_side": img, "rgb_wrist": img}, xyzrpy=s0[:6].astype(np.float32),
-                                          joints=HOME_Q.astype(np.float32), gripper=1.0)},
-                  language_instruction="reach")
+        obs = Obs(
+            obs={
+                "right": SingleObs(
+                    cameras={"rgb_side": img, "rgb_wrist": img},
+                    xyzrpy=s0[:6].astype(np.float32),
+                    joints=HOME_Q.astype(np.float32),
+                    gripper=1.0,
+                )
+            },
+            language_instruction="reach",
+        )
         act = remote.act(obs)
         assert len(act.acts) == 4  # one 0.25 s planning step at 15 Hz
         last = act.acts[-1]["right"]
@@ -65,8 +73,9 @@ def test_remote_agent_act(mode):
         assert np.linalg.norm(pos - goal[:3]) < 0.6 * np.linalg.norm(s0[:3] - goal[:3])
         # A missing camera is a clear error on the client side, and the agent keeps serving.
         with pytest.raises(Exception, match="rgb_wrist"):
-            remote.act(Obs(obs={"right": SingleObs(cameras={"rgb_side": img}, xyzrpy=s0[:6], joints=HOME_Q,
-                                                   gripper=1.0)}))
+            remote.act(
+                Obs(obs={"right": SingleObs(cameras={"rgb_side": img}, xyzrpy=s0[:6], joints=HOME_Q, gripper=1.0)})
+            )
         assert len(remote.act(obs).acts) == 4
         remote.close()
     finally:
@@ -83,8 +92,13 @@ def test_agent_reports_stop_as_done_and_converts_the_gripper():
     img = np.zeros((64, 64, 3), np.uint8)
 
     def obs(open_gripper):
-        return Obs(obs={"arm": SingleObs(cameras={"rgb_side": img, "rgb_wrist": img}, xyzrpy=s0[:6], joints=HOME_Q,
-                                         gripper=open_gripper)})
+        return Obs(
+            obs={
+                "arm": SingleObs(
+                    cameras={"rgb_side": img, "rgb_wrist": img}, xyzrpy=s0[:6], joints=HOME_Q, gripper=open_gripper
+                )
+            }
+        )
 
     acts = [agent.act(obs(1.0)) for _ in range(3)]
     assert [a.acts[-1]["arm"].info["status"] for a in acts] == ["hold", "hold", "stopped"]

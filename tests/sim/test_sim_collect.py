@@ -60,7 +60,31 @@ def test_cli_parses_collect_arguments():
 
     parser = argparse.ArgumentParser()
     add_parser(parser.add_subparsers(dest="command"))
-    args = parser.parse_args(["collect", "--scene", "lift", "--episodes", "3", "--out", "x", "--workers", "2",
-                              "--image-size", "96", "--steps", "40", "--seed", "7"])
-    assert (args.scene, args.episodes, args.workers, args.image_size, args.steps, args.seed) == ("lift", 3, 2, 96, 40, 7)
+    args = parser.parse_args(
+        [
+            "collect",
+            "--scene",
+            "lift",
+            "--episodes",
+            "3",
+            "--out",
+            "x",
+            "--workers",
+            "2",
+            "--image-size",
+            "96",
+            "--steps",
+            "40",
+            "--seed",
+            "7",
+        ]
+    )
+    assert (args.scene, args.episodes, args.workers, args.image_size, args.steps, args.seed) == (
+        "lift",
+        3,
+        2,
+        96,
+        40,
+        7,
+    )
     assert callable(args.func)

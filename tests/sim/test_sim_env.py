@@ -100,8 +100,10 @@ def test_goal_observation_restores_the_state_exactly(render_env):
     env.step(_move(dx=0.03))
     twin, _ = env.step(_move(dy=0.03))
     assert np.array_equal(after["state"], twin["state"]) and np.array_equal(after["side"], twin["side"])
-    pe, oe = G.position_error(goal["state"][:3], env.goal_state[:3]), G.euler_orientation_error(
-        goal["state"][3:6], env.goal_state[3:6])
+    pe, oe = (
+        G.position_error(goal["state"][:3], env.goal_state[:3]),
+        G.euler_orientation_error(goal["state"][3:6], env.goal_state[3:6]),
+    )
     assert pe < 2e-3 and oe < 2e-2
     assert np.abs(goal["side"].astype(int) - obs["side"].astype(int)).mean() > 0.5
     assert np.abs(goal["wrist"].astype(int) - obs["wrist"].astype(int)).mean() > 0.5
@@ -158,8 +160,9 @@ def test_chained_reaches_stay_clear_of_joint_limits(breakfast_env):
     for _ in range(8):
         goal = HOME_STATE.copy()
         goal[:3] += rng.uniform([-0.12, -0.25, -0.2], [0.25, 0.25, 0.1])
-        goal[3:6] = G.matrix_to_euler(G.euler_to_matrix(np.array([0, 0, rng.uniform(-1.0, 1.0)]))
-                                      @ G.euler_to_matrix(HOME_STATE[3:6]))
+        goal[3:6] = G.matrix_to_euler(
+            G.euler_to_matrix(np.array([0, 0, rng.uniform(-1.0, 1.0)])) @ G.euler_to_matrix(HOME_STATE[3:6])
+        )
         for _ in range(15):
             env.step(move_towards(env.state(), goal))
             steps += 1

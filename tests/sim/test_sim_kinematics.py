@@ -22,8 +22,10 @@ def test_fk_matches_simulated_controlled_frame(kin, breakfast_env):
         s = env.state()
         assert np.allclose(p, s[:3], atol=1e-6)
         assert float(G.orientation_error(q, G.euler_to_quat(s[3:6]))) < 1e-5
-        assert np.allclose(kin.fk_state(env.joint_positions())[:6], s[:6], atol=1e-5) or \
-            float(G.euler_orientation_error(kin.fk_state(env.joint_positions())[3:6], s[3:6])) < 1e-5
+        assert (
+            np.allclose(kin.fk_state(env.joint_positions())[:6], s[:6], atol=1e-5)
+            or float(G.euler_orientation_error(kin.fk_state(env.joint_positions())[3:6], s[3:6])) < 1e-5
+        )
 
 
 def test_jacobian_matches_finite_differences(kin):

@@ -31,7 +31,8 @@ def test_orientation_error_is_wrap_and_sign_safe():
     # 2 acos(|q_e . q_g|) by hand
     qg = G.euler_to_quat(np.array([0.3, -0.2, 1.4]))
     assert pose_errors(_state([0, 0, 0], [0.3, -0.2, 1.0]), _state([0, 0, 0], [0.3, -0.2, 1.4]))[1] == pytest.approx(
-        2 * math.acos(abs(float(np.dot(q, qg)))), abs=1e-9)
+        2 * math.acos(abs(float(np.dot(q, qg)))), abs=1e-9
+    )
 
 
 def test_within_thresholds_inclusive_and_position_only():
@@ -60,8 +61,12 @@ def test_stage_tracker_needs_grasp():
 
 def test_aggregate_rates_and_errors():
     def ep(ok1, ok2, fpe, fae):
-        return {"stages": [{"stage": "a", "success": ok1, "fpe": 1.0, "fae": 0.0},
-                           {"stage": "b", "success": ok2, "fpe": fpe, "fae": fae}]}
+        return {
+            "stages": [
+                {"stage": "a", "success": ok1, "fpe": 1.0, "fae": 0.0},
+                {"stage": "b", "success": ok2, "fpe": fpe, "fae": fae},
+            ]
+        }
 
     agg = aggregate([ep(True, True, 0.02, math.radians(10)), ep(True, False, 0.10, math.radians(30))])
     assert agg["episodes"] == 2

@@ -24,8 +24,9 @@ def _loss_both_ways(cfg, cache_dir):
     model = build_world_model(cfg.model, enc_dim=enc.dim, patch_grid=enc.patch_grid)
     idx = [0, 7, 20, 27]
     images = ClipDataset.from_config(cfg.data, image_size=32, split="train")
-    cached = CachedClips(ClipDataset.from_config(cfg.data, image_size=32, split="train", load_images=False),
-                         FeatureCache(cache_dir))
+    cached = CachedClips(
+        ClipDataset.from_config(cfg.data, image_size=32, split="train", load_images=False), FeatureCache(cache_dir)
+    )
     b1, b2 = collate_clips([images[i] for i in idx]), collate_clips([cached[i] for i in idx])
     assert "side" in b1 and "side" not in b2  # one batch carries images, the other cached features only
     f1 = clip_features(b1, enc, model.views, torch.device("cpu"))

@@ -1,6 +1,5 @@
 """Checkpoints: atomic writes (a crash mid-save keeps the previous one), keep-last-k."""
 
-
 import pytest
 import torch
 
@@ -17,8 +16,17 @@ from duetwm.train.checkpoint import (
     trainable_state_dict,
 )
 
-CFG = {"model": {"variant": "duet", "depth": 1, "width": 16, "heads": 2, "xattn_depth": 1, "xattn_heads": 2,
-                 "max_frames": 8}}
+CFG = {
+    "model": {
+        "variant": "duet",
+        "depth": 1,
+        "width": 16,
+        "heads": 2,
+        "xattn_depth": 1,
+        "xattn_heads": 2,
+        "max_frames": 8,
+    }
+}
 
 
 def _model(seed):
@@ -28,9 +36,15 @@ def _model(seed):
 
 
 def _save(run, step, model, cfg, keep_last=3):
-    return save_checkpoint(run, step, model_state=trainable_state_dict(model), state={"step": step},
-                           config_yaml=cfg.to_yaml(), meta={"enc_dim": 8, "patch_grid": [2, 2],
-                                                            "encoder_fingerprint": "x"}, keep_last=keep_last)
+    return save_checkpoint(
+        run,
+        step,
+        model_state=trainable_state_dict(model),
+        state={"step": step},
+        config_yaml=cfg.to_yaml(),
+        meta={"enc_dim": 8, "patch_grid": [2, 2], "encoder_fingerprint": "x"},
+        keep_last=keep_last,
+    )
 
 
 def test_crash_during_save_keeps_previous_checkpoint(tmp_path, monkeypatch):

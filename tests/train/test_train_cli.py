@@ -11,17 +11,50 @@ def test_duet_encode_and_train_commands(tiny_data, tmp_path, capsys):
     cfg = tiny_config(tiny_data, steps=2, warmup_steps=1, anneal_steps=1, log_every=1, val_every=2, ckpt_every=2)
     path = tmp_path / "tiny.yaml"
     path.write_text(cfg.to_yaml())
-    assert main(["encode", "--config", str(path), "--out", str(tmp_path / "cache"), "--device", "cpu",
-                 "--no-progress"]) == 0
+    assert (
+        main(["encode", "--config", str(path), "--out", str(tmp_path / "cache"), "--device", "cpu", "--no-progress"])
+        == 0
+    )
     assert "60 frames x 2 views of 6 episodes" in capsys.readouterr().out
-    rc = main(["train", "--config", str(path), "--data", f"lerobot:{tiny_data}", "--cache", str(tmp_path / "cache"),
-               "--out", str(tmp_path / "run"), "--device", "cpu", "--no-progress", "--json"])
+    rc = main(
+        [
+            "train",
+            "--config",
+            str(path),
+            "--data",
+            f"lerobot:{tiny_data}",
+            "--cache",
+            str(tmp_path / "cache"),
+            "--out",
+            str(tmp_path / "run"),
+            "--device",
+            "cpu",
+            "--no-progress",
+            "--json",
+        ]
+    )
     assert rc == 0
     s = json.loads(capsys.readouterr().out)
     assert s["steps"] == 2 and s["cache"] == str(tmp_path / "cache") and s["checkpoint"].endswith("step_00000002")
     # resume of a finished run does nothing more and says so in its summary
-    assert main(["train", "--config", str(path), "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "run"),
-                 "--device", "cpu", "--no-progress", "--resume"]) == 0
+    assert (
+        main(
+            [
+                "train",
+                "--config",
+                str(path),
+                "--cache",
+                str(tmp_path / "cache"),
+                "--out",
+                str(tmp_path / "run"),
+                "--device",
+                "cpu",
+                "--no-progress",
+                "--resume",
+            ]
+        )
+        == 0
+    )
     assert "trained to step 2/2 (resumed at step 2)" in capsys.readouterr().out
 
 
@@ -31,12 +64,19 @@ def test_bad_input_exits_with_a_clear_error(tiny_data, tmp_path, capsys):
     path.write_text(cfg.to_yaml())
     assert main(["train", "--config", str(path), "--data", "parquet:/x", "--out", str(tmp_path / "r")]) == 2
     assert "unknown format 'parquet'" in capsys.readouterr().err
-    assert main(["train", "--config", str(path), "--cache", str(tmp_path), "--out", str(tmp_path / "r"),
-                 "--device", "cpu"]) == 2
+    assert (
+        main(
+            ["train", "--config", str(path), "--cache", str(tmp_path), "--out", str(tmp_path / "r"), "--device", "cpu"]
+        )
+        == 2
+    )
     assert "not a feature cache" in capsys.readouterr().err
     assert main(["train", "--config", str(path), "--device", "cuda:0", "--out", str(tmp_path / "r")]) == 2
     assert "CUDA is not available" in capsys.readouterr().err
     for n in ("0", "-1"):  # used to "train" zero steps and report success
-        assert main(["train", "--config", str(path), "--max-steps", n, "--out", str(tmp_path / "r0"), "--device", "cpu"]) == 2
+        assert (
+            main(["train", "--config", str(path), "--max-steps", n, "--out", str(tmp_path / "r0"), "--device", "cpu"])
+            == 2
+        )
         assert "must be >= 1" in capsys.readouterr().err
     assert not (tmp_path / "r0").exists()

@@ -34,8 +34,9 @@ def _run_capturing(argv, monkeypatch):
 
 
 def _worker(rank, world, port, argv, out):
-    os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
-                      MASTER_PORT=str(port))
+    os.environ.update(
+        RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port)
+    )
     torch.set_num_threads(1)
     with pytest.MonkeyPatch.context() as mp:
         params = _run_capturing(argv, mp)
@@ -43,8 +44,9 @@ def _worker(rank, world, port, argv, out):
 
 
 def _encode_worker(rank, world, port, argv):
-    os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
-                      MASTER_PORT=str(port))
+    os.environ.update(
+        RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port)
+    )
     torch.set_num_threads(1)
     from duetwm.train.__main__ import main
 
@@ -61,8 +63,16 @@ def _free_port():
 def test_ddp_two_processes_match_single_process(tiny_data, tiny_cache, tmp_path, monkeypatch):
     import json
 
-    cfg = tiny_config(tiny_data, steps=STEPS, batch_size=4, warmup_steps=1, anneal_steps=1, log_every=2,
-                      val_every=STEPS, ckpt_every=STEPS)
+    cfg = tiny_config(
+        tiny_data,
+        steps=STEPS,
+        batch_size=4,
+        warmup_steps=1,
+        anneal_steps=1,
+        log_every=2,
+        val_every=STEPS,
+        ckpt_every=STEPS,
+    )
     (tmp_path / "cfg.yaml").write_text(cfg.to_yaml())
     common = ["--config", str(tmp_path / "cfg.yaml"), "--cache", str(tiny_cache), "--device", "cpu", "--no-progress"]
     ddp_out = tmp_path / "ddp"

@@ -25,9 +25,17 @@ def tiny_vjepa2_dir(tmp_path_factory):
     from transformers import VJEPA2Config, VJEPA2Model
 
     torch.manual_seed(0)
-    cfg = VJEPA2Config(hidden_size=ENC_DIM, num_hidden_layers=1, num_attention_heads=2, mlp_ratio=2.0,
-                       crop_size=256, frames_per_clip=4, pred_hidden_size=32, pred_num_attention_heads=2,
-                       pred_num_hidden_layers=1)
+    cfg = VJEPA2Config(
+        hidden_size=ENC_DIM,
+        num_hidden_layers=1,
+        num_attention_heads=2,
+        mlp_ratio=2.0,
+        crop_size=256,
+        frames_per_clip=4,
+        pred_hidden_size=32,
+        pred_num_attention_heads=2,
+        pred_num_hidden_layers=1,
+    )
     d = tmp_path_factory.mktemp("vjepa2")
     VJEPA2Model(cfg).eval().save_pretrained(d)
     return d
@@ -38,16 +46,24 @@ def official_file(path, seed=0, width=64, depth=2):
     torch.manual_seed(seed)
     cfg = ModelConfig(variant="single", views=("side",), depth=depth, width=width, heads=1, rope="vjepa2")
     ours = ActionConditionedPredictor(cfg, ENC_DIM, GRID).state_dict()
-    back = {"patch_embed": "predictor_embed", "action_embed": "action_encoder", "state_embed": "state_encoder",
-            "blocks": "predictor_blocks", "norm": "predictor_norm", "out": "predictor_proj"}
+    back = {
+        "patch_embed": "predictor_embed",
+        "action_embed": "action_encoder",
+        "state_embed": "state_encoder",
+        "blocks": "predictor_blocks",
+        "norm": "predictor_norm",
+        "out": "predictor_proj",
+    }
     pred = {}
     for k, v in ours.items():
         head, rest = k.split(".", 1)
         pred[f"module.backbone.{back[head]}.{rest}"] = torch.randn_like(v) * 0.1
     pred["module.backbone.extrinsics_encoder.weight"] = torch.randn(width, 6)
     pred["module.backbone.extrinsics_encoder.bias"] = torch.randn(width)
-    enc = {"module.backbone.patch_embed.proj.weight": torch.randn(ENC_DIM, 3, 2, 16, 16),
-           "module.backbone.norm.weight": torch.ones(ENC_DIM)}
+    enc = {
+        "module.backbone.patch_embed.proj.weight": torch.randn(ENC_DIM, 3, 2, 16, 16),
+        "module.backbone.norm.weight": torch.ones(ENC_DIM),
+    }
     torch.save({"encoder": enc, "predictor": pred, "epoch": 1}, path)
     return pred
 
@@ -55,8 +71,17 @@ def official_file(path, seed=0, width=64, depth=2):
 def test_import_writes_a_run_that_load_world_model_plans_with(tmp_path, tiny_vjepa2_dir, capsys):
     pred_sd = official_file(tmp_path / "vjepa2-ac-tiny.pt")
     run = tmp_path / "run"
-    rc = main(["import", "vjepa2-ac", str(tmp_path / "vjepa2-ac-tiny.pt"), "--out", str(run),
-               "--encoder-path", str(tiny_vjepa2_dir)])
+    rc = main(
+        [
+            "import",
+            "vjepa2-ac",
+            str(tmp_path / "vjepa2-ac-tiny.pt"),
+            "--out",
+            str(run),
+            "--encoder-path",
+            str(tiny_vjepa2_dir),
+        ]
+    )
     assert rc == 0, capsys.readouterr().err
     model, cfg = load_world_model(run, with_encoder=True)
     assert cfg.model.variant == "single" and cfg.model.views == ("side",) and cfg.model.rope == "vjepa2"
@@ -69,7 +94,11 @@ def test_import_writes_a_run_that_load_world_model_plans_with(tmp_path, tiny_vje
     # the head computes the official forward, layer-normalised (V-JEPA 2-AC's normalize_reps)
     ref = import_vjepa2_ac_predictor(pred_sd, GRID, heads=1)
     g = torch.Generator().manual_seed(1)
-    z, a, s = torch.randn(2, 3, 256, ENC_DIM, generator=g), torch.randn(2, 3, 7, generator=g), torch.randn(2, 3, 7, generator=g)
+    z, a, s = (
+        torch.randn(2, 3, 256, ENC_DIM, generator=g),
+        torch.randn(2, 3, 7, generator=g),
+        torch.randn(2, 3, 7, generator=g),
+    )
     with torch.no_grad():
         want = F.layer_norm(ref(z, a, s), (ENC_DIM,))
         got = model.predictors["side"](z, a, s)
@@ -118,10 +147,18 @@ def test_init_heads_from_the_official_predictor_for_fine_tuning(tmp_path, tiny_d
     torch.manual_seed(0)
     # the tiny training config: EfficientNet-Lite0 at 32 px (2 x 2 patches of 112), depth 1, width 16, 2 heads
     src = ModelConfig(variant="single", views=("side",), depth=1, width=16, heads=2, rope="vjepa2")
-    back = {"patch_embed": "predictor_embed", "action_embed": "action_encoder", "state_embed": "state_encoder",
-            "blocks": "predictor_blocks", "norm": "predictor_norm", "out": "predictor_proj"}
-    pred = {f"module.{back[k.split('.', 1)[0]]}.{k.split('.', 1)[1]}": torch.randn_like(v) * 0.1
-            for k, v in ActionConditionedPredictor(src, 112, (2, 2)).state_dict().items()}
+    back = {
+        "patch_embed": "predictor_embed",
+        "action_embed": "action_encoder",
+        "state_embed": "state_encoder",
+        "blocks": "predictor_blocks",
+        "norm": "predictor_norm",
+        "out": "predictor_proj",
+    }
+    pred = {
+        f"module.{back[k.split('.', 1)[0]]}.{k.split('.', 1)[1]}": torch.randn_like(v) * 0.1
+        for k, v in ActionConditionedPredictor(src, 112, (2, 2)).state_dict().items()
+    }
     torch.save({"encoder": {}, "predictor": pred}, tmp_path / "ac.pt")
 
     cfg = tiny_config(tiny_data, init_heads_from=str(tmp_path / "ac.pt"))
@@ -130,7 +167,11 @@ def test_init_heads_from_the_official_predictor_for_fine_tuning(tmp_path, tiny_d
     init_heads_from_vjepa2_ac(model, tmp_path / "ac.pt")
     ref = import_vjepa2_ac_predictor(pred, (2, 2), heads=2, normalize_predictions=True)
     g = torch.Generator().manual_seed(2)
-    z, a, s = torch.randn(2, 3, 4, 112, generator=g), torch.randn(2, 3, 7, generator=g), torch.randn(2, 3, 7, generator=g)
+    z, a, s = (
+        torch.randn(2, 3, 4, 112, generator=g),
+        torch.randn(2, 3, 7, generator=g),
+        torch.randn(2, 3, 7, generator=g),
+    )
     with torch.no_grad():
         for v in model.views:
             assert (model.predictors[v](z, a, s) - ref(z, a, s)).abs().max() < 1e-6

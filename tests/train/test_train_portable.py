@@ -30,7 +30,9 @@ def test_train_bf16_then_evaluate_fp32_on_cpu(tiny_data, tmp_path, monkeypatch):
     assert model.encoder.dtype == torch.float32 and next(model.parameters()).dtype == torch.float32
     assert model.encoder.fingerprint() == bf16_encoder.fingerprint()  # weights + preprocessing, not dtype
     rng = np.random.default_rng(0)
-    obs = lambda: {v: rng.integers(0, 256, (32, 48, 3), dtype=np.uint8) for v in ("side", "wrist")} | {"state": np.zeros(7)}  # noqa: E731
+    obs = lambda: {v: rng.integers(0, 256, (32, 48, 3), dtype=np.uint8) for v in ("side", "wrist")} | {
+        "state": np.zeros(7)
+    }  # noqa: E731
     policy = mpc.PlannerPolicy(model, PlanConfig(samples=8, topk=2, iterations=1), seed=0)
     policy.set_goal(obs())
     actions, info = policy.act(obs())
@@ -42,8 +44,16 @@ def test_fingerprints_written_before_the_change_still_match():
 
     cfg = tiny_config("unused").encoder
     enc = build_encoder(cfg)
-    old_key = {"name": enc.name, "weights": enc._weights_identity(), "image_size": enc.image_size,
-               "layer": enc._layer_identity(), "dtype": "bfloat16"}  # the earlier form hashed the dtype
-    old = f"{enc.name}-{enc.image_size}px-" + hashlib.sha256(json.dumps(old_key, sort_keys=True).encode()).hexdigest()[:16]
+    old_key = {
+        "name": enc.name,
+        "weights": enc._weights_identity(),
+        "image_size": enc.image_size,
+        "layer": enc._layer_identity(),
+        "dtype": "bfloat16",
+    }  # the earlier form hashed the dtype
+    old = (
+        f"{enc.name}-{enc.image_size}px-"
+        + hashlib.sha256(json.dumps(old_key, sort_keys=True).encode()).hexdigest()[:16]
+    )
     assert old != enc.fingerprint() and enc.fingerprint_matches(old)
     assert not enc.fingerprint_matches(old.replace(old[-4:], "0000" if old[-4:] != "0000" else "1111"))

@@ -27,8 +27,9 @@ def test_paper_schedule_key_steps():
 
 
 def test_lambda_lr_follows_schedule():
-    cfg = load_config({"train": {"steps": 20, "warmup_steps": 4, "anneal_steps": 8, "lr": 1e-3,
-                                 "warmup_start_lr": 1e-4}}).train
+    cfg = load_config(
+        {"train": {"steps": 20, "warmup_steps": 4, "anneal_steps": 8, "lr": 1e-3, "warmup_start_lr": 1e-4}}
+    ).train
     p = torch.nn.Parameter(torch.zeros(2))
     opt = torch.optim.AdamW([p], lr=cfg.lr)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, Schedule.from_config(cfg))

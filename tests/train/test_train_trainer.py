@@ -46,8 +46,18 @@ def test_logs_summary_and_load_for_planning(tiny_data, tmp_path):
     lines = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     train_lines = [x for x in lines if x["kind"] == "train"]
     assert [x["step"] for x in train_lines] == [2, 4, 6]
-    for key in ("loss/total", "loss/side/tf", "loss/side/ar", "loss/wrist/tf", "loss/wrist/ar", "lr", "grad_norm",
-                "clips_per_s", "flops/step", "flops/total"):
+    for key in (
+        "loss/total",
+        "loss/side/tf",
+        "loss/side/ar",
+        "loss/wrist/tf",
+        "loss/wrist/ar",
+        "lr",
+        "grad_norm",
+        "clips_per_s",
+        "flops/step",
+        "flops/total",
+    ):
         assert key in train_lines[-1]
     val_lines = [x for x in lines if x["kind"] == "val"]
     assert [x["step"] for x in val_lines] == [3, 6]
@@ -93,8 +103,10 @@ def test_nonfinite_steps_are_skipped(tiny_data, tiny_cache, tmp_path, monkeypatc
     # the skipped steps 3 and 4 left the weights as they were after step 2
     for k, v in _weights(ck / "step_00000002").items():
         assert torch.equal(v, _weights(ck / "step_00000004")[k])
-    assert not torch.equal(_weights(ck / "step_00000004")["predictors.side.out.weight"],
-                           _weights(ck / "step_00000006")["predictors.side.out.weight"])
+    assert not torch.equal(
+        _weights(ck / "step_00000004")["predictors.side.out.weight"],
+        _weights(ck / "step_00000006")["predictors.side.out.weight"],
+    )
 
 
 def test_too_many_nonfinite_stop_and_keep_last_good(tiny_data, tiny_cache, tmp_path, monkeypatch):
@@ -117,10 +129,16 @@ def _with_model(cfg, **model):
 
 def test_independent_variant_trains_like_a_single_view_run(tiny_data, tiny_cache, tmp_path):
     base = tiny_config(tiny_data, steps=3, warmup_steps=1, anneal_steps=1, grad_clip=0.01, val_clips=0)
-    indep = train(_with_model(base, variant="independent"), tmp_path / "indep", cache_dir=tiny_cache,
-                  device="cpu", progress=False)
-    train(_with_model(base, variant="single", views=["side"]), tmp_path / "side", cache_dir=tiny_cache,
-          device="cpu", progress=False)
+    indep = train(
+        _with_model(base, variant="independent"), tmp_path / "indep", cache_dir=tiny_cache, device="cpu", progress=False
+    )
+    train(
+        _with_model(base, variant="single", views=["side"]),
+        tmp_path / "side",
+        cache_dir=tiny_cache,
+        device="cpu",
+        progress=False,
+    )
     a, b = _weights(tmp_path / "indep"), _weights(tmp_path / "side")
     side_keys = [k for k in b if k.startswith("predictors.side.")]
     assert side_keys and indep["train"]["grad_norm"] > 0.01  # clipping was active
@@ -141,8 +159,13 @@ def test_grad_accum_reaches_the_same_global_batch(tiny_data, tiny_cache, tmp_pat
     """2 micro-batches of 2 clips per step train like 1 batch of 4 (same clips, same update)."""
     base = dict(steps=3, warmup_steps=1, anneal_steps=1, val_clips=0, log_every=3, ckpt_every=3)
     one = train(tiny_config(tiny_data, **base), tmp_path / "one", cache_dir=tiny_cache, device="cpu", progress=False)
-    two = train(tiny_config(tiny_data, grad_accum=2, **base), tmp_path / "two", cache_dir=tiny_cache, device="cpu",
-                progress=False)
+    two = train(
+        tiny_config(tiny_data, grad_accum=2, **base),
+        tmp_path / "two",
+        cache_dir=tiny_cache,
+        device="cpu",
+        progress=False,
+    )
     assert one["micro_batch"] == 4 and two["micro_batch"] == 2
     assert two["train"]["loss/total"] == pytest.approx(one["train"]["loss/total"], rel=1e-5)
     a, b = _weights(tmp_path / "one"), _weights(tmp_path / "two")

@@ -38,5 +38,6 @@ def read_from_index(index_path: str, n: int):
     row = usable[n]
     opts = dict(meta.get("reader_options") or {})
     side_camera = opts.pop("side_camera", "right")
-    return read_episode(row["path"], format=row["format"], side_camera=side_camera,
-                        episode=row["key"] or None, **opts), row["episode_id"]
+    return read_episode(
+        row["path"], format=row["format"], side_camera=side_camera, episode=row["key"] or None, **opts
+    ), row["episode_id"]

@@ -30,8 +30,10 @@ def consecutive_l1(z: torch.Tensor) -> torch.Tensor:
 def prediction_l1(z_in: torch.Tensor, z_pred: torch.Tensor) -> torch.Tensor:
     """Predicted change per step: inputs ``z_t`` and predictions ``zhat_{t+1}``, both ``[N, P, D]`` -> ``[N]``."""
     if z_in.shape != z_pred.shape or z_in.ndim != 3:
-        raise DataError(f"prediction_l1 needs two [N, P, D] tensors of one shape, got {tuple(z_in.shape)} "
-                        f"and {tuple(z_pred.shape)}")
+        raise DataError(
+            f"prediction_l1 needs two [N, P, D] tensors of one shape, got {tuple(z_in.shape)} "
+            f"and {tuple(z_pred.shape)}"
+        )
     return (z_pred.float() - z_in.float()).abs().mean(dim=(1, 2))
 
 
@@ -40,8 +42,9 @@ def check_patch(patch: tuple[int, int], grid: tuple[int, int], where: str = "pat
     r, c = patch
     h, w = grid
     if not (0 <= r < h and 0 <= c < w):
-        raise DataError(f"{where} (row {r}, col {c}) lies outside the {h}x{w} patch grid "
-                        f"(rows 0..{h - 1}, cols 0..{w - 1})")
+        raise DataError(
+            f"{where} (row {r}, col {c}) lies outside the {h}x{w} patch grid " f"(rows 0..{h - 1}, cols 0..{w - 1})"
+        )
     return r * w + c
 
 
@@ -58,13 +61,19 @@ def patch_distance_map(ref: torch.Tensor, feats: torch.Tensor, grid: tuple[int, 
     """Distance of a reference feature ``[D]`` to every patch of ``feats [P, D]`` -> map ``[h, w]``."""
     h, w = grid
     if feats.ndim != 2 or feats.shape[0] != h * w or ref.shape != feats.shape[1:]:
-        raise DataError(f"patch_distance_map: feats {tuple(feats.shape)} and ref {tuple(ref.shape)} do not fit "
-                        f"a {h}x{w} grid")
+        raise DataError(
+            f"patch_distance_map: feats {tuple(feats.shape)} and ref {tuple(ref.shape)} do not fit " f"a {h}x{w} grid"
+        )
     return (feats.float() - ref.float()).abs().mean(dim=-1).reshape(h, w)
 
 
-def patch_maps(z_t: torch.Tensor, z_t1: torch.Tensor, patch: tuple[int, int], grid: tuple[int, int],
-               z_pred: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+def patch_maps(
+    z_t: torch.Tensor,
+    z_t1: torch.Tensor,
+    patch: tuple[int, int],
+    grid: tuple[int, int],
+    z_pred: torch.Tensor | None = None,
+) -> dict[str, torch.Tensor]:
     """Maps of the reference patch of ``z_t [P, D]`` to ``z_t``, ``z_t1`` and optionally ``z_pred``: ``{key: [h, w]}``."""
     i = check_patch(patch, grid)
     ref = z_t[i]
@@ -85,7 +94,7 @@ def aggregate_curves(curves: list[np.ndarray]) -> dict[str, np.ndarray]:
     L = max(len(c) for c in curves)
     stack = np.full((len(curves), L), np.nan)
     for i, c in enumerate(curves):
-        stack[i, :len(c)] = np.asarray(c, dtype=np.float64)
+        stack[i, : len(c)] = np.asarray(c, dtype=np.float64)
     n = np.sum(~np.isnan(stack), axis=0)
     mean = np.nanmean(stack, axis=0)
     std = np.sqrt(np.nanmean((stack - mean) ** 2, axis=0))  # population std; 0 for a single episode
@@ -119,8 +128,14 @@ def sample_rows(length: int, rate: float, fps: float | None) -> np.ndarray:
 
 
 @torch.no_grad()
-def one_step_predictions(model, z: dict[str, torch.Tensor], states: torch.Tensor, actions: torch.Tensor,
-                         context: int = 1, batch_size: int = 64) -> dict[str, torch.Tensor]:
+def one_step_predictions(
+    model,
+    z: dict[str, torch.Tensor],
+    states: torch.Tensor,
+    actions: torch.Tensor,
+    context: int = 1,
+    batch_size: int = 64,
+) -> dict[str, torch.Tensor]:
     """Action-conditioned prediction of every next frame of an episode.
 
     Args:
@@ -150,11 +165,11 @@ def one_step_predictions(model, z: dict[str, torch.Tensor], states: torch.Tensor
         by_len.setdefault(t + 2 - start, []).append(t)
     for L, ts in by_len.items():
         for i in range(0, len(ts), batch_size):
-            chunk = ts[i:i + batch_size]
+            chunk = ts[i : i + batch_size]
             starts = [t + 2 - L for t in chunk]
-            zw = {v: torch.stack([z[v][s:s + L] for s in starts]) for v in views}  # [b, L, P, D]
-            sw = torch.stack([states[s:s + L] for s in starts])  # [b, L, 7]
-            aw = torch.stack([actions[s:s + L - 1] for s in starts])  # [b, L-1, 7]
+            zw = {v: torch.stack([z[v][s : s + L] for s in starts]) for v in views}  # [b, L, P, D]
+            sw = torch.stack([states[s : s + L] for s in starts])  # [b, L, 7]
+            aw = torch.stack([actions[s : s + L - 1] for s in starts])  # [b, L-1, 7]
             out = model.forward_clip(zw, sw, aw)  # {view: [b, L-1, P, D]}
             for v in views:
                 for j, t in enumerate(chunk):

@@ -79,21 +79,32 @@ def read_clip_npz(path: str | Path) -> AnalysisEpisode:
     states = np.asarray(data["states"], dtype=np.float64)
     T = len(states)
     if states.shape != (T, 7) or len(side) != T or len(wrist) != T:
-        raise DataError(f"{path}: states {list(states.shape)}, side {len(side)} and wrist {len(wrist)} frames "
-                        "must agree on T (states [T, 7])")
+        raise DataError(
+            f"{path}: states {list(states.shape)}, side {len(side)} and wrist {len(wrist)} frames "
+            "must agree on T (states [T, 7])"
+        )
     if "actions" in data:
         actions = np.asarray(data["actions"], dtype=np.float64)
         if actions.shape != (T - 1, 7):
             raise DataError(f"{path}: actions must be [T-1, 7] = [{T - 1}, 7], got {list(actions.shape)}")
     else:
         from duetwm.geometry import actions_from_states
+
         actions = actions_from_states(states)
     rows = np.asarray(data["rows"], dtype=np.int64) if "rows" in data else np.arange(T, dtype=np.int64)
     fps = None  # `duet data clip` stores the source rate (Hz) and rows: fps = rate / stride
     if "rate" in data and len(rows) >= 2 and rows[1] > rows[0]:
         fps = float(data["rate"]) / float(rows[1] - rows[0])
-    return AnalysisEpisode(name=path.stem, side=side, wrist=wrist, states=states.astype(np.float32),
-                           actions=actions.astype(np.float32), rows=rows, fps=fps, meta={"path": str(path)})
+    return AnalysisEpisode(
+        name=path.stem,
+        side=side,
+        wrist=wrist,
+        states=states.astype(np.float32),
+        actions=actions.astype(np.float32),
+        rows=rows,
+        fps=fps,
+        meta={"path": str(path)},
+    )
 
 
 def sample_episode(ep, fps: float | None = 4.0, name: str | None = None) -> AnalysisEpisode:
@@ -107,10 +118,16 @@ def sample_episode(ep, fps: float | None = 4.0, name: str | None = None) -> Anal
     side, wrist = ep.side_frames(rows), ep.wrist_frames(rows)
     meta = dict(getattr(ep, "meta", {}) or {})
     label = name or meta.get("episode_id") or Path(str(meta.get("path", "episode"))).name
-    return AnalysisEpisode(name=str(label), side=side, wrist=wrist, states=states.astype(np.float32),
-                           actions=actions_from_states(states).astype(np.float32), rows=rows,
-                           fps=float(ep.rate) / (rows[1] - rows[0]),
-                           meta={k: v for k, v in meta.items() if isinstance(v, (str, int, float, bool, type(None)))})
+    return AnalysisEpisode(
+        name=str(label),
+        side=side,
+        wrist=wrist,
+        states=states.astype(np.float32),
+        actions=actions_from_states(states).astype(np.float32),
+        rows=rows,
+        fps=float(ep.rate) / (rows[1] - rows[0]),
+        meta={k: v for k, v in meta.items() if isinstance(v, (str, int, float, bool, type(None)))},
+    )
 
 
 _INDEXED = re.compile(r"^(?P<path>.+?)(?:#|::)(?P<index>\d+)$")
@@ -124,8 +141,9 @@ def _is_clip(path: str) -> bool:
         return False
 
 
-def load_episode(spec: str, fps: float | None = 4.0, fmt: str | None = None,
-                 side_camera: str = "right") -> AnalysisEpisode:
+def load_episode(
+    spec: str, fps: float | None = 4.0, fmt: str | None = None, side_camera: str = "right"
+) -> AnalysisEpisode:
     """``spec``: a clip ``.npz`` (``duet data clip``); a path the data module reads; ``SOURCE#N`` for
     episode N of a LeRobot root / RLDS shard; or ``INDEX.parquet#N`` for the N-th usable episode of an
     index written by ``duet data index``."""
@@ -134,9 +152,12 @@ def load_episode(spec: str, fps: float | None = 4.0, fmt: str | None = None,
     if path.endswith(".npz") and index is None and fmt is None and (not Path(path).is_file() or _is_clip(path)):
         return read_clip_npz(path)
     if not Path(path).exists():
-        raise DataError(f"episode {spec!r}: {path} does not exist (give a clip .npz, an episode path the data "
-                        "module reads, or SOURCE#N)")
+        raise DataError(
+            f"episode {spec!r}: {path} does not exist (give a clip .npz, an episode path the data "
+            "module reads, or SOURCE#N)"
+        )
     from duetwm.analysis import _data
+
     if path.endswith(".parquet"):
         if index is None:
             raise DataError(f"episode {spec!r}: give the episode of an index file as INDEX.parquet#N")

@@ -39,19 +39,30 @@ from duetwm.models.world_model import layer_norm_features
 
 def _agg(curves: list[np.ndarray]) -> dict:
     a = aggregate_curves(curves)
-    return {"per_episode": [np.asarray(c).tolist() for c in curves], "mean": a["mean"].tolist(),
-            "std": a["std"].tolist(), "n": a["n"].tolist()}
+    return {
+        "per_episode": [np.asarray(c).tolist() for c in curves],
+        "mean": a["mean"].tolist(),
+        "std": a["std"].tolist(),
+        "n": a["n"].tolist(),
+    }
 
 
-def latent_curves(episodes: list[AnalysisEpisode], encoders: list[FeatureSource],
-                  predictors: list[FeatureSource], normalize: bool = True, context: int = 1,
-                  device: str = "cpu", progress: bool = True) -> dict:
+def latent_curves(
+    episodes: list[AnalysisEpisode],
+    encoders: list[FeatureSource],
+    predictors: list[FeatureSource],
+    normalize: bool = True,
+    context: int = 1,
+    device: str = "cpu",
+    progress: bool = True,
+) -> dict:
     """Compute every curve of the analysis; returns the JSON-able result (see :func:`run_latents`)."""
     cache = FeatureMemo()
     enc_curves = {s.label: {v: [] for v in VIEWS} for s in encoders}
     gt_curves = {s.label: {v: [] for v in s.views} for s in predictors}
     pred_curves = {s.label: {v: [] for v in s.views} for s in predictors}
     for ei, ep in enumerate(tqdm(episodes, desc="analyze latents", unit="episode", disable=not progress)):
+
         def feats(src, view, ep=ep, ei=ei):
             return cache.get(src.encoder, (ei, view), lambda: channels_first(ep.frames(view)))
 
@@ -69,21 +80,34 @@ def latent_curves(episodes: list[AnalysisEpisode], encoders: list[FeatureSource]
                 gt_curves[src.label][v].append(consecutive_l1(z[v]).cpu().numpy())
                 pred_curves[src.label][v].append(prediction_l1(z[v][:-1], pred[v]).cpu().numpy())
     return {
-        "episodes": [{"name": ep.name, "frames": ep.length, "fps": ep.fps, "rows": ep.rows.tolist()}
-                     for ep in episodes],
+        "episodes": [
+            {"name": ep.name, "frames": ep.length, "fps": ep.fps, "rows": ep.rows.tolist()} for ep in episodes
+        ],
         "distance": "mean absolute difference over patches and channels",
         "encoder_features": "layer-normalised" if normalize else "raw",
         "context_frames": context,
-        "encoders": {s.label: {"name": s.encoder.name, "fingerprint": s.encoder.fingerprint(),
-                               "dim": s.encoder.dim, "patch_grid": list(s.encoder.patch_grid),
-                               "image_size": s.encoder.image_size,
-                               "curves": {v: _agg(c) for v, c in enc_curves[s.label].items()}}
-                     for s in encoders},
-        "predictors": {s.label: {"checkpoint": s.checkpoint, "encoder": s.encoder_label,
-                                 "encoder_fingerprint": s.encoder.fingerprint(), "views": list(s.views),
-                                 "gt": {v: _agg(c) for v, c in gt_curves[s.label].items()},
-                                 "pred": {v: _agg(c) for v, c in pred_curves[s.label].items()}}
-                       for s in predictors},
+        "encoders": {
+            s.label: {
+                "name": s.encoder.name,
+                "fingerprint": s.encoder.fingerprint(),
+                "dim": s.encoder.dim,
+                "patch_grid": list(s.encoder.patch_grid),
+                "image_size": s.encoder.image_size,
+                "curves": {v: _agg(c) for v, c in enc_curves[s.label].items()},
+            }
+            for s in encoders
+        },
+        "predictors": {
+            s.label: {
+                "checkpoint": s.checkpoint,
+                "encoder": s.encoder_label,
+                "encoder_fingerprint": s.encoder.fingerprint(),
+                "views": list(s.views),
+                "gt": {v: _agg(c) for v, c in gt_curves[s.label].items()},
+                "pred": {v: _agg(c) for v, c in pred_curves[s.label].items()},
+            }
+            for s in predictors
+        },
     }
 
 
@@ -126,6 +150,7 @@ def _to_csv(header, rows) -> str:
 def plot_latents(result: dict, out_base: Path) -> list[Path]:
     """The paper-style figure: rows side/wrist; columns frozen encoders, then predictors per encoder."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -133,8 +158,7 @@ def plot_latents(result: dict, out_base: Path) -> list[Path]:
     for label, p in result["predictors"].items():
         groups.setdefault(p["encoder"], []).append(label)
     cols = ["encoders"] + list(groups)
-    fig, axes = plt.subplots(len(VIEWS), len(cols), figsize=(4.2 * len(cols), 5.6), squeeze=False,
-                             sharex=True)
+    fig, axes = plt.subplots(len(VIEWS), len(cols), figsize=(4.2 * len(cols), 5.6), squeeze=False, sharex=True)
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     fps = result["episodes"][0]["fps"] if result["episodes"] else None
     n_ep = len(result["episodes"])
@@ -164,8 +188,9 @@ def plot_latents(result: dict, out_base: Path) -> list[Path]:
                 band(ax, p["pred"][view], color, f"{label}: predicted")
                 drawn = True
             if not drawn:
-                ax.text(0.5, 0.5, f"no {view} predictor", ha="center", va="center", transform=ax.transAxes,
-                        color="gray")
+                ax.text(
+                    0.5, 0.5, f"no {view} predictor", ha="center", va="center", transform=ax.transAxes, color="gray"
+                )
             ax.set_title(f"Predictors ({enc}) — {view}" if r == 0 else view)
     for ax in axes.flat:
         ax.grid(alpha=0.3)
@@ -181,18 +206,31 @@ def plot_latents(result: dict, out_base: Path) -> list[Path]:
     return save_figure(fig, out_base)
 
 
-def run_latents(episodes: list[AnalysisEpisode], encoders: list[FeatureSource], predictors: list[FeatureSource],
-                out_dir: str | Path, normalize: bool = True, context: int = 1, device: str = "cpu",
-                progress: bool = True) -> dict:
+def run_latents(
+    episodes: list[AnalysisEpisode],
+    encoders: list[FeatureSource],
+    predictors: list[FeatureSource],
+    out_dir: str | Path,
+    normalize: bool = True,
+    context: int = 1,
+    device: str = "cpu",
+    progress: bool = True,
+) -> dict:
     """Compute the curves and write ``latents.{json,csv,png,pdf}`` and ``latents_episodes.csv`` to ``out_dir``."""
     out = ensure_out_dir(out_dir)
-    result = latent_curves(episodes, encoders, predictors, normalize=normalize, context=context, device=device,
-                           progress=progress)
+    result = latent_curves(
+        episodes, encoders, predictors, normalize=normalize, context=context, device=device, progress=progress
+    )
     write_text(out / "latents.json", json.dumps(result, indent=1))
-    write_text(out / "latents.csv", _to_csv(
-        ("kind", "label", "encoder", "view", "series", "step", "mean", "std", "n"), _csv_rows(result)))
-    write_text(out / "latents_episodes.csv", _to_csv(
-        ("kind", "label", "encoder", "view", "series", "episode", "step", "value"), _episode_rows(result)))
+    write_text(
+        out / "latents.csv",
+        _to_csv(("kind", "label", "encoder", "view", "series", "step", "mean", "std", "n"), _csv_rows(result)),
+    )
+    write_text(
+        out / "latents_episodes.csv",
+        _to_csv(("kind", "label", "encoder", "view", "series", "episode", "step", "value"), _episode_rows(result)),
+    )
     result["files"] = [str(p) for p in plot_latents(result, out / "latents")] + [
-        str(out / n) for n in ("latents.json", "latents.csv", "latents_episodes.csv")]
+        str(out / n) for n in ("latents.json", "latents.csv", "latents_episodes.csv")
+    ]
     return result

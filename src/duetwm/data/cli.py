@@ -25,7 +25,11 @@ def detect_format(path: str) -> str:
         if p.name == "trajectory.h5":
             return "droid-raw"
     if p.is_dir():
-        for pattern, fmt in (("trajectory.h5", "droid-raw"), ("*.tfrecord*", "droid-rlds"), ("*_npz_file.npz", "roboarena")):
+        for pattern, fmt in (
+            ("trajectory.h5", "droid-raw"),
+            ("*.tfrecord*", "droid-rlds"),
+            ("*_npz_file.npz", "roboarena"),
+        ):
             if next(p.rglob(pattern), None) is not None:
                 return fmt
     raise DataError(f"{path}: cannot tell the dataset format; pass --format ({', '.join(FORMATS)})")
@@ -33,13 +37,18 @@ def detect_format(path: str) -> str:
 
 def _reader_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("reader options")
-    g.add_argument("--side-camera", default="right",
-                   help="right (default: exterior camera with the smaller extrinsic y), left, ext1, ext2; "
-                   "for lerobot a video key")
+    g.add_argument(
+        "--side-camera",
+        default="right",
+        help="right (default: exterior camera with the smaller extrinsic y), left, ext1, ext2; "
+        "for lerobot a video key",
+    )
     g.add_argument("--wrist-key", default=None, help="lerobot: wrist video key (default observation.images.wrist)")
     g.add_argument("--state-key", default=None, help="lerobot: state key (default observation.state)")
     g.add_argument("--gripper-key", default=None, help="lerobot: gripper key when the state is a 6-D pose")
-    g.add_argument("--frame-slack", type=int, default=None, help="droid-raw: tolerated missing video frames (default 1)")
+    g.add_argument(
+        "--frame-slack", type=int, default=None, help="droid-raw: tolerated missing video frames (default 1)"
+    )
 
 
 def _reader_options(args, format: str) -> dict:
@@ -105,15 +114,26 @@ def _index(args) -> int:
 
     try:
         cfg = IndexConfig(
-            frames=args.frames, fps=args.fps, min_motion=args.min_motion, min_rotation=args.min_rotation,
-            min_gripper=args.min_gripper, include_failures=not args.exclude_failures,
-            check_decode=not args.no_check_decode, filters=tuple(f for f in args.filters.split(",") if f),
+            frames=args.frames,
+            fps=args.fps,
+            min_motion=args.min_motion,
+            min_rotation=args.min_rotation,
+            min_gripper=args.min_gripper,
+            include_failures=not args.exclude_failures,
+            check_decode=not args.no_check_decode,
+            filters=tuple(f for f in args.filters.split(",") if f),
         )
     except ConfigError as e:
         raise DataError(str(e)) from None
     out = Path(args.out)
-    rows, meta = build_index(args.root, args.format, out=out, cfg=cfg, reader_options=_reader_options(args, args.format),
-                             progress=not args.quiet)
+    rows, meta = build_index(
+        args.root,
+        args.format,
+        out=out,
+        cfg=cfg,
+        reader_options=_reader_options(args, args.format),
+        progress=not args.quiet,
+    )
     s = summary(rows)
     s.update(index=str(out), root=args.root, format=args.format)
     write_json(out.with_suffix(".json"), s, default=str)
@@ -176,8 +196,10 @@ def _inspect(args) -> int:
             continue
         c = r["cameras"]
         size = lambda d: f"{d['width']}x{d['height']}/{d['frames']}"  # noqa: E731
-        print(f"{i:>4}  {r['length']:>6}  {r['rate_hz']:>5g}  {size(c['side']):>12}  {size(c['wrist']):>12}  "
-              f"{str(r['success']):>7}  {r['episode_id']} / {r['task']}")
+        print(
+            f"{i:>4}  {r['length']:>6}  {r['rate_hz']:>5g}  {size(c['side']):>12}  {size(c['wrist']):>12}  "
+            f"{str(r['success']):>7}  {r['episode_id']} / {r['task']}"
+        )
     return 0
 
 
@@ -200,7 +222,15 @@ def _clip(args) -> int:
         rate = ep.rate
     out = Path(args.out)
     with atomic_path(out) as tmp:
-        np.savez(tmp, side=clip["side"], wrist=clip["wrist"], states=clip["states"], actions=clip["actions"],
-                 rows=clip["rows"], rate=np.float64(rate), meta=json.dumps(meta))
+        np.savez(
+            tmp,
+            side=clip["side"],
+            wrist=clip["wrist"],
+            states=clip["states"],
+            actions=clip["actions"],
+            rows=clip["rows"],
+            rate=np.float64(rate),
+            meta=json.dumps(meta),
+        )
     print(f"clip of {args.frames} frames (rows {clip['rows'].tolist()}) -> {out}")
     return 0

@@ -40,7 +40,12 @@ def clip_rows(start: int, frames: int, stride: int) -> np.ndarray:
 
 
 def sample_clip(
-    ep: Episode, start: int, frames: int = 8, fps: float = 4.0, load_images: bool = True, size: tuple[int, int] | None = None
+    ep: Episode,
+    start: int,
+    frames: int = 8,
+    fps: float = 4.0,
+    load_images: bool = True,
+    size: tuple[int, int] | None = None,
 ) -> dict[str, Any]:
     """One clip of ``ep``: side/wrist ``uint8 [T, H, W, 3]`` (native resolution, or squashed to ``size``),
     states ``float64 [T, 7]``, actions ``float64 [T-1, 7]``, rows ``int64 [T]``."""
@@ -121,7 +126,9 @@ class ClipDataset(torch.utils.data.Dataset):
         check(split in ("train", "val", "all"), "split", split, "must be train, val or all")
         check(0 <= val_fraction < 1, "data.val_fraction", val_fraction, "must be in [0, 1)")
         check(start_grid is None or start_grid >= 1, "data.start_grid", start_grid, "must be >= 1")
-        check(samples_per_epoch is None or samples_per_epoch >= 1, "samples_per_epoch", samples_per_epoch, "must be >= 1")
+        check(
+            samples_per_epoch is None or samples_per_epoch >= 1, "samples_per_epoch", samples_per_epoch, "must be >= 1"
+        )
         self.frames, self.fps, self.image_size, self.resize = frames, fps, image_size, resize
         self.seed, self.load_images, self.split, self.val_fraction = seed, load_images, split, val_fraction
         self.start_grid, self.samples_per_epoch, self.cache_episodes = start_grid, samples_per_epoch, cache_episodes
@@ -129,7 +136,9 @@ class ClipDataset(torch.utils.data.Dataset):
         self.sources = self._resolve(index_or_sources)
         ids: dict[str, str] = {}
         for src in self.sources:
-            src.episodes = [r for r in src.episodes if split == "all" or split_of(r["episode_id"], val_fraction) == split]
+            src.episodes = [
+                r for r in src.episodes if split == "all" or split_of(r["episode_id"], val_fraction) == split
+            ]
             for r in src.episodes:
                 if r["episode_id"] in ids:
                     raise DataError(f"episode id {r['episode_id']!r} appears in {ids[r['episode_id']]} and {src.name}")
@@ -140,7 +149,9 @@ class ClipDataset(torch.utils.data.Dataset):
             raise DataError(f"no clips of {frames} frames at {fps} fps in the {split} split of {index_or_sources!r}")
         w = np.array([s.weight for s in self.sources], dtype=np.float64)
         self._probs = w / w.sum()
-        self._where = {r["episode_id"]: (si, e) for si, src in enumerate(self.sources) for e, r in enumerate(src.episodes)}
+        self._where = {
+            r["episode_id"]: (si, e) for si, src in enumerate(self.sources) for e, r in enumerate(src.episodes)
+        }
         self._cache: OrderedDict = OrderedDict()
         self._states_cache: OrderedDict = OrderedDict()
         self._pid = os.getpid()
@@ -149,8 +160,18 @@ class ClipDataset(torch.utils.data.Dataset):
     @classmethod
     def from_config(cls, cfg: DataConfig, image_size: int, split: str = "train", **kw) -> "ClipDataset":
         """The dataset a training config describes (``cfg.sources`` with their weights)."""
-        return cls(cfg, frames=cfg.frames, fps=cfg.fps, image_size=image_size, resize=cfg.resize, seed=cfg.seed,
-                   split=split, val_fraction=cfg.val_fraction, start_grid=cfg.start_grid, **kw)
+        return cls(
+            cfg,
+            frames=cfg.frames,
+            fps=cfg.fps,
+            image_size=image_size,
+            resize=cfg.resize,
+            seed=cfg.seed,
+            split=split,
+            val_fraction=cfg.val_fraction,
+            start_grid=cfg.start_grid,
+            **kw,
+        )
 
     def _resolve(self, spec: Any) -> list[_Source]:
         if isinstance(spec, DataConfig):
@@ -166,12 +187,26 @@ class ClipDataset(torch.utils.data.Dataset):
                 out.append(self._from_source_config(item, i, None))
             elif isinstance(item, (str, Path)):
                 rows, meta = load_index(item)
-                out.append(_Source(str(item), meta["format"], meta["reader_options"], 1.0, [r for r in rows if r["status"] == "ok"]))
+                out.append(
+                    _Source(
+                        str(item), meta["format"], meta["reader_options"], 1.0, [r for r in rows if r["status"] == "ok"]
+                    )
+                )
             elif isinstance(item, tuple) and len(item) == 2:  # (index path, weight)
                 rows, meta = load_index(item[0])
-                out.append(_Source(str(item[0]), meta["format"], meta["reader_options"], float(item[1]), [r for r in rows if r["status"] == "ok"]))
+                out.append(
+                    _Source(
+                        str(item[0]),
+                        meta["format"],
+                        meta["reader_options"],
+                        float(item[1]),
+                        [r for r in rows if r["status"] == "ok"],
+                    )
+                )
             else:
-                raise DataError(f"ClipDataset source {i}: expected an index path, (path, weight) or SourceConfig, got {item!r}")
+                raise DataError(
+                    f"ClipDataset source {i}: expected an index path, (path, weight) or SourceConfig, got {item!r}"
+                )
         if not out:
             raise DataError("ClipDataset: no sources given")
         return out
@@ -186,10 +221,17 @@ class ClipDataset(torch.utils.data.Dataset):
         else:
             icfg = IndexConfig(frames=self.frames, fps=self.fps, check_decode=False)
             if cfg is not None:
-                icfg = IndexConfig(frames=self.frames, fps=self.fps, check_decode=False, min_motion=cfg.min_motion,
-                                   include_failures=cfg.include_failures)
+                icfg = IndexConfig(
+                    frames=self.frames,
+                    fps=self.fps,
+                    check_decode=False,
+                    min_motion=cfg.min_motion,
+                    include_failures=cfg.include_failures,
+                )
             rows, _ = build_index(s.root, s.format, out=None, cfg=icfg, reader_options=opts, progress=False)
-        return _Source(s.index or s.root or f"source{i}", s.format, opts, s.weight, [r for r in rows if r["status"] == "ok"])
+        return _Source(
+            s.index or s.root or f"source{i}", s.format, opts, s.weight, [r for r in rows if r["status"] == "ok"]
+        )
 
     def _make_clips(self, src: _Source) -> None:
         eps, starts = [], []
@@ -238,7 +280,9 @@ class ClipDataset(torch.utils.data.Dataset):
             src, row = self.sources[s], self.sources[s].episodes[e]
             ep = read_episode(row["path"], format=src.format, episode=row["key"] or None, **src.reader_options)
             if ep.length != row["length"]:
-                raise DataError(f"{row['path']}: episode has {ep.length} rows, the index says {row['length']} (re-index)")
+                raise DataError(
+                    f"{row['path']}: episode has {ep.length} rows, the index says {row['length']} (re-index)"
+                )
             self._cache[key] = ep
             while len(self._cache) > self.cache_episodes:
                 _, old = self._cache.popitem(last=False)
@@ -258,7 +302,9 @@ class ClipDataset(torch.utils.data.Dataset):
                 st = self._cache[key].states
             else:
                 src, row = self.sources[s], self.sources[s].episodes[e]
-                with read_episode(row["path"], format=src.format, episode=row["key"] or None, **src.reader_options) as ep:
+                with read_episode(
+                    row["path"], format=src.format, episode=row["key"] or None, **src.reader_options
+                ) as ep:
                     st = ep.states
             self._states_cache[key] = st
             while len(self._states_cache) > 4096:

@@ -99,7 +99,11 @@ def read_droid_raw(path: str | os.PathLike, side_camera: str = "right", frame_sl
                 if key not in f:
                     raise DataError(f"{h5_path}: missing dataset {key!r}")
             pose = np.asarray(f[H5_POSE], dtype=np.float64)
-            grip = np.asarray(f[H5_GRIPPER], dtype=np.float64).reshape(len(pose), -1)[:, :1] if len(f[H5_GRIPPER]) == len(pose) else None
+            grip = (
+                np.asarray(f[H5_GRIPPER], dtype=np.float64).reshape(len(pose), -1)[:, :1]
+                if len(f[H5_GRIPPER]) == len(pose)
+                else None
+            )
             if grip is None:
                 raise DataError(f"{h5_path}: {H5_GRIPPER} has {len(f[H5_GRIPPER])} rows, {H5_POSE} has {len(pose)}")
             ys = {}
@@ -152,7 +156,10 @@ RLDS_IMAGES = {
 RLDS_POSE = "steps/observation/cartesian_position"
 RLDS_GRIPPER = "steps/observation/gripper_position"
 RLDS_TASK = "steps/language_instruction"
-RLDS_EXTRINSICS = {"ext1": "episode_metadata/extrinsics_exterior_cam_1", "ext2": "episode_metadata/extrinsics_exterior_cam_2"}
+RLDS_EXTRINSICS = {
+    "ext1": "episode_metadata/extrinsics_exterior_cam_1",
+    "ext2": "episode_metadata/extrinsics_exterior_cam_2",
+}
 RLDS_FILE_PATH = "episode_metadata/file_path"
 
 
@@ -234,7 +241,9 @@ def rlds_episode_from_example(ex: dict[str, Any], where: str, side_camera: str =
     pose = np.asarray(ex[RLDS_POSE], dtype=np.float64)
     grip = np.asarray(ex[RLDS_GRIPPER], dtype=np.float64)
     if pose.size != 6 * n or grip.size != n:
-        raise DataError(f"{where}: {n} wrist images but {pose.size} pose values (want {6 * n}) and {grip.size} gripper values")
+        raise DataError(
+            f"{where}: {n} wrist images but {pose.size} pose values (want {6 * n}) and {grip.size} gripper values"
+        )
     side_imgs = ex[RLDS_IMAGES[side_cam]]
     if len(side_imgs) != n:
         raise DataError(f"{where}: camera {side_cam} has {len(side_imgs)} images, wrist has {n}")
@@ -265,7 +274,9 @@ def rlds_episode_from_example(ex: dict[str, Any], where: str, side_camera: str =
     )
 
 
-def read_droid_rlds(path: str | os.PathLike, episode: int = 0, side_camera: str = "right", offset: int | None = None) -> Episode:
+def read_droid_rlds(
+    path: str | os.PathLike, episode: int = 0, side_camera: str = "right", offset: int | None = None
+) -> Episode:
     """Episode number ``episode`` of a TFRecord shard (or the record at byte ``offset`` if given)."""
     path = str(path)
     if not os.path.isfile(path):

@@ -56,7 +56,9 @@ class VideoFrames:
         self._resolve()
         rows = np.asarray(rows, dtype=np.int64)
         if len(rows) and (rows.min() < 0 or rows.max() >= self._num):
-            raise DataError(f"{self.path}: row out of range (asked {rows.min()}..{rows.max()}, episode has {self._num})")
+            raise DataError(
+                f"{self.path}: row out of range (asked {rows.min()}..{rows.max()}, episode has {self._num})"
+            )
         return self.reader.read(rows + self._offset, size=size)
 
     def close(self) -> None:

@@ -30,8 +30,22 @@ from duetwm.errors import DataError
 INDEX_VERSION = 1
 REASONS = ("ok", "unreadable", "missing_camera", "too_short", "idle", "failure")
 COLUMNS = (
-    "unit", "format", "path", "key", "episode_id", "status", "detail", "length", "rate",
-    "side_video", "wrist_video", "task", "success", "scene", "motion_m", "rotation_rad",
+    "unit",
+    "format",
+    "path",
+    "key",
+    "episode_id",
+    "status",
+    "detail",
+    "length",
+    "rate",
+    "side_video",
+    "wrist_video",
+    "task",
+    "success",
+    "scene",
+    "motion_m",
+    "rotation_rad",
 )
 
 
@@ -71,7 +85,11 @@ def check_episode(ep: Episode, cfg: IndexConfig) -> tuple[str, str, dict[str, fl
     span = clip_span(ep.rate, cfg.frames, cfg.fps)
     for f in cfg.filters:
         if f == "length" and ep.length < span:
-            return "too_short", f"{ep.length} rows < {span} for {cfg.frames} frames at {cfg.fps} fps ({ep.rate} Hz)", stats
+            return (
+                "too_short",
+                f"{ep.length} rows < {span} for {cfg.frames} frames at {cfg.fps} fps ({ep.rate} Hz)",
+                stats,
+            )
         if f == "motion" and path < cfg.min_motion and rot < cfg.min_rotation and grip < cfg.min_gripper:
             return "idle", f"moves {path:.4f} m, turns {rot:.4f} rad, gripper range {grip:.3f}", stats
         if f == "success" and not cfg.include_failures and ep.meta.get("success") is False:
@@ -147,8 +165,11 @@ def _write_table(rows: list[dict], meta: dict, path: Path) -> None:
     import pyarrow.parquet as pq
 
     types = {
-        "length": pa.int64(), "rate": pa.float64(), "success": pa.bool_(),
-        "motion_m": pa.float64(), "rotation_rad": pa.float64(),
+        "length": pa.int64(),
+        "rate": pa.float64(),
+        "success": pa.bool_(),
+        "motion_m": pa.float64(),
+        "rotation_rad": pa.float64(),
     }
     cols = {c: pa.array([r[c] for r in rows], type=types.get(c, pa.string())) for c in COLUMNS}
     table = pa.table(cols).replace_schema_metadata({b"duetwm_index": json.dumps(meta).encode()})
@@ -247,7 +268,8 @@ def summary(rows: list[dict]) -> dict[str, Any]:
         "episodes": len(rows),
         "usable": len(ok),
         "usable_rows": int(sum(r["length"] or 0 for r in ok)),
-        "counts": {k: counts.get(k, 0) for k in REASONS if counts.get(k, 0)} | {k: v for k, v in counts.items() if k not in REASONS},
+        "counts": {k: counts.get(k, 0) for k in REASONS if counts.get(k, 0)}
+        | {k: v for k, v in counts.items() if k not in REASONS},
     }
 
 

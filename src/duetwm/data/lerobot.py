@@ -165,7 +165,9 @@ class LeRobotWriter:
             if key not in feats:
                 raise DataError(f"{where}: existing dataset has no camera {key!r} (has {sorted(feats)})")
             if tuple(feats[key]["shape"][:2]) != self.image_size:
-                raise DataError(f"{where}: camera {key!r} is {feats[key]['shape'][:2]}, writer has {list(self.image_size)}")
+                raise DataError(
+                    f"{where}: camera {key!r} is {feats[key]['shape'][:2]}, writer has {list(self.image_size)}"
+                )
         for key in (self.state_key, self.action_key):
             if key not in feats:
                 raise DataError(f"{where}: existing dataset has no feature {key!r}")
@@ -338,8 +340,20 @@ class LeRobotWriter:
             "index_columns": ["task"],
             "column_indexes": [],
             "columns": [
-                {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64", "metadata": None},
-                {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object", "metadata": None},
+                {
+                    "name": "task_index",
+                    "field_name": "task_index",
+                    "pandas_type": "int64",
+                    "numpy_type": "int64",
+                    "metadata": None,
+                },
+                {
+                    "name": "task",
+                    "field_name": "task",
+                    "pandas_type": "unicode",
+                    "numpy_type": "object",
+                    "metadata": None,
+                },
             ],
             "pandas_version": "2.2.0",
         }
@@ -353,7 +367,14 @@ class LeRobotWriter:
                 if f"stats/{key}/mean" not in e:
                     continue
                 shape = (3, 1, 1) if key in self.camera_keys else (-1,)
-                parts.append({n: np.asarray(e[f"stats/{key}/{n}"]).reshape(shape) if n != "count" else np.asarray(e[f"stats/{key}/{n}"]) for n in ("min", "max", "mean", "std", "count")})
+                parts.append(
+                    {
+                        n: np.asarray(e[f"stats/{key}/{n}"]).reshape(shape)
+                        if n != "count"
+                        else np.asarray(e[f"stats/{key}/{n}"])
+                        for n in ("min", "max", "mean", "std", "count")
+                    }
+                )
             if parts:
                 stats[key] = _merge_stats(parts)
         write_json(meta / "stats.json", stats)
@@ -418,12 +439,16 @@ class LeRobotDataset:
                 raise DataError(f"{info_path}: {what} feature {key!r} not found (features: {sorted(feats)})")
         for key in (side_key, wrist_key):
             if feats[key].get("dtype") != "video":
-                raise DataError(f"{info_path}: {key!r} has dtype {feats[key].get('dtype')!r}; only video cameras are read")
+                raise DataError(
+                    f"{info_path}: {key!r} has dtype {feats[key].get('dtype')!r}; only video cameras are read"
+                )
         width = int(np.prod(feats[state_key].get("shape", [0])))
         if gripper_key is None and width != 7:
             raise DataError(f"{info_path}: state {state_key!r} has {width} values; give gripper_key for a 6-D pose")
         if gripper_key is not None and (gripper_key not in feats or width != 6):
-            raise DataError(f"{info_path}: gripper_key {gripper_key!r} needs a 6-D {state_key!r} and an existing feature")
+            raise DataError(
+                f"{info_path}: gripper_key {gripper_key!r} needs a 6-D {state_key!r} and an existing feature"
+            )
         self.episodes = self._read_episodes_table()
         self._by_index = {int(r["episode_index"]): r for r in self.episodes}
 
@@ -466,10 +491,14 @@ class LeRobotDataset:
         _, pq = _pa()
         r = self._row(i)
         n = int(r["length"])
-        path = self.root / self.info["data_path"].format(chunk_index=r["data/chunk_index"], file_index=r["data/file_index"])
+        path = self.root / self.info["data_path"].format(
+            chunk_index=r["data/chunk_index"], file_index=r["data/file_index"]
+        )
         cols = [self.state_key] + ([self.gripper_key] if self.gripper_key else [])
         try:
-            table = pq.read_table(path, columns=cols + ["episode_index", "frame_index"], filters=[("episode_index", "=", i)])
+            table = pq.read_table(
+                path, columns=cols + ["episode_index", "frame_index"], filters=[("episode_index", "=", i)]
+            )
         except FileNotFoundError:
             raise DataError(f"{path}: data file of episode {i} is missing") from None
         except Exception as e:

@@ -100,7 +100,9 @@ def read_episode(
     opts = lerobot_options(side_camera, **format_options)
     if not Path(path, "meta", "info.json").exists():
         raise DataError(f"{path}: not a LeRobot dataset (meta/info.json is missing)")
-    ds = _lerobot(str(Path(path).resolve()), opts["side_key"], opts["wrist_key"], opts["state_key"], opts["gripper_key"])
+    ds = _lerobot(
+        str(Path(path).resolve()), opts["side_key"], opts["wrist_key"], opts["state_key"], opts["gripper_key"]
+    )
     return ds.episode(int(episode or 0))
 
 
@@ -120,5 +122,7 @@ def list_episodes(root: str | os.PathLike, format: str, **format_options) -> lis
             out += [(shard, f"{i}:{off}") for i, (off, _) in enumerate(iter_tfrecord(shard))]
         return out
     opts = lerobot_options(**format_options)
-    ds = _lerobot(str(Path(root).resolve()), opts["side_key"], opts["wrist_key"], opts["state_key"], opts["gripper_key"])
+    ds = _lerobot(
+        str(Path(root).resolve()), opts["side_key"], opts["wrist_key"], opts["state_key"], opts["gripper_key"]
+    )
     return [(root, str(r["episode_index"])) for r in ds.episodes]

@@ -65,6 +65,7 @@ def _find_value(obj: Any, keys: tuple[str, ...]) -> Any:
 
 def _policy_entry(meta: dict, policy: str) -> Any:
     """The part of the session metadata that talks about ``policy`` (or the whole metadata)."""
+
     def walk(obj):
         if isinstance(obj, dict):
             if any(str(v) == policy for v in obj.values() if not isinstance(v, (dict, list))):

@@ -197,13 +197,19 @@ def write_roboarena(
     for cam in cameras:
         encode_video(f"{prefix}_video_{cam}.mp4", row_frames(n, ids[cam], h, w), 10)
     meta_path = folder / "metadata.yaml"
-    meta = yaml.safe_load(meta_path.read_text()) if meta_path.exists() else {"language_instruction": "stack the cups", "policies": {}}
+    meta = (
+        yaml.safe_load(meta_path.read_text())
+        if meta_path.exists()
+        else {"language_instruction": "stack the cups", "policies": {}}
+    )
     meta["policies"][policy] = {"policy_name": policy, "partial_success": partial_success}
     meta_path.write_text(yaml.safe_dump(meta))
     return {"states": states, "npz": str(prefix) + "_npz_file.npz"}
 
 
-def write_lerobot(root: str | os.PathLike, lengths=(20, 24), h: int = 32, w: int = 48, fps: float = 15.0, **writer_kw) -> list[np.ndarray]:
+def write_lerobot(
+    root: str | os.PathLike, lengths=(20, 24), h: int = 32, w: int = 48, fps: float = 15.0, **writer_kw
+) -> list[np.ndarray]:
     """A LeRobot v3 dataset through :class:`LeRobotWriter`, with row-coded frames; returns the states."""
     from duetwm.data.lerobot import LeRobotWriter
 
@@ -212,6 +218,12 @@ def write_lerobot(root: str | os.PathLike, lengths=(20, 24), h: int = 32, w: int
     with LeRobotWriter(root, fps=fps, image_size=(h, w), **kw) as wr:
         for e, n in enumerate(lengths):
             s = known_states(n, seed=e)
-            wr.add_episode(row_frames(n, 1, h, w), row_frames(n, 3, h, w), s, task=f"task {e % 2}", extra={"seed": e, "success": True})
+            wr.add_episode(
+                row_frames(n, 1, h, w),
+                row_frames(n, 3, h, w),
+                s,
+                task=f"task {e % 2}",
+                extra={"seed": e, "success": True},
+            )
             out.append(s)
     return out

@@ -38,8 +38,15 @@ class VideoWriter:
     even height and width. Used as a context manager, an exception discards the file.
     """
 
-    def __init__(self, path: str | os.PathLike, fps: float, codec: str = "libx264", pix_fmt: str = "yuv420p",
-                 crf: int | None = 18, gop: int = 8):
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        fps: float,
+        codec: str = "libx264",
+        pix_fmt: str = "yuv420p",
+        crf: int | None = 18,
+        gop: int = 8,
+    ):
         self.path = Path(path)
         self.rate = Fraction(fps).limit_denominator(1001)
         self.codec, self.pix_fmt = codec, pix_fmt
@@ -89,16 +96,24 @@ class VideoWriter:
             self._stack.__exit__(exc_type, exc, tb)
 
 
-def encode_video(path: str | os.PathLike, frames: np.ndarray, fps: float, codec: str = "libx264",
-                 pix_fmt: str = "yuv420p", crf: int | None = 18, gop: int = 8) -> None:
+def encode_video(
+    path: str | os.PathLike,
+    frames: np.ndarray,
+    fps: float,
+    codec: str = "libx264",
+    pix_fmt: str = "yuv420p",
+    crf: int | None = 18,
+    gop: int = 8,
+) -> None:
     """Write ``frames`` ``uint8 [N, H, W, 3]`` (RGB) to an MP4 at ``path`` atomically (see :class:`VideoWriter`)."""
     with VideoWriter(path, fps, codec=codec, pix_fmt=pix_fmt, crf=crf, gop=gop) as writer:
         for frame in np.asarray(frames):
             writer.add(frame)
 
 
-def resize_frames(frames: np.ndarray, size: int | tuple[int, int], *, channels: Literal["first", "last"],
-                  mode: str = "squash"):
+def resize_frames(
+    frames: np.ndarray, size: int | tuple[int, int], *, channels: Literal["first", "last"], mode: str = "squash"
+):
     """``uint8 [T, H, W, 3]`` frames -> ``uint8`` torch tensor ``[T, 3, h, w]`` (``channels="first"``,
     the encoders' layout) or ``[T, h, w, 3]`` (``"last"``, the images' layout); bilinear, antialiased.
 
@@ -116,7 +131,9 @@ def resize_frames(frames: np.ndarray, size: int | tuple[int, int], *, channels: 
         top, left = (x.shape[-2] - s) // 2, (x.shape[-1] - s) // 2
         x = x[..., top : top + s, left : left + s]
     if tuple(x.shape[-2:]) != (h, w):
-        y = torch.nn.functional.interpolate(x.float(), size=(h, w), mode="bilinear", antialias=True, align_corners=False)
+        y = torch.nn.functional.interpolate(
+            x.float(), size=(h, w), mode="bilinear", antialias=True, align_corners=False
+        )
         x = y.round_().clamp_(0, 255).to(torch.uint8)
     return (x if channels == "first" else x.permute(0, 2, 3, 1)).contiguous()
 

@@ -61,8 +61,10 @@ def as_image_batch(images) -> torch.Tensor:
         raise DataError(f"encoder input must be uint8 or float in [0, 1], got dtype {images.dtype}")
     lo, hi = float(images.min()), float(images.max())
     if lo < -1e-3 or hi > 1 + 1e-3 or not np.isfinite(lo + hi):
-        raise DataError(f"float encoder input must lie in [0, 1], got values in [{lo:.3g}, {hi:.3g}] "
-                        "(pass uint8 images, or divide by 255)")
+        raise DataError(
+            f"float encoder input must lie in [0, 1], got values in [{lo:.3g}, {hi:.3g}] "
+            "(pass uint8 images, or divide by 255)"
+        )
     return images
 
 
@@ -129,10 +131,19 @@ class FrozenEncoder(nn.Module):
         return self._fingerprint(self._fingerprint_key())
 
     def _fingerprint_key(self) -> dict:
-        preprocess = {"resize": "squash-bilinear-antialias", "size": self.image_size,
-                      "mean": list(IMAGENET_MEAN), "std": list(IMAGENET_STD)}
-        return {"name": self.name, "weights": self._weights_identity(), "image_size": self.image_size,
-                "layer": self._layer_identity(), "preprocess": preprocess}
+        preprocess = {
+            "resize": "squash-bilinear-antialias",
+            "size": self.image_size,
+            "mean": list(IMAGENET_MEAN),
+            "std": list(IMAGENET_STD),
+        }
+        return {
+            "name": self.name,
+            "weights": self._weights_identity(),
+            "image_size": self.image_size,
+            "layer": self._layer_identity(),
+            "preprocess": preprocess,
+        }
 
     def _fingerprint(self, key: dict) -> str:
         digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
@@ -160,8 +171,9 @@ class FrozenEncoder(nn.Module):
         x = images.to(self.device, non_blocking=True)
         x = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
         if x.shape[-2:] != (self.image_size, self.image_size):
-            x = F.interpolate(x, size=(self.image_size, self.image_size), mode="bilinear",
-                              antialias=True, align_corners=False)
+            x = F.interpolate(
+                x, size=(self.image_size, self.image_size), mode="bilinear", antialias=True, align_corners=False
+            )
         x = (x - self.mean) / self.std
         return x.to(self.dtype)
 
@@ -174,7 +186,7 @@ class FrozenEncoder(nn.Module):
         images = as_image_batch(images)
         out = []
         for start in range(0, images.shape[0], self.batch_size):
-            x = self.preprocess(images[start:start + self.batch_size])  # [b, 3, S, S]
+            x = self.preprocess(images[start : start + self.batch_size])  # [b, 3, S, S]
             z = self._forward(x)  # [b, P, D]
             out.append(z.float())
         z = torch.cat(out, dim=0)
@@ -185,5 +197,7 @@ class FrozenEncoder(nn.Module):
         return self.encode(images)
 
     def extra_repr(self) -> str:
-        return (f"name={self.name}, dim={self.dim}, patch_grid={self.patch_grid}, "
-                f"image_size={self.image_size}, dtype={self.dtype}")
+        return (
+            f"name={self.name}, dim={self.dim}, patch_grid={self.patch_grid}, "
+            f"image_size={self.image_size}, dtype={self.dtype}"
+        )

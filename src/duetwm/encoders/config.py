@@ -34,9 +34,17 @@ class EncoderConfig:
 
     def __post_init__(self):
         check(self.name in ENCODER_NAMES, "encoder.name", self.name, f"unknown encoder (known: {list(ENCODER_NAMES)})")
-        check(self.dtype in ("auto", "float32", "bfloat16", "float16"), "encoder.dtype", self.dtype,
-              "must be auto, float32, bfloat16 or float16")
-        check(self.image_size >= 32 and self.image_size % 16 == 0, "encoder.image_size", self.image_size,
-              "must be a multiple of 16 and at least 32")
+        check(
+            self.dtype in ("auto", "float32", "bfloat16", "float16"),
+            "encoder.dtype",
+            self.dtype,
+            "must be auto, float32, bfloat16 or float16",
+        )
+        check(
+            self.image_size >= 32 and self.image_size % 16 == 0,
+            "encoder.image_size",
+            self.image_size,
+            "must be a multiple of 16 and at least 32",
+        )
         check(self.batch_size >= 1, "encoder.batch_size", self.batch_size, "must be >= 1")
         check(5 <= self.block <= 10, "encoder.block", self.block, "EfficientNet stride-16 blocks are 5..10")

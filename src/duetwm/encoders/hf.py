@@ -35,14 +35,36 @@ MODEL_TYPES = {"dinov3": "dinov3_vit", "vjepa2": "vjepa2"}
 # Architectures of known hub checkpoints (only the fields that differ from the class defaults).
 KNOWN_CONFIGS = {
     "facebook/dinov3-vith16plus-pretrain-lvd1689m": dict(
-        hidden_size=1280, intermediate_size=5120, num_hidden_layers=32, num_attention_heads=20,
-        num_register_tokens=4, use_gated_mlp=True, hidden_act="silu", patch_size=16, layerscale_value=1e-5),
+        hidden_size=1280,
+        intermediate_size=5120,
+        num_hidden_layers=32,
+        num_attention_heads=20,
+        num_register_tokens=4,
+        use_gated_mlp=True,
+        hidden_act="silu",
+        patch_size=16,
+        layerscale_value=1e-5,
+    ),
     "facebook/vjepa2-vitg-fpc64-256": dict(
-        hidden_size=1408, num_hidden_layers=40, num_attention_heads=22, mlp_ratio=48 / 11,  # MLP 6144
-        patch_size=16, tubelet_size=2, crop_size=256, frames_per_clip=64),
+        hidden_size=1408,
+        num_hidden_layers=40,
+        num_attention_heads=22,
+        mlp_ratio=48 / 11,  # MLP 6144
+        patch_size=16,
+        tubelet_size=2,
+        crop_size=256,
+        frames_per_clip=64,
+    ),
     "facebook/vjepa2-vitl-fpc64-256": dict(
-        hidden_size=1024, num_hidden_layers=24, num_attention_heads=16, mlp_ratio=4.0,
-        patch_size=16, tubelet_size=2, crop_size=256, frames_per_clip=64),
+        hidden_size=1024,
+        num_hidden_layers=24,
+        num_attention_heads=16,
+        mlp_ratio=4.0,
+        patch_size=16,
+        tubelet_size=2,
+        crop_size=256,
+        frames_per_clip=64,
+    ),
 }
 
 _HUB_ID = re.compile(r"^[A-Za-z0-9][\w.\-]*/[\w.\-]+$")
@@ -51,8 +73,10 @@ _HUB_ID = re.compile(r"^[A-Za-z0-9][\w.\-]*/[\w.\-]+$")
 def _classes(kind: str):
     if kind == "dinov3":
         from transformers import DINOv3ViTConfig, DINOv3ViTModel
+
         return DINOv3ViTConfig, DINOv3ViTModel
     from transformers import VJEPA2Config, VJEPA2Model
+
     return VJEPA2Config, VJEPA2Model
 
 
@@ -62,16 +86,21 @@ def resolve_path(cfg: EncoderConfig) -> tuple[str, bool]:
     p = Path(path).expanduser()
     if p.is_dir():
         if not (p / "config.json").is_file():
-            raise CheckpointError(f"encoder checkpoint directory {p} has no config.json "
-                                  "(expected a directory written by save_pretrained)")
+            raise CheckpointError(
+                f"encoder checkpoint directory {p} has no config.json "
+                "(expected a directory written by save_pretrained)"
+            )
         return str(p), True
     if p.exists():
-        raise CheckpointError(f"encoder.path {path!r} is a file; expected a hub id or a directory "
-                              "written by save_pretrained")
+        raise CheckpointError(
+            f"encoder.path {path!r} is a file; expected a hub id or a directory " "written by save_pretrained"
+        )
     looks_local = path.startswith((".", "/", "~")) or os.sep in path.replace("/", "", 1) or not _HUB_ID.match(path)
     if looks_local:
-        raise CheckpointError(f"encoder checkpoint directory {path!r} does not exist "
-                              "(encoder.path is a local directory or a hub id like 'facebook/dinov3-...')")
+        raise CheckpointError(
+            f"encoder checkpoint directory {path!r} does not exist "
+            "(encoder.path is a local directory or a hub id like 'facebook/dinov3-...')"
+        )
     return path, False
 
 
@@ -82,8 +111,10 @@ def _local_config_dict(path: str, kind: str) -> dict:
         raise CheckpointError(f"cannot read {Path(path) / 'config.json'}: {e}") from None
     mt = data.get("model_type")
     if mt != MODEL_TYPES[kind]:
-        raise CheckpointError(f"{Path(path) / 'config.json'} has model_type {mt!r}; encoder {kind!r} "
-                              f"needs a {MODEL_TYPES[kind]!r} checkpoint")
+        raise CheckpointError(
+            f"{Path(path) / 'config.json'} has model_type {mt!r}; encoder {kind!r} "
+            f"needs a {MODEL_TYPES[kind]!r} checkpoint"
+        )
     return data
 
 
@@ -100,8 +131,10 @@ def load_config(cfg: EncoderConfig):
         try:
             config = config_cls.from_pretrained(path)
         except OSError as e:
-            raise CheckpointError(f"cannot fetch the config of hub checkpoint {path!r} ({e}); "
-                                  "download it first or point encoder.path at a local directory") from None
+            raise CheckpointError(
+                f"cannot fetch the config of hub checkpoint {path!r} ({e}); "
+                "download it first or point encoder.path at a local directory"
+            ) from None
     if cfg.name == "vjepa2":
         config.crop_size = cfg.image_size  # the RoPE grid follows crop_size
     _check_size(cfg, config)
@@ -111,8 +144,9 @@ def load_config(cfg: EncoderConfig):
 def _check_size(cfg: EncoderConfig, config) -> None:
     ps = config.patch_size if isinstance(config.patch_size, int) else config.patch_size[0]
     if cfg.image_size % ps:
-        raise CheckpointError(f"encoder.image_size={cfg.image_size} is not a multiple of the "
-                              f"{cfg.name} patch size {ps}")
+        raise CheckpointError(
+            f"encoder.image_size={cfg.image_size} is not a multiple of the " f"{cfg.name} patch size {ps}"
+        )
 
 
 def _weights_hash(path: str) -> str:
@@ -139,8 +173,13 @@ def describe(cfg: EncoderConfig) -> dict:
     module = model.encoder if cfg.name == "vjepa2" else model  # V-JEPA 2's masked predictor is not used
     n = sum(p.numel() for p in module.parameters())
     g = cfg.image_size // (config.patch_size if isinstance(config.patch_size, int) else config.patch_size[0])
-    return {"name": cfg.name, "dim": int(config.hidden_size), "patch_grid": (g, g),
-            "image_size": cfg.image_size, "params": int(n)}
+    return {
+        "name": cfg.name,
+        "dim": int(config.hidden_size),
+        "patch_grid": (g, g),
+        "image_size": cfg.image_size,
+        "params": int(n),
+    }
 
 
 class _HFEncoder(FrozenEncoder):
@@ -152,11 +191,16 @@ class _HFEncoder(FrozenEncoder):
         _, model_cls = _classes(cfg.name)
         self.source, self.local = resolve_path(cfg)
         from safetensors import SafetensorError
+
         try:
             model = model_cls.from_pretrained(self.source, config=config, dtype=self.dtype)
         except (OSError, SafetensorError, RuntimeError, ValueError) as e:  # missing, corrupt or mismatched weights
-            hint = (" — the DINOv3 checkpoints are gated: accept the licence on huggingface.co and run "
-                    "`huggingface-cli login`" if cfg.name == "dinov3" and not self.local else "")
+            hint = (
+                " — the DINOv3 checkpoints are gated: accept the licence on huggingface.co and run "
+                "`huggingface-cli login`"
+                if cfg.name == "dinov3" and not self.local
+                else ""
+            )
             raise CheckpointError(f"cannot load {cfg.name} weights from {self.source!r}: {e}{hint}") from None
         ps = config.patch_size if isinstance(config.patch_size, int) else config.patch_size[0]
         self.patch_size = ps
@@ -185,7 +229,7 @@ class DINOv3Encoder(_HFEncoder):
 
     def _forward(self, x: torch.Tensor) -> torch.Tensor:
         h = self.model(pixel_values=x).last_hidden_state  # [b, 1 + R + P, D]
-        return h[:, 1 + self.num_register_tokens:]  # [b, P, D], row-major
+        return h[:, 1 + self.num_register_tokens :]  # [b, P, D], row-major
 
 
 class VJEPA2Encoder(_HFEncoder):

@@ -14,38 +14,71 @@ PAPER_RUNS = {"reach": 10, "angled_reach": 10, "lift": 10, "shifts": 1, "camera"
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
-        "eval", help="evaluate world models / baselines on a simulated task suite",
+        "eval",
+        help="evaluate world models / baselines on a simulated task suite",
         description="Run every entry (model or baseline) on every task of a suite with shared per-run seeds; "
-                    "writes per-run JSON, results.json, results.md (paper-style tables) and results.png. "
-                    "Resumable: finished runs are skipped.")
-    p.add_argument("--checkpoint", action="append", default=[], metavar="RUN",
-                   help="run directory or checkpoint of a world model (repeatable); join two single-view runs "
-                        "with '+' for the independent dual-view baseline (SIDE_RUN+WRIST_RUN)")
+        "writes per-run JSON, results.json, results.md (paper-style tables) and results.png. "
+        "Resumable: finished runs are skipped.",
+    )
+    p.add_argument(
+        "--checkpoint",
+        action="append",
+        default=[],
+        metavar="RUN",
+        help="run directory or checkpoint of a world model (repeatable); join two single-view runs "
+        "with '+' for the independent dual-view baseline (SIDE_RUN+WRIST_RUN)",
+    )
     p.add_argument("--name", action="append", default=[], help="row name for each --checkpoint, in order")
-    p.add_argument("--planner", action="append", default=[], choices=("cem", "cem-sim", "oracle", "random", "zero"),
-                   help="cem plans with each checkpoint; cem-sim plans with the simulator as a perfect predictor "
-                        "(the first checkpoint's encoder, or EfficientNet-Lite0 at --image-size); "
-                        "oracle/random/zero are model-free baselines "
-                        "(repeatable; default: cem if checkpoints are given)")
+    p.add_argument(
+        "--planner",
+        action="append",
+        default=[],
+        choices=("cem", "cem-sim", "oracle", "random", "zero"),
+        help="cem plans with each checkpoint; cem-sim plans with the simulator as a perfect predictor "
+        "(the first checkpoint's encoder, or EfficientNet-Lite0 at --image-size); "
+        "oracle/random/zero are model-free baselines "
+        "(repeatable; default: cem if checkpoints are given)",
+    )
     p.add_argument("--suite", required=True, choices=SUITES)
     p.add_argument("--tasks", default=None, help="comma-separated subset of the suite's tasks")
-    p.add_argument("--runs", type=int, default=None,
-                   help="runs per case (default: the paper's count, "
-                        + ", ".join(f"{k} {v}" for k, v in PAPER_RUNS.items()) + ")")
+    p.add_argument(
+        "--runs",
+        type=int,
+        default=None,
+        help="runs per case (default: the paper's count, " + ", ".join(f"{k} {v}" for k, v in PAPER_RUNS.items()) + ")",
+    )
     p.add_argument("--seed", type=int, default=0, help="base seed; run r of task t uses seed + 1000 t + r")
     p.add_argument("--out", required=True, help="results directory")
-    p.add_argument("--plan", default=None, help="planner preset (paper-sim, paper-hardware, cpu) or YAML file "
-                                                "with a 'plan' section; default: each checkpoint's own plan config")
-    for name, tp in (("samples", int), ("topk", int), ("iterations", int), ("horizon", int), ("execute", int),
-                     ("temperature", float)):
+    p.add_argument(
+        "--plan",
+        default=None,
+        help="planner preset (paper-sim, paper-hardware, cpu) or YAML file "
+        "with a 'plan' section; default: each checkpoint's own plan config",
+    )
+    for name, tp in (
+        ("samples", int),
+        ("topk", int),
+        ("iterations", int),
+        ("horizon", int),
+        ("execute", int),
+        ("temperature", float),
+    ):
         p.add_argument(f"--{name}", type=tp, default=None, help=f"override plan.{name}")
     p.add_argument("--optimizer", choices=("cem", "mppi"), default=None, help="override plan.optimizer")
-    p.add_argument("--max-steps", type=int, default=None,
-                   help="override the tasks' step budget (--plan paper-hardware: 15, the paper's hardware budget)")
-    p.add_argument("--device", default="cpu",
-                   help="where world models and encoders run: cpu, cuda, cuda:N (default cpu)")
-    p.add_argument("--stop-on-success", action="store_true",
-                   help="end an episode at its first success (default: run the whole budget, as the paper)")
+    p.add_argument(
+        "--max-steps",
+        type=int,
+        default=None,
+        help="override the tasks' step budget (--plan paper-hardware: 15, the paper's hardware budget)",
+    )
+    p.add_argument(
+        "--device", default="cpu", help="where world models and encoders run: cpu, cuda, cuda:N (default cpu)"
+    )
+    p.add_argument(
+        "--stop-on-success",
+        action="store_true",
+        help="end an episode at its first success (default: run the whole budget, as the paper)",
+    )
     p.add_argument("--image-size", type=int, default=None, help="render size for model-free baselines")
     p.add_argument("--shard", default=None, help="i/n: run only every n-th job starting at i (job arrays)")
     p.add_argument("--workers", type=int, default=1, help="parallel episode processes on this machine")
@@ -54,30 +87,38 @@ def add_parser(subparsers) -> None:
     p.set_defaults(func=_eval_main)
 
     st = subparsers.add_parser(
-        "study", help="the paper's comparison as one resumable job: collect, encode, train, evaluate, tables",
+        "study",
+        help="the paper's comparison as one resumable job: collect, encode, train, evaluate, tables",
         description="Collect goal-free data, cache features, train every entry of the preset (DUET, no "
-                    "cross-attention, single side, single wrist; the independent dual-view baseline joins the "
-                    "two single-view runs), evaluate them with cem-sim, random, zero and oracle on every suite "
-                    "with shared per-run seeds, and write study.md / study.json (SR with 95%% Wilson intervals, "
-                    "FPE/FAE, paired per-seed tests). Every stage resumes.")
+        "cross-attention, single side, single wrist; the independent dual-view baseline joins the "
+        "two single-view runs), evaluate them with cem-sim, random, zero and oracle on every suite "
+        "with shared per-run seeds, and write study.md / study.json (SR with 95%% Wilson intervals, "
+        "FPE/FAE, paired per-seed tests). Every stage resumes.",
+    )
     st.add_argument("--preset", required=True, help="demo, cpu or paper (duetwm.eval.study.PRESETS)")
     _study_args(st, default_out=None)
     st.add_argument("--shard", default=None, help="i/n: evaluate only every n-th job starting at i (job arrays)")
     st.set_defaults(func=_study_main)
 
     d = subparsers.add_parser(
-        "demo", help="end-to-end CPU demo: the `demo` study preset (collect, encode, train DUET + wrist, evaluate)",
+        "demo",
+        help="end-to-end CPU demo: the `demo` study preset (collect, encode, train DUET + wrist, evaluate)",
         description="On a fresh machine without a GPU: `duet study --preset demo`. Collect goal-free simulated "
-                    "data, cache features, train a small DUET model and a single-view wrist baseline, evaluate "
-                    "them with random and zero baselines on the reach suite and a short angled-reach run. "
-                    "Stages resume.")
+        "data, cache features, train a small DUET model and a single-view wrist baseline, evaluate "
+        "them with random and zero baselines on the reach suite and a short angled-reach run. "
+        "Stages resume.",
+    )
     _study_args(d, default_out="runs/demo")
     d.set_defaults(func=_demo_main, preset="demo", shard=None)
 
 
 def _study_args(p, default_out: str | None) -> None:
-    p.add_argument("--out", required=default_out is None, default=default_out,
-                   help="study directory" + (f" (default {default_out})" if default_out else ""))
+    p.add_argument(
+        "--out",
+        required=default_out is None,
+        default=default_out,
+        help="study directory" + (f" (default {default_out})" if default_out else ""),
+    )
     p.add_argument("--quick", action="store_true", help="smoke test of the same stages (minutes)")
     p.add_argument("--seed", type=int, default=0, help="moves every evaluation seed (seed + 1000 t + r)")
     p.add_argument("--workers", type=int, default=1, help="parallel processes for collection and evaluation")
@@ -98,8 +139,11 @@ def _plan_config(args, base):
         cfg = plan_preset(args.plan)
     else:
         cfg = load_config(args.plan).plan
-    over = {k: getattr(args, k) for k in ("samples", "topk", "iterations", "horizon", "execute", "temperature",
-                                          "optimizer") if getattr(args, k) is not None}
+    over = {
+        k: getattr(args, k)
+        for k in ("samples", "topk", "iterations", "horizon", "execute", "temperature", "optimizer")
+        if getattr(args, k) is not None
+    }
     if "samples" in over and "topk" not in over:
         over["topk"] = min(cfg.topk, over["samples"])
     if "horizon" in over and "execute" not in over:
@@ -132,14 +176,25 @@ def build_entries(args) -> list:
             paths = spec.split("+")
             cfgs = [load_world_model(p, device="cpu", with_encoder=False)[1] for p in paths]
             views = sorted({v for c in cfgs for v in c.model.views}, key=("side", "wrist").index)
-            name = args.name[i] if args.name else ("independent-" + "-".join(c.name for c in cfgs)
-                                                  if len(cfgs) > 1 else cfgs[0].name)
+            name = (
+                args.name[i]
+                if args.name
+                else ("independent-" + "-".join(c.name for c in cfgs) if len(cfgs) > 1 else cfgs[0].name)
+            )
             name = re.sub(r"[^A-Za-z0-9_.+-]", "_", name)
             plan = _plan_config(args, cfgs[0].plan)
             first_plan = first_plan or plan
             first_encoder = first_encoder or cfgs[0].encoder
-            entries.append(Entry(name=name, planner="cem", checkpoints=paths, plan=plan, views=views,
-                                 image_size=cfgs[0].encoder.image_size))
+            entries.append(
+                Entry(
+                    name=name,
+                    planner="cem",
+                    checkpoints=paths,
+                    plan=plan,
+                    views=views,
+                    image_size=cfgs[0].encoder.image_size,
+                )
+            )
     for b in planners:
         if b == "cem":
             continue
@@ -150,8 +205,16 @@ def build_entries(args) -> list:
 
             size = size or 128
             encoder = replace(first_encoder, image_size=size) if first_encoder else EncoderConfig(image_size=size)
-        entries.append(Entry(name=b, planner=b, plan=first_plan or _plan_config(args, None),
-                             views=["side", "wrist"] if b == "cem-sim" else [], image_size=size, encoder=encoder))
+        entries.append(
+            Entry(
+                name=b,
+                planner=b,
+                plan=first_plan or _plan_config(args, None),
+                views=["side", "wrist"] if b == "cem-sim" else [],
+                image_size=size,
+                encoder=encoder,
+            )
+        )
     return entries
 
 
@@ -179,9 +242,20 @@ def _eval_main(args) -> int:
             raise ConfigError(f"--tasks: {unknown} not in suite {args.suite!r} (tasks: {tasks})")
         tasks = wanted
     entries = build_entries(args)
-    results = evaluate(entries, tasks, args.runs, args.seed, args.out, shard=parse_shard(args.shard),
-                       workers=args.workers, video=args.video, title=f"{args.suite} suite",
-                       max_steps=args.max_steps, stop_on_success=args.stop_on_success, device=args.device)
+    results = evaluate(
+        entries,
+        tasks,
+        args.runs,
+        args.seed,
+        args.out,
+        shard=parse_shard(args.shard),
+        workers=args.workers,
+        video=args.video,
+        title=f"{args.suite} suite",
+        max_steps=args.max_steps,
+        stop_on_success=args.stop_on_success,
+        device=args.device,
+    )
     out = Path(args.out)
     if args.json:
         print(json.dumps(results["entries"], indent=1))
@@ -201,18 +275,26 @@ def _check_device(device: str) -> None:
         dev = torch.device(device)
     except (RuntimeError, ValueError):
         raise ConfigError(f"--device {device!r}: not a torch device (cpu, cuda, cuda:N)") from None
-    if dev.type == "cuda" and (not torch.cuda.is_available()
-                               or (dev.index is not None and dev.index >= torch.cuda.device_count())):
-        raise ConfigError(f"--device {device!r}: no such CUDA device here "
-                          f"({torch.cuda.device_count()} visible)")
+    if dev.type == "cuda" and (
+        not torch.cuda.is_available() or (dev.index is not None and dev.index >= torch.cuda.device_count())
+    ):
+        raise ConfigError(f"--device {device!r}: no such CUDA device here " f"({torch.cuda.device_count()} visible)")
 
 
 def _study_main(args) -> int:
     from duetwm.eval.runner import parse_shard
     from duetwm.eval.study import run_study
 
-    run_study(args.preset, args.out, seed=args.seed, workers=args.workers, shard=parse_shard(args.shard),
-              smoke=args.quick, force=args.force, as_json=args.json)
+    run_study(
+        args.preset,
+        args.out,
+        seed=args.seed,
+        workers=args.workers,
+        shard=parse_shard(args.shard),
+        smoke=args.quick,
+        force=args.force,
+        as_json=args.json,
+    )
     return 0
 
 

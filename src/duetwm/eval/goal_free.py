@@ -57,8 +57,11 @@ def random_target(rng: np.random.Generator) -> np.ndarray:
     p = rng.uniform([0.30, -0.35, T.TABLE_Z_BASE + 0.03], [0.72, 0.35, T.TABLE_Z_BASE + 0.45])
     tilt = rng.uniform(-0.35, 0.35, 2)
     yaw = rng.uniform(-1.2, 1.2)
-    r = G.euler_to_matrix(np.array([0.0, 0.0, yaw])) @ G.euler_to_matrix(np.array([tilt[0], tilt[1], 0.0])) @ \
-        G.euler_to_matrix(T.HOME_STATE[3:6])
+    r = (
+        G.euler_to_matrix(np.array([0.0, 0.0, yaw]))
+        @ G.euler_to_matrix(np.array([tilt[0], tilt[1], 0.0]))
+        @ G.euler_to_matrix(T.HOME_STATE[3:6])
+    )
     return np.concatenate([p, G.matrix_to_euler(r), [float(rng.random() < 0.5)]])
 
 
@@ -75,8 +78,9 @@ def goal_free_episode(seed: int, steps: int, image_size: int, env_cache: dict | 
     if key not in env_cache:
         for old in list(env_cache):  # keep one scene alive: renderers hold GL contexts
             env_cache.pop(old).close()
-        env_cache[key] = make_env(scene["task"], image_size=image_size, background=scene["background"],
-                                  layout=scene["layout"])
+        env_cache[key] = make_env(
+            scene["task"], image_size=image_size, background=scene["background"], layout=scene["layout"]
+        )
     env = env_cache[key]
     rng = np.random.default_rng([int(seed), 0x60A1])
     obs = env.reset(int(seed))
@@ -89,8 +93,9 @@ def goal_free_episode(seed: int, steps: int, image_size: int, env_cache: dict | 
             a = rng.uniform(-ACTION_LIMITS, ACTION_LIMITS)
             a[6] = 0.0
         else:
-            a = move_towards(s, target, max_pos=speed, max_rot=turn, gripper=target[6] - env.target_state(
-                np.zeros(7))[6])
+            a = move_towards(
+                s, target, max_pos=speed, max_rot=turn, gripper=target[6] - env.target_state(np.zeros(7))[6]
+            )
             a[:6] += rng.normal(0.0, [0.005, 0.005, 0.005, 0.03, 0.03, 0.03])
         try:
             obs, _ = env.step(a)
@@ -101,12 +106,18 @@ def goal_free_episode(seed: int, steps: int, image_size: int, env_cache: dict | 
         states.append(obs["state"])
         left -= 1
         reached = G.position_error(obs["state"][:3], target[:3]) < 0.015 and float(
-            G.euler_orientation_error(obs["state"][3:6], target[3:6])) < math.radians(5.0)
+            G.euler_orientation_error(obs["state"][3:6], target[3:6])
+        ) < math.radians(5.0)
         if reached or left <= 0:
             target, left = random_target(rng), int(rng.integers(6, 16))
             speed, turn = rng.uniform(0.02, 0.06), rng.uniform(0.1, 0.3)
-    return {"side": np.stack(side), "wrist": np.stack(wrist), "states": np.stack(states),
-            "task": "move to random poses", "extra": dict(scene, seed=int(seed), steps=int(steps))}
+    return {
+        "side": np.stack(side),
+        "wrist": np.stack(wrist),
+        "states": np.stack(states),
+        "task": "move to random poses",
+        "extra": dict(scene, seed=int(seed), steps=int(steps)),
+    }
 
 
 _WORKER_ENVS: dict = {}
@@ -128,8 +139,9 @@ def _init_worker() -> None:
     atexit.register(_close_worker_envs)
 
 
-def collect_goal_free(out, episodes: int, steps: int, image_size: int, seed: int = 0, workers: int = 1,
-                      progress: bool = True) -> dict:
+def collect_goal_free(
+    out, episodes: int, steps: int, image_size: int, seed: int = 0, workers: int = 1, progress: bool = True
+) -> dict:
     """Collect ``episodes`` goal-free episodes into the LeRobot v3 dataset ``out`` at 4 FPS (resumes by seed).
 
     Episode ``i`` uses seed ``COLLECT_SEED_OFFSET + seed + i``. An episode that the simulator reports

@@ -127,8 +127,16 @@ def build_jobs(entries: list[Entry], tasks: list, runs: int, seed: int, shard: t
         for t_idx, task in enumerate(tasks):
             name = task if isinstance(task, str) else task.name
             for r in range(runs):
-                jobs.append({"entry": e.name, "task": name, "case": case_of(task), "task_index": t_idx, "run": r,
-                             "seed": run_seed(seed, t_idx, r)})
+                jobs.append(
+                    {
+                        "entry": e.name,
+                        "task": name,
+                        "case": case_of(task),
+                        "task_index": t_idx,
+                        "run": r,
+                        "seed": run_seed(seed, t_idx, r),
+                    }
+                )
     i, n = shard
     return jobs[i::n]
 
@@ -155,11 +163,15 @@ def load_entry_model(entry: Entry, device: str = "cpu"):
         by_view = {}
         for c, m in zip(entry.checkpoints, models):
             if len(m.views) != 1:
-                raise ConfigError(f"--checkpoint {'+'.join(entry.checkpoints)}: {c} is not a single-view model "
-                                  f"(views {m.views}); '+' joins single-view runs into the independent baseline")
+                raise ConfigError(
+                    f"--checkpoint {'+'.join(entry.checkpoints)}: {c} is not a single-view model "
+                    f"(views {m.views}); '+' joins single-view runs into the independent baseline"
+                )
             if m.views[0] in by_view:
-                raise ConfigError(f"--checkpoint {'+'.join(entry.checkpoints)}: two {m.views[0]!r} models; the "
-                                  f"independent baseline joins one side and one wrist run")
+                raise ConfigError(
+                    f"--checkpoint {'+'.join(entry.checkpoints)}: two {m.views[0]!r} models; the "
+                    f"independent baseline joins one side and one wrist run"
+                )
             by_view[m.views[0]] = m
         model = join_single_view(by_view)
     model.eval()
@@ -226,8 +238,15 @@ def oracle_fn(env):
     return lambda obs, goal: oracle_action(env)
 
 
-def run_job(entry: Entry, job: dict, out: Path, video: bool = False, max_steps: int | None = None,
-            stop_on_success: bool = False, device: str = "cpu") -> dict:
+def run_job(
+    entry: Entry,
+    job: dict,
+    out: Path,
+    video: bool = False,
+    max_steps: int | None = None,
+    stop_on_success: bool = False,
+    device: str = "cpu",
+) -> dict:
     """Run one episode and write its per-run JSON; returns the record (without the per-step log)."""
     import torch
 
@@ -252,10 +271,21 @@ def _worker(args):
     return run_job(entry, job, out, video, max_steps, stop, device)
 
 
-def evaluate(entries: list[Entry], tasks: list[str], runs: int, seed: int, out: str | Path,
-             shard: tuple[int, int] = (0, 1), workers: int = 1, video: bool = False, title: str = "",
-             progress: bool = True, max_steps: int | None = None, stop_on_success: bool = False,
-             device: str = "cpu") -> dict:
+def evaluate(
+    entries: list[Entry],
+    tasks: list[str],
+    runs: int,
+    seed: int,
+    out: str | Path,
+    shard: tuple[int, int] = (0, 1),
+    workers: int = 1,
+    video: bool = False,
+    title: str = "",
+    progress: bool = True,
+    max_steps: int | None = None,
+    stop_on_success: bool = False,
+    device: str = "cpu",
+) -> dict:
     """Run the (remaining) jobs of this shard, then aggregate everything finished into results files.
 
     ``device`` is where world models and encoders run (``cuda``, ``cuda:1``, ``cpu``); results do not
@@ -271,8 +301,15 @@ def evaluate(entries: list[Entry], tasks: list[str], runs: int, seed: int, out: 
     names = [t if isinstance(t, str) else t.name for t in tasks]
     jobs = build_jobs(entries, tasks, runs, seed, shard)
     todo = [j for j in jobs if not run_path(out, j["entry"], j["task"], j["run"]).is_file()]
-    config = {"entries": [_entry_dict(e) for e in entries], "tasks": names, "runs": runs, "seed": seed,
-              "shard": list(shard), "max_steps": max_steps, "stop_on_success": stop_on_success}
+    config = {
+        "entries": [_entry_dict(e) for e in entries],
+        "tasks": names,
+        "runs": runs,
+        "seed": seed,
+        "shard": list(shard),
+        "max_steps": max_steps,
+        "stop_on_success": stop_on_success,
+    }
     config["entries"] = _check_resume(out / "eval_config.json", json.loads(json.dumps(config)))
     write_json(out / "eval_config.json", config, indent=1)
     bar = tqdm(total=len(todo), desc="eval", disable=not progress)
@@ -287,8 +324,10 @@ def evaluate(entries: list[Entry], tasks: list[str], runs: int, seed: int, out: 
 
         threads = max(1, (os.cpu_count() or 1) // workers)
         with cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
-            futs = [pool.submit(_worker, (by_name[j["entry"]], j, out, video, threads, max_steps,
-                                               stop_on_success, device)) for j in todo]
+            futs = [
+                pool.submit(_worker, (by_name[j["entry"]], j, out, video, threads, max_steps, stop_on_success, device))
+                for j in todo
+            ]
             for f in cf.as_completed(futs):
                 f.result()
                 bar.update(1)
@@ -310,15 +349,19 @@ def _check_resume(path: Path, config: dict) -> list[dict]:
         raise DataError(f"{path} is not valid JSON ({e}); delete it or use a new --out") from None
     for key in ("seed", "max_steps", "stop_on_success"):
         if key in old and old[key] != config[key]:
-            raise ConfigError(f"{path.parent}: resuming with {key}={config[key]!r}, but its finished runs used "
-                              f"{key}={old[key]!r}; use a new --out or the same settings")
+            raise ConfigError(
+                f"{path.parent}: resuming with {key}={config[key]!r}, but its finished runs used "
+                f"{key}={old[key]!r}; use a new --out or the same settings"
+            )
     saved = {e["name"]: e for e in old.get("entries", [])}
     for e in config["entries"]:
         o = saved.get(e["name"])
         for key in ("planner", "plan", "image_size"):
             if o is not None and o.get(key) != e[key]:
-                raise ConfigError(f"{path.parent}: entry {e['name']!r} resumes with a different {key} than its "
-                                  f"finished runs; use a new --out, another --name, or the same settings")
+                raise ConfigError(
+                    f"{path.parent}: entry {e['name']!r} resumes with a different {key} than its "
+                    f"finished runs; use a new --out, another --name, or the same settings"
+                )
     saved.update({e["name"]: e for e in config["entries"]})
     return list(saved.values())
 
@@ -355,8 +398,14 @@ def write_results(out: Path, entries: list[Entry], tasks: list[str], runs: int, 
     meta = {e.name: {"views": e.views, "kind": e.planner} for e in entries}
     results = tables.aggregate(recs, meta)
     expected = len(tasks) * runs
-    results.update({"tasks": tasks, "runs_per_task": runs, "expected_runs_per_entry": expected,
-                    "complete": all(len(r) == expected for r in recs.values())})
+    results.update(
+        {
+            "tasks": tasks,
+            "runs_per_task": runs,
+            "expected_runs_per_entry": expected,
+            "complete": all(len(r) == expected for r in recs.values()),
+        }
+    )
     write_json(out / "results.json", results, indent=1)
     md = tables.markdown_tables(results, title=title)
     if not results["complete"]:

@@ -35,7 +35,7 @@ def sign_test(wins: int, losses: int) -> float:
     if n == 0:
         return 1.0
     k = min(wins, losses)
-    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2.0 ** n
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2.0**n
     return min(1.0, 2.0 * tail)
 
 
@@ -70,6 +70,15 @@ def paired_comparison(a: dict, b: dict, tie_cm: float = 0.5) -> dict:
             wins += 1
         else:
             losses += 1
-    return {"pairs": len(keys), "both": both, "only_a": only_a, "only_b": only_b, "neither": neither,
-            "mcnemar_p": mcnemar_exact(only_a, only_b), "fpe_wins": wins, "fpe_losses": losses, "fpe_ties": ties,
-            "fpe_sign_p": sign_test(wins, losses)}
+    return {
+        "pairs": len(keys),
+        "both": both,
+        "only_a": only_a,
+        "only_b": only_b,
+        "neither": neither,
+        "mcnemar_p": mcnemar_exact(only_a, only_b),
+        "fpe_wins": wins,
+        "fpe_losses": losses,
+        "fpe_ties": ties,
+        "fpe_sign_p": sign_test(wins, losses),
+    }

@@ -97,30 +97,53 @@ class StudyPreset:
 
 PRESETS: dict[str, StudyPreset] = {
     "demo": StudyPreset(
-        name="demo", episodes=60, steps=40, image_size=128,
+        name="demo",
+        episodes=60,
+        steps=40,
+        image_size=128,
         models=(ModelEntry("DUET", "demo-duet", 600), ModelEntry("wrist", "demo-single-wrist", 600)),
-        independent=False, baselines=("random", "zero"),
+        independent=False,
+        baselines=("random", "zero"),
         suites=(SuiteRun("reach", runs=2, max_steps=40), SuiteRun("angled_reach", runs=1, max_steps=30)),
     ),
     "cpu": StudyPreset(
-        name="cpu", episodes=300, steps=40, image_size=128,
-        models=(ModelEntry("DUET", "study-duet", 1000), ModelEntry("noxattn", "study-noxattn", 1000),
-                ModelEntry("side", "study-single-side", 1000), ModelEntry("wrist", "study-single-wrist", 1000)),
-        suites=(SuiteRun("reach", runs=3, max_steps=40, sim_runs=1),
-                SuiteRun("angled_reach", runs=5, max_steps=40, sim_runs=1),
-                SuiteRun("lift", runs=1),
-                SuiteRun("shifts", runs=1, cases=10, max_steps=40),
-                SuiteRun("camera", runs=1, cases=10, max_steps=40)),
+        name="cpu",
+        episodes=300,
+        steps=40,
+        image_size=128,
+        models=(
+            ModelEntry("DUET", "study-duet", 1000),
+            ModelEntry("noxattn", "study-noxattn", 1000),
+            ModelEntry("side", "study-single-side", 1000),
+            ModelEntry("wrist", "study-single-wrist", 1000),
+        ),
+        suites=(
+            SuiteRun("reach", runs=3, max_steps=40, sim_runs=1),
+            SuiteRun("angled_reach", runs=5, max_steps=40, sim_runs=1),
+            SuiteRun("lift", runs=1),
+            SuiteRun("shifts", runs=1, cases=10, max_steps=40),
+            SuiteRun("camera", runs=1, cases=10, max_steps=40),
+        ),
         sim_plan={"samples": 16, "topk": 4, "iterations": 2},
     ),
     "paper": StudyPreset(
-        name="paper", episodes=3000, steps=60, image_size=224,
-        models=(ModelEntry("DUET", "paper-duet-dino", 120_000),
-                ModelEntry("noxattn", "paper-duet-dino-noxattn", 120_000),
-                ModelEntry("side", "paper-single-side-dino", 120_000),
-                ModelEntry("wrist", "paper-single-wrist-dino", 120_000)),
-        suites=(SuiteRun("reach", runs=10, sim_runs=1), SuiteRun("angled_reach", runs=10, sim_runs=1),
-                SuiteRun("lift", runs=5), SuiteRun("shifts", runs=1), SuiteRun("camera", runs=1)),
+        name="paper",
+        episodes=3000,
+        steps=60,
+        image_size=224,
+        models=(
+            ModelEntry("DUET", "paper-duet-dino", 120_000),
+            ModelEntry("noxattn", "paper-duet-dino-noxattn", 120_000),
+            ModelEntry("side", "paper-single-side-dino", 120_000),
+            ModelEntry("wrist", "paper-single-wrist-dino", 120_000),
+        ),
+        suites=(
+            SuiteRun("reach", runs=10, sim_runs=1),
+            SuiteRun("angled_reach", runs=10, sim_runs=1),
+            SuiteRun("lift", runs=5),
+            SuiteRun("shifts", runs=1),
+            SuiteRun("camera", runs=1),
+        ),
         sim_plan={"samples": 64, "topk": 8, "iterations": 2},
     ),
 }
@@ -128,11 +151,16 @@ PRESETS: dict[str, StudyPreset] = {
 
 def quick(preset: StudyPreset) -> StudyPreset:
     """A smoke-test size of any preset: a few episodes, a few steps, one run of a few cases."""
-    return replace(preset, episodes=4, steps=16,
-                   models=tuple(replace(m, steps=30) for m in preset.models[:2]),
-                   independent=False, baselines=tuple(b for b in preset.baselines if b != "oracle"),
-                   suites=(SuiteRun("reach", runs=1, cases=2, max_steps=8, sim_runs=1 if preset.sim_plan else 0),),
-                   sim_plan={**preset.sim_plan, "samples": 4, "topk": 2, "iterations": 1})
+    return replace(
+        preset,
+        episodes=4,
+        steps=16,
+        models=tuple(replace(m, steps=30) for m in preset.models[:2]),
+        independent=False,
+        baselines=tuple(b for b in preset.baselines if b != "oracle"),
+        suites=(SuiteRun("reach", runs=1, cases=2, max_steps=8, sim_runs=1 if preset.sim_plan else 0),),
+        sim_plan={**preset.sim_plan, "samples": 4, "topk": 2, "iterations": 1},
+    )
 
 
 def evenly_spaced(items: list, n: int | None) -> list:
@@ -150,12 +178,20 @@ def model_config(preset: str, data_dir: Path, steps: int):
     """A model preset pointed at the study's data, trained for ``steps`` (schedule scaled to them)."""
     from duetwm.config import load_config
 
-    return load_config(preset, overrides={
-        "data": {"sources": [{"format": "lerobot", "root": str(data_dir)}]},
-        "train": {"steps": steps, "warmup_steps": max(1, steps // 20), "anneal_steps": max(1, steps // 4),
-                  "val_every": max(10, steps // 4), "ckpt_every": max(10, steps // 4),
-                  "log_every": max(5, steps // 20)},
-    })
+    return load_config(
+        preset,
+        overrides={
+            "data": {"sources": [{"format": "lerobot", "root": str(data_dir)}]},
+            "train": {
+                "steps": steps,
+                "warmup_steps": max(1, steps // 20),
+                "anneal_steps": max(1, steps // 4),
+                "val_every": max(10, steps // 4),
+                "ckpt_every": max(10, steps // 4),
+                "log_every": max(5, steps // 20),
+            },
+        },
+    )
 
 
 def train_stage(preset: str, data_dir: Path, cache_dir: Path, run_dir: Path, steps: int) -> dict:
@@ -169,8 +205,9 @@ def train_stage(preset: str, data_dir: Path, cache_dir: Path, run_dir: Path, ste
         if int(s.get("steps", -1)) >= steps:
             return {**s, "skipped": True}
     cfg = model_config(preset, data_dir, steps)
-    s = train(cfg, run_dir, cache_dir=cache_dir, resume=latest_checkpoint(run_dir) is not None, device="cpu",
-              progress=False)
+    s = train(
+        cfg, run_dir, cache_dir=cache_dir, resume=latest_checkpoint(run_dir) is not None, device="cpu", progress=False
+    )
     return {**s, "skipped": False}
 
 
@@ -184,24 +221,54 @@ def study_entries(preset: StudyPreset, train_dir: Path, suite: SuiteRun) -> list
     for m in preset.models:
         _, cfg = load_world_model(train_dir / m.name, with_encoder=False)
         cfgs[m.name] = cfg
-        entries.append(Entry(name=m.name, planner="cem", checkpoints=[str(train_dir / m.name)], plan=cfg.plan,
-                             views=list(cfg.model.views), image_size=cfg.encoder.image_size))
+        entries.append(
+            Entry(
+                name=m.name,
+                planner="cem",
+                checkpoints=[str(train_dir / m.name)],
+                plan=cfg.plan,
+                views=list(cfg.model.views),
+                image_size=cfg.encoder.image_size,
+            )
+        )
     ref = cfgs[preset.models[0].name]
     if preset.independent and {"side", "wrist"} <= set(cfgs):
-        entries.append(Entry(name="independent", planner="cem",
-                             checkpoints=[str(train_dir / "side"), str(train_dir / "wrist")],
-                             plan=cfgs["side"].plan, views=["side", "wrist"], image_size=ref.encoder.image_size))
+        entries.append(
+            Entry(
+                name="independent",
+                planner="cem",
+                checkpoints=[str(train_dir / "side"), str(train_dir / "wrist")],
+                plan=cfgs["side"].plan,
+                views=["side", "wrist"],
+                image_size=ref.encoder.image_size,
+            )
+        )
     if suite.sim_runs:
-        entries.append(Entry(name="cem-sim", planner="cem-sim", plan=replace(ref.plan, **preset.sim_plan),
-                             views=["side", "wrist"], image_size=ref.encoder.image_size,
-                             encoder=EncoderConfig(**asdict(ref.encoder))))
+        entries.append(
+            Entry(
+                name="cem-sim",
+                planner="cem-sim",
+                plan=replace(ref.plan, **preset.sim_plan),
+                views=["side", "wrist"],
+                image_size=ref.encoder.image_size,
+                encoder=EncoderConfig(**asdict(ref.encoder)),
+            )
+        )
     for b in preset.baselines:
         entries.append(Entry(name=b, planner=b, plan=ref.plan, image_size=ref.encoder.image_size))
     return entries
 
 
-def eval_stage(preset: StudyPreset, suite: SuiteRun, train_dir: Path, out: Path, seed: int, workers: int,
-               shard: tuple[int, int], progress: bool) -> dict:
+def eval_stage(
+    preset: StudyPreset,
+    suite: SuiteRun,
+    train_dir: Path,
+    out: Path,
+    seed: int,
+    workers: int,
+    shard: tuple[int, int],
+    progress: bool,
+) -> dict:
     """Evaluate every entry on one suite (cem-sim on its own, smaller run count); returns results.json."""
     from duetwm.eval.runner import evaluate, suite_tasks, write_results
 
@@ -246,30 +313,47 @@ def study_markdown(study: dict) -> str:
     """``study.md``: data, proxies, every suite's table and its paired comparisons, stage times."""
     lines = [f"# Study `{study['preset']}`", ""]
     d = study.get("data") or {}
-    lines += [f"Data: {d.get('episodes')} goal-free episodes, {d.get('frames')} frames at 4 FPS "
-              f"({d.get('minutes', float('nan')):.1f} min to collect); seed {study['seed']}.", ""]
+    lines += [
+        f"Data: {d.get('episodes')} goal-free episodes, {d.get('frames')} frames at 4 FPS "
+        f"({d.get('minutes', float('nan')):.1f} min to collect); seed {study['seed']}.",
+        "",
+    ]
     if study.get("proxy"):
-        lines += ["## Validation proxy (held-out episodes)", "",
-                  "| Entry | side error/copy ↓ | side action/world ↑ | wrist error/copy ↓ | wrist action/world ↑ |",
-                  "|:--|:-:|:-:|:-:|:-:|"]
+        lines += [
+            "## Validation proxy (held-out episodes)",
+            "",
+            "| Entry | side error/copy ↓ | side action/world ↑ | wrist error/copy ↓ | wrist action/world ↑ |",
+            "|:--|:-:|:-:|:-:|:-:|",
+        ]
         for name, p in study["proxy"].items():
-            cells = [f"{p[k]:.3f}" if k in p else "--" for k in
-                     ("side/error_over_copy", "side/action_over_world", "wrist/error_over_copy",
-                      "wrist/action_over_world")]
+            cells = [
+                f"{p[k]:.3f}" if k in p else "--"
+                for k in (
+                    "side/error_over_copy",
+                    "side/action_over_world",
+                    "wrist/error_over_copy",
+                    "wrist/action_over_world",
+                )
+            ]
             lines.append(f"| {name} | " + " | ".join(cells) + " |")
         lines.append("")
     for s in study["suites"].values():
         lines += [s["table"].split("\n### ")[0].rstrip(), ""]
         if s.get("paired"):
             ref = study["reference"]
-            lines += [f"Paired per seed, {ref} against each entry (same scenes, same CEM noise): success "
-                      f"only-{ref} / only-other (exact McNemar p), and FPE wins / losses / ties (ties < 0.5 cm; "
-                      "exact sign-test p).", "",
-                      f"| {ref} vs | pairs | only {ref} | only other | McNemar p | FPE W / L / T | sign p |",
-                      "|:--|:-:|:-:|:-:|:-:|:-:|:-:|"]
+            lines += [
+                f"Paired per seed, {ref} against each entry (same scenes, same CEM noise): success "
+                f"only-{ref} / only-other (exact McNemar p), and FPE wins / losses / ties (ties < 0.5 cm; "
+                "exact sign-test p).",
+                "",
+                f"| {ref} vs | pairs | only {ref} | only other | McNemar p | FPE W / L / T | sign p |",
+                "|:--|:-:|:-:|:-:|:-:|:-:|:-:|",
+            ]
             for name, c in s["paired"].items():
-                lines.append(f"| {name} | {c['pairs']} | {c['only_a']} | {c['only_b']} | {_fmt_p(c['mcnemar_p'])} | "
-                             f"{c['fpe_wins']} / {c['fpe_losses']} / {c['fpe_ties']} | {_fmt_p(c['fpe_sign_p'])} |")
+                lines.append(
+                    f"| {name} | {c['pairs']} | {c['only_a']} | {c['only_b']} | {_fmt_p(c['mcnemar_p'])} | "
+                    f"{c['fpe_wins']} / {c['fpe_losses']} / {c['fpe_ties']} | {_fmt_p(c['fpe_sign_p'])} |"
+                )
             lines.append("")
     lines += ["## Stage times", "", "| stage | minutes |", "|:--|--:|"]
     lines += [f"| {k} | {v / 60:.1f} |" for k, v in study["timings"].items()]
@@ -278,7 +362,9 @@ def study_markdown(study: dict) -> str:
 
 def headline(study: dict) -> dict:
     """``{suite: {entry: {runs, sr, sr_lo, sr_hi, fpe_mean, fpe_std, fae_mean, fae_std, stage_sr, unstable}}}``."""
-    return {suite: {n: e["overall"] for n, e in s["results"]["entries"].items()} for suite, s in study["suites"].items()}
+    return {
+        suite: {n: e["overall"] for n, e in s["results"]["entries"].items()} for suite, s in study["suites"].items()
+    }
 
 
 def plot_study(study: dict, path: Path) -> None:
@@ -317,9 +403,17 @@ def plot_study(study: dict, path: Path) -> None:
 # ----------------------------------------------------------------------------------------------- run
 
 
-def run_study(preset: str | StudyPreset, out: str | Path, *, seed: int = 0, workers: int = 1,
-              shard: tuple[int, int] = (0, 1), smoke: bool = False, force: bool = False,
-              as_json: bool = False) -> dict:
+def run_study(
+    preset: str | StudyPreset,
+    out: str | Path,
+    *,
+    seed: int = 0,
+    workers: int = 1,
+    shard: tuple[int, int] = (0, 1),
+    smoke: bool = False,
+    force: bool = False,
+    as_json: bool = False,
+) -> dict:
     """Run (or resume) a study; writes ``OUT/study.{json,md}`` and returns the study record."""
     from duetwm.core import write_json, write_text
     from duetwm.eval.goal_free import collect_goal_free
@@ -352,58 +446,99 @@ def run_study(preset: str | StudyPreset, out: str | Path, *, seed: int = 0, work
     if shard[1] > 1:  # a job array shares one --out: only the evaluation is split, on trained models
         missing = [m.name for m in preset.models if not (train_dir / m.name / "summary.json").is_file()]
         if missing:
-            raise ConfigError(f"--shard {shard[0]}/{shard[1]}: entries {missing} are not trained in {train_dir}; "
-                              f"run `duet study --preset {preset.name} --out {out}` once without --shard "
-                              "(it collects, encodes and trains, then evaluates), or train first, then start the shards")
+            raise ConfigError(
+                f"--shard {shard[0]}/{shard[1]}: entries {missing} are not trained in {train_dir}; "
+                f"run `duet study --preset {preset.name} --out {out}` once without --shard "
+                "(it collects, encodes and trains, then evaluates), or train first, then start the shards"
+            )
     prev = out / "study.json"
     old = json.loads(prev.read_text()) if prev.is_file() else {}
     if shard[1] == 1:
-        log(f"[study {preset.name}] 1 collect {preset.episodes} goal-free episodes x {preset.steps} steps -> {data_dir}")
-        data = timed("collect", lambda: collect_goal_free(data_dir, preset.episodes, preset.steps, preset.image_size,
-                                                          seed=0, workers=workers, progress=progress))
+        log(
+            f"[study {preset.name}] 1 collect {preset.episodes} goal-free episodes x {preset.steps} steps -> {data_dir}"
+        )
+        data = timed(
+            "collect",
+            lambda: collect_goal_free(
+                data_dir, preset.episodes, preset.steps, preset.image_size, seed=0, workers=workers, progress=progress
+            ),
+        )
         if data["failed"]:
             log(f"[study] {len(data['failed'])} episode(s) not written (unstable simulation): {data['failed']}")
         log(f"[study {preset.name}] 2 encode -> {cache_dir}")
-        timed("encode", lambda: encode_dataset(model_config(preset.models[0].config, data_dir, 100), cache_dir,
-                                               device="cpu", progress=progress))
+        timed(
+            "encode",
+            lambda: encode_dataset(
+                model_config(preset.models[0].config, data_dir, 100), cache_dir, device="cpu", progress=progress
+            ),
+        )
         summaries = {}
         for m in preset.models:
             log(f"[study {preset.name}] 3 train {m.name} ({m.config}, {m.steps} steps) -> {train_dir / m.name}")
-            summaries[m.name] = timed(f"train_{m.name}", lambda m=m: train_stage(
-                m.config, data_dir, cache_dir, train_dir / m.name, m.steps))
+            summaries[m.name] = timed(
+                f"train_{m.name}", lambda m=m: train_stage(m.config, data_dir, cache_dir, train_dir / m.name, m.steps)
+            )
     else:  # an evaluation shard: the data and models are finished and shared
         data = dict(old.get("data") or {"episodes": None, "frames": None, "failed": []})
-        summaries = {m.name: {**json.loads((train_dir / m.name / "summary.json").read_text()), "skipped": True}
-                     for m in preset.models}
+        summaries = {
+            m.name: {**json.loads((train_dir / m.name / "summary.json").read_text()), "skipped": True}
+            for m in preset.models
+        }
     suites = {}
     for s in preset.suites:
-        log(f"[study {preset.name}] 4 evaluate {s.suite}: {s.runs} run(s) x "
-            f"{len(evenly_spaced(suite_tasks(s.suite), s.cases))} case(s)")
-        res = timed(f"eval_{s.suite}", lambda s=s: eval_stage(preset, s, train_dir, out / "eval" / s.suite, seed,
-                                                              workers, shard, progress))
+        log(
+            f"[study {preset.name}] 4 evaluate {s.suite}: {s.runs} run(s) x "
+            f"{len(evenly_spaced(suite_tasks(s.suite), s.cases))} case(s)"
+        )
+        res = timed(
+            f"eval_{s.suite}",
+            lambda s=s: eval_stage(preset, s, train_dir, out / "eval" / s.suite, seed, workers, shard, progress),
+        )
         cases = evenly_spaced(suite_tasks(s.suite), s.cases)
         names = list(res["entries"])
         suites[s.suite] = {
-            "results": res, "table": (out / "eval" / s.suite / "results.md").read_text(),
+            "results": res,
+            "table": (out / "eval" / s.suite / "results.md").read_text(),
             "paired": paired_tables(out / "eval" / s.suite, names, cases, s.runs, preset.reference)
-            if preset.reference in names else {},
+            if preset.reference in names
+            else {},
         }
     for k, v in old.get("timings", {}).items():  # a resumed study adds the time its earlier runs took
         timings[k] = timings.get(k, 0.0) + v
     data["minutes"] = timings.get("collect", 0.0) / 60
-    study = {"preset": preset.name, "seed": seed, "smoke": smoke, "reference": preset.reference,
-             "data": data, "train": {n: {k: s.get(k) for k in ("steps", "wall_s", "params_trainable", "skipped")}
-                                     for n, s in summaries.items()},
-             "proxy": {n: proxy_row(s) for n, s in summaries.items()}, "suites": suites, "timings": timings,
-             "preset_settings": asdict(preset)}
+    study = {
+        "preset": preset.name,
+        "seed": seed,
+        "smoke": smoke,
+        "reference": preset.reference,
+        "data": data,
+        "train": {
+            n: {k: s.get(k) for k in ("steps", "wall_s", "params_trainable", "skipped")} for n, s in summaries.items()
+        },
+        "proxy": {n: proxy_row(s) for n, s in summaries.items()},
+        "suites": suites,
+        "timings": timings,
+        "preset_settings": asdict(preset),
+    }
     write_json(out / "study.json", study)
     plot_study(study, out / "study.png")
     md = study_markdown(study)
     write_text(out / "study.md", md)
     if as_json:
-        print(json.dumps({"preset": preset.name, "seed": seed, "tables": headline(study), "proxy": study["proxy"],
-                          "paired": {k: v["paired"] for k, v in suites.items()}, "timings": timings,
-                          "study": str(out / "study.json")}, indent=1))
+        print(
+            json.dumps(
+                {
+                    "preset": preset.name,
+                    "seed": seed,
+                    "tables": headline(study),
+                    "proxy": study["proxy"],
+                    "paired": {k: v["paired"] for k, v in suites.items()},
+                    "timings": timings,
+                    "study": str(out / "study.json"),
+                },
+                indent=1,
+            )
+        )
     else:
         print(md)
         print(f"[study] {out / 'study.md'}, {out / 'study.json'}, {out / 'study.png'}")

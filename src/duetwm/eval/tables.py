@@ -34,8 +34,18 @@ def summarize(records: list[dict]) -> dict:
 
     n = len(records)
     if n == 0:
-        return {"runs": 0, "sr": math.nan, "sr_lo": math.nan, "sr_hi": math.nan, "fpe_mean": math.nan,
-                "fpe_std": math.nan, "fae_mean": math.nan, "fae_std": math.nan, "stage_sr": {}, "unstable": 0}
+        return {
+            "runs": 0,
+            "sr": math.nan,
+            "sr_lo": math.nan,
+            "sr_hi": math.nan,
+            "fpe_mean": math.nan,
+            "fpe_std": math.nan,
+            "fae_mean": math.nan,
+            "fae_std": math.nan,
+            "stage_sr": {},
+            "unstable": 0,
+        }
     succ = np.array([bool(r["success"]) for r in records], dtype=np.float64)
     stable = [r for r in records if r.get("unstable_step") is None]
     fpe = np.array([r["final_position_error"] for r in stable], dtype=np.float64) * 100.0  # cm
@@ -48,9 +58,13 @@ def summarize(records: list[dict]) -> dict:
     nan = math.nan
     return {
         "runs": n,
-        "sr": 100.0 * float(succ.mean()), "sr_lo": lo, "sr_hi": hi,
-        "fpe_mean": float(fpe.mean()) if len(fpe) else nan, "fpe_std": float(fpe.std()) if len(fpe) else nan,
-        "fae_mean": float(fae.mean()) if len(fae) else nan, "fae_std": float(fae.std()) if len(fae) else nan,
+        "sr": 100.0 * float(succ.mean()),
+        "sr_lo": lo,
+        "sr_hi": hi,
+        "fpe_mean": float(fpe.mean()) if len(fpe) else nan,
+        "fpe_std": float(fpe.std()) if len(fpe) else nan,
+        "fae_mean": float(fae.mean()) if len(fae) else nan,
+        "fae_std": float(fae.std()) if len(fae) else nan,
         "stage_sr": {k: 100.0 * float(np.mean(v)) for k, v in stages.items()},
         "unstable": n - len(stable),
     }
@@ -69,8 +83,11 @@ def aggregate(records_by_entry: dict[str, list[dict]], entries_meta: dict[str, d
             "kind": entries_meta.get(entry, {}).get("kind", ""),
             "overall": summarize(recs),
             "tasks": {t: summarize(rs) for t, rs in sorted(tasks.items())},
-            "unstable_runs": [f"{r['task']} run {r.get('run')} (step {r['unstable_step']})" for r in recs
-                              if r.get("unstable_step") is not None],
+            "unstable_runs": [
+                f"{r['task']} run {r.get('run')} (step {r['unstable_step']})"
+                for r in recs
+                if r.get("unstable_step") is not None
+            ],
         }
     return {"entries": out}
 
@@ -104,21 +121,32 @@ def markdown_tables(results: dict, title: str = "") -> str:
     for name, e in entries.items():
         m = e["overall"]
         views = e.get("views", [])
-        row = [CHECK if "side" in views else DASH, CHECK if "wrist" in views else DASH, name, str(m["runs"]),
-               _sr_ci(m), _pm(m["fpe_mean"], m["fpe_std"]), _pm(m["fae_mean"], m["fae_std"]),
-               str(m.get("unstable", 0))]
+        row = [
+            CHECK if "side" in views else DASH,
+            CHECK if "wrist" in views else DASH,
+            name,
+            str(m["runs"]),
+            _sr_ci(m),
+            _pm(m["fpe_mean"], m["fpe_std"]),
+            _pm(m["fae_mean"], m["fae_std"]),
+            str(m.get("unstable", 0)),
+        ]
         row += [_sr(m["stage_sr"].get(s, math.nan)) for s in stage_names]
         lines.append("| " + " | ".join(row) + " |")
         unstable_runs += [f"{name}: {r}" for r in e.get("unstable_runs", [])]
     lines.append("")
-    lines.append("SR counts a run the simulator reported unstable as a failure; FPE and FAE leave such runs out. "
-                 + ("Unstable runs: " + "; ".join(unstable_runs) + "." if unstable_runs else "No run was unstable."))
+    lines.append(
+        "SR counts a run the simulator reported unstable as a failure; FPE and FAE leave such runs out. "
+        + ("Unstable runs: " + "; ".join(unstable_runs) + "." if unstable_runs else "No run was unstable.")
+    )
     lines.append("")
     for name, e in entries.items():
         lines += [f"### {name}: per task", "", "| Task | Runs | SR (%) | FPE (cm) | FAE (°) |", "|:--|:-:|:-:|:-:|:-:|"]
         for task, m in e["tasks"].items():
-            lines.append(f"| {task} | {m['runs']} | {_sr(m['sr'])} | {_pm(m['fpe_mean'], m['fpe_std'])} | "
-                         f"{_pm(m['fae_mean'], m['fae_std'])} |")
+            lines.append(
+                f"| {task} | {m['runs']} | {_sr(m['sr'])} | {_pm(m['fpe_mean'], m['fpe_std'])} | "
+                f"{_pm(m['fae_mean'], m['fae_std'])} |"
+            )
         lines.append("")
     return "\n".join(lines)
 

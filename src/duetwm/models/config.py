@@ -89,25 +89,40 @@ class ModelConfig:
         check(self.variant in VARIANTS, "model.variant", self.variant, f"must be one of {list(VARIANTS)}")
         check(isinstance(self.views, (list, tuple)), "model.views", self.views, "must be a list of view names")
         self.views = tuple(self.views)
-        check(len(self.views) >= 1 and all(v in VIEWS for v in self.views)
-              and len(set(self.views)) == len(self.views),
-              "model.views", self.views, f"views must be distinct names from {VIEWS}")
+        check(
+            len(self.views) >= 1 and all(v in VIEWS for v in self.views) and len(set(self.views)) == len(self.views),
+            "model.views",
+            self.views,
+            f"views must be distinct names from {VIEWS}",
+        )
         if self.variant == "single":
             check(len(self.views) == 1, "model.views", self.views, "a single-view model has exactly one view")
         else:
             check(self.views == VIEWS, "model.views", self.views, f"variant {self.variant!r} needs both views {VIEWS}")
         check(self.depth >= 1, "model.depth", self.depth, "must be >= 1")
         check(self.heads >= 1, "model.heads", self.heads, "must be >= 1")
-        check(self.width >= 8 and self.width % self.heads == 0, "model.width", self.width,
-              f"must be >= 8 and divisible by model.heads={self.heads}")
+        check(
+            self.width >= 8 and self.width % self.heads == 0,
+            "model.width",
+            self.width,
+            f"must be >= 8 and divisible by model.heads={self.heads}",
+        )
         head_dim = self.width // self.heads
-        check(head_dim >= 6 and head_dim % 2 == 0, "model.heads", self.heads,
-              f"head dim width/heads={head_dim} must be even and >= 6 for 3-D RoPE (time, row, column)")
+        check(
+            head_dim >= 6 and head_dim % 2 == 0,
+            "model.heads",
+            self.heads,
+            f"head dim width/heads={head_dim} must be even and >= 6 for 3-D RoPE (time, row, column)",
+        )
         check(self.mlp_ratio > 0, "model.mlp_ratio", self.mlp_ratio, "must be > 0")
         check(self.xattn_depth >= 0, "model.xattn_depth", self.xattn_depth, "must be >= 0")
         if self.variant == "duet":
-            check(self.xattn_depth >= 1, "model.xattn_depth", self.xattn_depth,
-                  "duet needs at least one cross-view block (use variant 'noxattn' for none)")
+            check(
+                self.xattn_depth >= 1,
+                "model.xattn_depth",
+                self.xattn_depth,
+                "duet needs at least one cross-view block (use variant 'noxattn' for none)",
+            )
         check(self.xattn_heads >= 1, "model.xattn_heads", self.xattn_heads, "must be >= 1")
         check(self.xattn_mlp_ratio > 0, "model.xattn_mlp_ratio", self.xattn_mlp_ratio, "must be > 0")
         check(self.rope in ("duet", "vjepa2"), "model.rope", self.rope, "must be 'duet' or 'vjepa2'")
@@ -117,21 +132,40 @@ class ModelConfig:
         check(self.action_dim >= 1, "model.action_dim", self.action_dim, "must be >= 1")
         check(self.state_dim >= 1, "model.state_dim", self.state_dim, "must be >= 1")
         if self.action_scale is not None:
-            check(isinstance(self.action_scale, (list, tuple)), "model.action_scale", self.action_scale,
-                  f"must be a list of {self.action_dim} positive numbers or null")
+            check(
+                isinstance(self.action_scale, (list, tuple)),
+                "model.action_scale",
+                self.action_scale,
+                f"must be a list of {self.action_dim} positive numbers or null",
+            )
             self.action_scale = tuple(float(v) for v in self.action_scale)
-            check(len(self.action_scale) == self.action_dim and all(v > 0 for v in self.action_scale),
-                  "model.action_scale", self.action_scale, f"needs {self.action_dim} positive numbers")
-        check(self.cost_normalization in ("joint", "per_view"), "model.cost_normalization",
-              self.cost_normalization, "must be 'joint' or 'per_view'")
-        check(self.state_encoding in ("raw", "sincos"), "model.state_encoding", self.state_encoding,
-              "must be 'raw' or 'sincos'")
+            check(
+                len(self.action_scale) == self.action_dim and all(v > 0 for v in self.action_scale),
+                "model.action_scale",
+                self.action_scale,
+                f"needs {self.action_dim} positive numbers",
+            )
+        check(
+            self.cost_normalization in ("joint", "per_view"),
+            "model.cost_normalization",
+            self.cost_normalization,
+            "must be 'joint' or 'per_view'",
+        )
+        check(
+            self.state_encoding in ("raw", "sincos"),
+            "model.state_encoding",
+            self.state_encoding,
+            "must be 'raw' or 'sincos'",
+        )
         if self.state_encoding == "sincos":
-            check(self.state_dim == 7, "model.state_dim", self.state_dim,
-                  "state_encoding 'sincos' needs the 7-D [xyz, roll, pitch, yaw, gripper] state")
+            check(
+                self.state_dim == 7,
+                "model.state_dim",
+                self.state_dim,
+                "state_encoding 'sincos' needs the 7-D [xyz, roll, pitch, yaw, gripper] state",
+            )
 
     @property
     def state_inputs(self) -> int:
         """Inputs of the state token's linear map: 7 raw, or 10 with ``sincos`` (xyz, sin/cos rpy, gripper)."""
         return 10 if self.state_encoding == "sincos" else self.state_dim
-

@@ -63,7 +63,8 @@ class CrossView(nn.Module):
         self.views, self.dim, self.depth, self.heads = tuple(views), dim, depth, heads
         self.mlp_hidden = int(dim * mlp_ratio)
         self.stacks = nn.ModuleDict(
-            {v: nn.ModuleList(CrossViewBlock(dim, heads, mlp_ratio) for _ in range(depth)) for v in views})
+            {v: nn.ModuleList(CrossViewBlock(dim, heads, mlp_ratio) for _ in range(depth)) for v in views}
+        )
         self._init_weights()
 
     def _init_weights(self):

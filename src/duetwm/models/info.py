@@ -29,8 +29,12 @@ def model_info(cfg) -> dict:
         "config": cfg.name,
         "variant": cfg.model.variant,
         "views": list(model.views),
-        "encoder": {"name": enc["name"], "dim": int(enc["dim"]), "patch_grid": list(grid),
-                    "image_size": int(enc["image_size"])},
+        "encoder": {
+            "name": enc["name"],
+            "dim": int(enc["dim"]),
+            "patch_grid": list(grid),
+            "image_size": int(enc["image_size"]),
+        },
         "params": params,
         "trainable_params": int(trainable),
         "frozen_params": int(enc["params"]),
@@ -53,20 +57,29 @@ def _fmt(n: float) -> str:
 def format_info(info: dict) -> str:
     """Human-readable table of :func:`model_info`."""
     e = info["encoder"]
-    lines = [f"config {info['config']}: variant {info['variant']}, views {', '.join(info['views'])}",
-             f"encoder {e['name']} at {e['image_size']} px: dim {e['dim']}, patch grid "
-             f"{e['patch_grid'][0]}x{e['patch_grid'][1]} (frozen)",
-             "", f"{'component':<20} {'params':>15}", "-" * 36]
+    lines = [
+        f"config {info['config']}: variant {info['variant']}, views {', '.join(info['views'])}",
+        f"encoder {e['name']} at {e['image_size']} px: dim {e['dim']}, patch grid "
+        f"{e['patch_grid'][0]}x{e['patch_grid'][1]} (frozen)",
+        "",
+        f"{'component':<20} {'params':>15}",
+        "-" * 36,
+    ]
     for name, n in info["params"].items():
         lines.append(f"{name:<20} {n:>15,}")
-    lines += ["-" * 36,
-              f"{'trainable':<20} {info['trainable_params']:>15,}",
-              f"{'frozen':<20} {info['frozen_params']:>15,}", "",
-              f"tokens per frame: {info['tokens_per_frame']} (patches + action + state)"]
+    lines += [
+        "-" * 36,
+        f"{'trainable':<20} {info['trainable_params']:>15,}",
+        f"{'frozen':<20} {info['frozen_params']:>15,}",
+        "",
+        f"tokens per frame: {info['tokens_per_frame']} (patches + action + state)",
+    ]
     for v, f in info["flops_per_step"].items():
         lines.append(f"forward FLOPs of one predictor step, per sample, {v}: {f:,} ({_fmt(f)})")
-    lines.append(f"forward FLOPs of the loss on one {info['clip_frames']}-frame clip: "
-                 f"{info['flops_per_clip_forward']:,} ({_fmt(info['flops_per_clip_forward'])}); x3 with backward")
+    lines.append(
+        f"forward FLOPs of the loss on one {info['clip_frames']}-frame clip: "
+        f"{info['flops_per_clip_forward']:,} ({_fmt(info['flops_per_clip_forward'])}); x3 with backward"
+    )
     lines.append(f"planner cost normalisation: {info['cost_normalization']}")
     return "\n".join(lines)
 
@@ -80,8 +93,11 @@ def run(args) -> int:
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser("info", help="parameters, tokens and FLOPs of a configuration (no weights)",
-                              description=__doc__.split("\n\n")[0])
+    p = subparsers.add_parser(
+        "info",
+        help="parameters, tokens and FLOPs of a configuration (no weights)",
+        description=__doc__.split("\n\n")[0],
+    )
     p.add_argument("--config", required=True, help="YAML file or preset name (e.g. paper-duet-dino, cpu-duet)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     p.set_defaults(func=run)

@@ -21,8 +21,14 @@ import torch
 from duetwm.errors import DataError
 
 
-def prediction_loss(model, z: dict[str, torch.Tensor], states: torch.Tensor, actions: torch.Tensor,
-                    ar_steps: int | None = None, detach_terms: bool = True):
+def prediction_loss(
+    model,
+    z: dict[str, torch.Tensor],
+    states: torch.Tensor,
+    actions: torch.Tensor,
+    ar_steps: int | None = None,
+    detach_terms: bool = True,
+):
     """Eq. 4 for a batch of clips.
 
     Args:
@@ -46,7 +52,7 @@ def prediction_loss(model, z: dict[str, torch.Tensor], states: torch.Tensor, act
     terms = {}
     for v in model.views:
         tf = (pred_tf[v] - z[v][:, 1:]).abs().mean()
-        ar = (pred_ar[v] - z[v][:, 1:K + 1]).abs().mean()
+        ar = (pred_ar[v] - z[v][:, 1 : K + 1]).abs().mean()
         total = total + tf + ar
         terms[f"{v}/tf"] = tf.detach() if detach_terms else tf
         terms[f"{v}/ar"] = ar.detach() if detach_terms else ar

@@ -55,8 +55,8 @@ def rope_angles(head_dim: int, patch_grid: tuple[int, int], theta: float) -> tup
     cols = torch.arange(w, dtype=torch.float64).repeat(h)  # [P]
     n_tok = h * w + 2
     spatial = torch.zeros(n_tok, n_pairs, dtype=torch.float64)
-    spatial[2:, axis_pairs:2 * axis_pairs] = rows[:, None] * freqs  # conditioning tokens: no spatial part
-    spatial[2:, 2 * axis_pairs:3 * axis_pairs] = cols[:, None] * freqs
+    spatial[2:, axis_pairs : 2 * axis_pairs] = rows[:, None] * freqs  # conditioning tokens: no spatial part
+    spatial[2:, 2 * axis_pairs : 3 * axis_pairs] = cols[:, None] * freqs
     time = torch.zeros(n_tok, n_pairs, dtype=torch.float64)
     time[:, :axis_pairs] = freqs  # every token, conditioning ones included
     return spatial.float(), time.float()
@@ -79,8 +79,8 @@ def rope_angles_vjepa2(head_dim: int, patch_grid: tuple[int, int], theta: float)
     cols = torch.arange(w, dtype=torch.float64).repeat(h) * (h / w)  # [P]
     n_tok = h * w + 2
     spatial = torch.zeros(n_tok, head_dim, dtype=torch.float64)
-    spatial[2:, d:2 * d] = rows[:, None] * per_dim
-    spatial[2:, 2 * d:3 * d] = cols[:, None] * per_dim
+    spatial[2:, d : 2 * d] = rows[:, None] * per_dim
+    spatial[2:, 2 * d : 3 * d] = cols[:, None] * per_dim
     time = torch.zeros(n_tok, head_dim, dtype=torch.float64)
     time[:, :d] = per_dim  # every token, conditioning ones included
     return spatial.float(), time.float()
@@ -251,8 +251,14 @@ class ActionConditionedPredictor(nn.Module):
         k_frame = torch.arange(past_frames + frames, device=device).repeat_interleave(n)
         return q_frame[:, None] >= k_frame[None, :]
 
-    def forward(self, z: torch.Tensor, actions: torch.Tensor, states: torch.Tensor,
-                cache: KVCache | None = None, use_cache: bool = False):
+    def forward(
+        self,
+        z: torch.Tensor,
+        actions: torch.Tensor,
+        states: torch.Tensor,
+        cache: KVCache | None = None,
+        use_cache: bool = False,
+    ):
         """Predict the next latents of each given frame.
 
         Args:
@@ -272,9 +278,14 @@ class ActionConditionedPredictor(nn.Module):
             patches = self.patch_embed(z[:1]).expand(B, -1, -1, -1)
         else:
             patches = self.patch_embed(z)  # [B, T, P, W]
-        x = torch.cat([self.action_embed(actions / self.action_scale.to(actions.dtype))[:, :, None],  # [B, T, 1, W]
-                       self.state_embed(self._state_inputs(states))[:, :, None],  # [B, T, 1, W]
-                       patches], dim=2)  # [B, T, N, W]
+        x = torch.cat(
+            [
+                self.action_embed(actions / self.action_scale.to(actions.dtype))[:, :, None],  # [B, T, 1, W]
+                self.state_embed(self._state_inputs(states))[:, :, None],  # [B, T, 1, W]
+                patches,
+            ],
+            dim=2,
+        )  # [B, T, N, W]
         x = x.reshape(B, T * self.tokens_per_frame, self.width)  # [B, T*N, W]
         cos, sin = self._rope(past, T, x.dtype)
         mask = self._mask(past, T, x.device)

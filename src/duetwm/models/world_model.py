@@ -44,8 +44,9 @@ def _check_latents(z: dict, views, num_patches: int, dim: int, frame_axis: bool,
     for v in views:
         shape = tuple(z[v].shape)
         if len(shape) != nd or shape[-2] != num_patches or shape[-1] != dim:
-            raise DataError(f"{where}: latents['{v}'] has shape {shape}, expected {want} with "
-                            f"P={num_patches}, D={dim}")
+            raise DataError(
+                f"{where}: latents['{v}'] has shape {shape}, expected {want} with " f"P={num_patches}, D={dim}"
+            )
 
 
 def layer_norm_features(z: torch.Tensor) -> torch.Tensor:
@@ -75,10 +76,14 @@ class WorldModel(nn.Module):
         self.num_patches = self.patch_grid[0] * self.patch_grid[1]
         self.tokens_per_frame = self.num_patches + 2
         self.cost_normalization = cfg.cost_normalization
-        self.crossview = (CrossView(self.views, enc_dim, cfg.xattn_depth, cfg.xattn_heads, cfg.xattn_mlp_ratio)
-                          if cfg.variant == "duet" else None)
-        self.predictors = nn.ModuleDict({v: ActionConditionedPredictor(cfg, enc_dim, self.patch_grid)
-                                         for v in self.views})
+        self.crossview = (
+            CrossView(self.views, enc_dim, cfg.xattn_depth, cfg.xattn_heads, cfg.xattn_mlp_ratio)
+            if cfg.variant == "duet"
+            else None
+        )
+        self.predictors = nn.ModuleDict(
+            {v: ActionConditionedPredictor(cfg, enc_dim, self.patch_grid) for v in self.views}
+        )
         self.__dict__["_encoder"] = None  # plain attribute: never a submodule, never in state_dict
 
     # ------------------------------------------------------------------------------ encoder side
@@ -93,8 +98,10 @@ class WorldModel(nn.Module):
         if encoder is not None:
             dim, grid = int(encoder.dim), tuple(int(g) for g in encoder.patch_grid)
             if dim != self.enc_dim or grid != self.patch_grid:
-                raise ConfigError(f"encoder {getattr(encoder, 'name', '?')!r} gives dim {dim}, grid {grid} but the "
-                                  f"model was built for dim {self.enc_dim}, grid {self.patch_grid}")
+                raise ConfigError(
+                    f"encoder {getattr(encoder, 'name', '?')!r} gives dim {dim}, grid {grid} but the "
+                    f"model was built for dim {self.enc_dim}, grid {self.patch_grid}"
+                )
         self.__dict__["_encoder"] = encoder
 
     def __getstate__(self):
@@ -115,9 +122,11 @@ class WorldModel(nn.Module):
         (``states`` are not used)."""
         enc = self.encoder
         if enc is None:
-            raise DuetError("this world model has no encoder attached: build it with "
-                            "build_world_model(..., encoder=build_encoder(cfg.encoder)) or load it with "
-                            "load_world_model(..., with_encoder=True)")
+            raise DuetError(
+                "this world model has no encoder attached: build it with "
+                "build_world_model(..., encoder=build_encoder(cfg.encoder)) or load it with "
+                "load_world_model(..., with_encoder=True)"
+            )
         missing = [v for v in self.views if v not in images]
         if missing:
             raise DataError(f"encode: images lack view(s) {missing} (have {sorted(images)})")
@@ -174,8 +183,9 @@ class WorldModel(nn.Module):
             zc = self.condition(zt)  # predicted latents of both views pass through cross-view again
             nxt = {}
             for v in self.views:
-                pred, cache[v] = self.predictors[v](zc[v][:, None], actions[:, h:h + 1], states[:, h:h + 1],
-                                                    cache=cache[v], use_cache=True)  # [B, 1, P, D]
+                pred, cache[v] = self.predictors[v](
+                    zc[v][:, None], actions[:, h : h + 1], states[:, h : h + 1], cache=cache[v], use_cache=True
+                )  # [B, 1, P, D]
                 nxt[v] = pred[:, 0]
                 out[v].append(pred[:, 0])
             zt = nxt
@@ -184,8 +194,12 @@ class WorldModel(nn.Module):
     def _rollout_inputs(self, z0, s0, actions, where):
         _check_latents(z0, self.views, self.num_patches, self.enc_dim, False, where)
         B = z0[self.views[0]].shape[0]
-        check(self.cfg.state_dim == 7 and self.cfg.action_dim == 7, "model.state_dim", self.cfg.state_dim,
-              "rollouts propagate 7-D end-effector states (geometry.apply_action)")
+        check(
+            self.cfg.state_dim == 7 and self.cfg.action_dim == 7,
+            "model.state_dim",
+            self.cfg.state_dim,
+            "rollouts propagate 7-D end-effector states (geometry.apply_action)",
+        )
         if actions.dim() != 3 or actions.shape[0] != B or actions.shape[2] != 7:
             raise DataError(f"{where}: actions has shape {tuple(actions.shape)}, expected [B={B}, H, 7]")
         _check_vec(s0, "s0", (B, 7), where)
@@ -217,7 +231,7 @@ class WorldModel(nn.Module):
             seq = {v: torch.stack(frames[v], dim=1) for v in self.views}  # [B, h+1, P, D]
             zc = self.condition(seq)
             for v in self.views:
-                pred = self.predictors[v](zc[v], actions[:, :h + 1], states[:, :h + 1])  # [B, h+1, P, D]
+                pred = self.predictors[v](zc[v], actions[:, : h + 1], states[:, : h + 1])  # [B, h+1, P, D]
                 frames[v].append(pred[:, -1])
         return {v: torch.stack(frames[v][1:], dim=1) for v in self.views}
 
@@ -232,8 +246,10 @@ class WorldModel(nn.Module):
         params = [p for p in self.parameters() if p.requires_grad]
         decay = [p for p in params if p.dim() >= 2]
         no_decay = [p for p in params if p.dim() < 2]
-        groups = [{"params": decay, "weight_decay": weight_decay, "name": "decay"},
-                  {"params": no_decay, "weight_decay": 0.0, "name": "no_decay"}]
+        groups = [
+            {"params": decay, "weight_decay": weight_decay, "name": "decay"},
+            {"params": no_decay, "weight_decay": 0.0, "name": "no_decay"},
+        ]
         extra = {}
         if params and params[0].device.type == "cuda" and "fused" in inspect.signature(torch.optim.AdamW).parameters:
             extra["fused"] = True
@@ -291,11 +307,19 @@ def build_world_model(cfg: ModelConfig, enc_dim: int, patch_grid: tuple[int, int
     if not isinstance(cfg, ModelConfig):
         raise ConfigError(f"build_world_model needs a ModelConfig, got {type(cfg).__name__}")
     check(isinstance(enc_dim, int) and enc_dim >= 1, "encoder.dim", enc_dim, "must be a positive integer")
-    check(len(patch_grid) == 2 and all(int(g) >= 1 for g in patch_grid), "encoder.patch_grid", patch_grid,
-          "must be (rows, cols) >= 1")
+    check(
+        len(patch_grid) == 2 and all(int(g) >= 1 for g in patch_grid),
+        "encoder.patch_grid",
+        patch_grid,
+        "must be (rows, cols) >= 1",
+    )
     if cfg.variant == "duet":
-        check(enc_dim % cfg.xattn_heads == 0, "model.xattn_heads", cfg.xattn_heads,
-              f"the cross-view width is the encoder width {enc_dim}, which must be divisible by it")
+        check(
+            enc_dim % cfg.xattn_heads == 0,
+            "model.xattn_heads",
+            cfg.xattn_heads,
+            f"the cross-view width is the encoder width {enc_dim}, which must be divisible by it",
+        )
     model = WorldModel(cfg, enc_dim, patch_grid)
     if encoder is not None:
         model.attach_encoder(encoder)
@@ -311,19 +335,26 @@ def join_single_view(models: dict[str, WorldModel], cost_normalization: str = "j
     own. The heads must have the same sizes and the same encoder.
     """
     if not isinstance(models, dict) or sorted(models) != sorted(VIEWS):
-        raise ConfigError(f"join_single_view needs a dict {{view: model}} with the views {VIEWS}, "
-                          f"got {list(models) if isinstance(models, dict) else type(models).__name__}")
+        raise ConfigError(
+            f"join_single_view needs a dict {{view: model}} with the views {VIEWS}, "
+            f"got {list(models) if isinstance(models, dict) else type(models).__name__}"
+        )
     for v, m in models.items():
         if tuple(m.views) != (v,):
             raise ConfigError(f"join_single_view: the model given for view {v!r} predicts {m.views}")
     side, wrist = models["side"], models["wrist"]
     cfg = dataclasses.replace(side.cfg, variant="independent", views=VIEWS, cost_normalization=cost_normalization)
     other = dataclasses.replace(wrist.cfg, variant="independent", views=VIEWS, cost_normalization=cost_normalization)
-    diff = [f"model.{k} (side {getattr(cfg, k)!r}, wrist {getattr(other, k)!r})"
-            for k in cfg.__dict__ if getattr(cfg, k) != getattr(other, k)]
+    diff = [
+        f"model.{k} (side {getattr(cfg, k)!r}, wrist {getattr(other, k)!r})"
+        for k in cfg.__dict__
+        if getattr(cfg, k) != getattr(other, k)
+    ]
     if diff or (side.enc_dim, side.patch_grid) != (wrist.enc_dim, wrist.patch_grid):
-        raise ConfigError(f"join_single_view: the single-view models differ: "
-                          f"{', '.join(diff) or f'encoder dim/grid {side.enc_dim}/{side.patch_grid} vs {wrist.enc_dim}/{wrist.patch_grid}'}")
+        raise ConfigError(
+            f"join_single_view: the single-view models differ: "
+            f"{', '.join(diff) or f'encoder dim/grid {side.enc_dim}/{side.patch_grid} vs {wrist.enc_dim}/{wrist.patch_grid}'}"
+        )
     encoders = [m.encoder for m in (side, wrist) if m.encoder is not None]
     if len({e.fingerprint() for e in encoders}) > 1:
         raise ConfigError("join_single_view: the single-view models were trained on different encoders")

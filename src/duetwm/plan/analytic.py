@@ -43,9 +43,18 @@ class AnalyticWorldModel:
         cost_normalization: ``joint`` or ``per_view`` (to exercise both planner cost rules).
     """
 
-    def __init__(self, views=("side", "wrist"), num_patches: int = 16, dim: int = 8, seed: int = 0,
-                 pos_scale: float = 0.1, rot_weight: float = 0.5, side_rot_weight: float = 0.1,
-                 grip_weight: float = 0.0, cost_normalization: str = "joint"):
+    def __init__(
+        self,
+        views=("side", "wrist"),
+        num_patches: int = 16,
+        dim: int = 8,
+        seed: int = 0,
+        pos_scale: float = 0.1,
+        rot_weight: float = 0.5,
+        side_rot_weight: float = 0.1,
+        grip_weight: float = 0.0,
+        cost_normalization: str = "joint",
+    ):
         self.views = tuple(views)
         self.num_patches, self.dim = num_patches, dim
         self.cost_normalization = cost_normalization
@@ -53,7 +62,7 @@ class AnalyticWorldModel:
         g = torch.Generator().manual_seed(seed)
         self.proj, self.weights = {}, {}
         for v in self.views:
-            self.proj[v] = torch.randn(FEATURES, num_patches * dim, generator=g) / FEATURES ** 0.5  # [F, P*D]
+            self.proj[v] = torch.randn(FEATURES, num_patches * dim, generator=g) / FEATURES**0.5  # [F, P*D]
             rw = side_rot_weight if v == "side" else rot_weight
             self.weights[v] = torch.tensor([1.0] * 3 + [rw] * 9 + [grip_weight])
 
@@ -82,8 +91,9 @@ class AnalyticWorldModel:
 
     def rollout(self, z0: dict, s0: torch.Tensor, actions: torch.Tensor) -> dict[str, torch.Tensor]:
         """``s0 [B, 7]``, ``actions [B, H, 7]`` -> ``{view: [B, H, P, D]}`` (``z0`` is implied by ``s0``)."""
-        states = geometry.rollout_states(torch.as_tensor(s0, dtype=torch.float32),
-                                         torch.as_tensor(actions, dtype=torch.float32))  # [B, H, 7]
+        states = geometry.rollout_states(
+            torch.as_tensor(s0, dtype=torch.float32), torch.as_tensor(actions, dtype=torch.float32)
+        )  # [B, H, 7]
         return self.latents_from_states(states)
 
     rollout_naive = rollout

@@ -81,8 +81,15 @@ class CEMPlanner:
         return self.clip(mean + std * noise)
 
     @torch.no_grad()
-    def plan(self, model: WorldModel, z: dict, state, goal: dict, generator: torch.Generator | None = None,
-             init_mean: torch.Tensor | None = None) -> PlanResult:
+    def plan(
+        self,
+        model: WorldModel,
+        z: dict,
+        state,
+        goal: dict,
+        generator: torch.Generator | None = None,
+        init_mean: torch.Tensor | None = None,
+    ) -> PlanResult:
         """Plan one step.
 
         Args:
@@ -98,8 +105,9 @@ class CEMPlanner:
         if generator is None:
             generator = torch.Generator().manual_seed(cfg.seed)
         H = cfg.horizon
-        cost = PlanningCost(model, z, torch.as_tensor(state, dtype=torch.float32), goal, H,
-                            chunk_size=cfg.chunk_size, dtype=cfg.dtype)
+        cost = PlanningCost(
+            model, z, torch.as_tensor(state, dtype=torch.float32), goal, H, chunk_size=cfg.chunk_size, dtype=cfg.dtype
+        )
         if init_mean is None:
             mean = torch.zeros(H, 7)
         else:

@@ -71,7 +71,12 @@ class PlanConfig:
         check(all(v > 0 for v in self.max_action), "plan.max_action", self.max_action, "must be > 0")
         check(self.min_std >= 0, "plan.min_std", self.min_std, "must be >= 0")
         check(0 <= self.momentum < 1, "plan.momentum", self.momentum, "must be in [0, 1)")
-        check(1 <= self.execute <= self.horizon, "plan.execute", self.execute, f"must be in [1, plan.horizon={self.horizon}]")
+        check(
+            1 <= self.execute <= self.horizon,
+            "plan.execute",
+            self.execute,
+            f"must be in [1, plan.horizon={self.horizon}]",
+        )
         check(self.chunk_size >= 1, "plan.chunk_size", self.chunk_size, "must be >= 1")
         check(self.dtype in ("float32", "bfloat16"), "plan.dtype", self.dtype, "must be 'float32' or 'bfloat16'")
 

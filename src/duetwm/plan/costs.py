@@ -65,13 +65,23 @@ class PlanningCost:
         dtype: ``float32`` or ``bfloat16`` autocast of the rollouts.
     """
 
-    def __init__(self, model: WorldModel, z: dict, state: torch.Tensor, goal: dict, horizon: int,
-                 chunk_size: int = 1024, dtype: str = "float32"):
+    def __init__(
+        self,
+        model: WorldModel,
+        z: dict,
+        state: torch.Tensor,
+        goal: dict,
+        horizon: int,
+        chunk_size: int = 1024,
+        dtype: str = "float32",
+    ):
         self.model = model
         self.views = tuple(model.views)
         missing = [v for v in self.views if v not in z or v not in goal]
         if missing:
-            raise ConfigError(f"planning needs latents and goal latents for view(s) {missing} (model views {self.views})")
+            raise ConfigError(
+                f"planning needs latents and goal latents for view(s) {missing} (model views {self.views})"
+            )
         # Rollouts run where the latents live (the model's device); sampling and the CEM update stay on
         # the CPU so that a seed gives the same candidates on every device.
         self.device = z[self.views[0]].device
@@ -79,12 +89,16 @@ class PlanningCost:
         self.goal = {v: goal[v].to(self.device) for v in self.views}
         self.state = torch.as_tensor(state, dtype=torch.float32).to(self.device)
         if tuple(self.state.shape) != (7,):
-            raise DataError(f"planning state has shape {tuple(self.state.shape)}, expected (7,) "
-                            "[x, y, z, roll, pitch, yaw, gripper]")
+            raise DataError(
+                f"planning state has shape {tuple(self.state.shape)}, expected (7,) "
+                "[x, y, z, roll, pitch, yaw, gripper]"
+            )
         for v in self.views:
             if self.z[v].dim() != 2 or self.z[v].shape != self.goal[v].shape:
-                raise DataError(f"view {v!r}: current latents {tuple(self.z[v].shape)} and goal latents "
-                                f"{tuple(self.goal[v].shape)} must both be [P, D]")
+                raise DataError(
+                    f"view {v!r}: current latents {tuple(self.z[v].shape)} and goal latents "
+                    f"{tuple(self.goal[v].shape)} must both be [P, D]"
+                )
         self.horizon = horizon
         self.chunk_size = chunk_size
         self.dtype = dtype
@@ -98,7 +112,7 @@ class PlanningCost:
         """Un-normalised per-view costs ``{v: [B]}`` of ``actions [B, H, 7]``, rolled out in chunks."""
         out: dict[str, list[torch.Tensor]] = {v: [] for v in self.views}
         for start in range(0, actions.shape[0], self.chunk_size):
-            a = actions[start:start + self.chunk_size].to(self.device)
+            a = actions[start : start + self.chunk_size].to(self.device)
             b = a.shape[0]
             z0 = {v: self.z[v].unsqueeze(0).expand(b, *self.z[v].shape) for v in self.views}  # [b, P, D]
             s0 = self.state.unsqueeze(0).expand(b, 7)

@@ -88,12 +88,27 @@ class PlannerPolicy(MPCPolicy):
         t0 = time.perf_counter()
         z = encode_observation(self.model, obs)  # once per step
         t_enc = time.perf_counter() - t0
-        init = shift_plan(self.prev_plan, self.cfg.execute) if (self.cfg.warm_start and self.prev_plan is not None) else None
-        res = self.planner.plan(self.model, z, torch.as_tensor(obs["state"], dtype=torch.float32), self.goal_z,
-                                self.generator, init_mean=init)
+        init = (
+            shift_plan(self.prev_plan, self.cfg.execute)
+            if (self.cfg.warm_start and self.prev_plan is not None)
+            else None
+        )
+        res = self.planner.plan(
+            self.model,
+            z,
+            torch.as_tensor(obs["state"], dtype=torch.float32),
+            self.goal_z,
+            self.generator,
+            init_mean=init,
+        )
         self.prev_plan = res.actions
-        info = {"cost": res.cost, "view_costs": res.info["view_costs"], "best_sample_cost": res.info["best_sample_cost"],
-                "plan_seconds": res.info["seconds"], "encode_seconds": t_enc}
+        info = {
+            "cost": res.cost,
+            "view_costs": res.info["view_costs"],
+            "best_sample_cost": res.info["best_sample_cost"],
+            "plan_seconds": res.info["seconds"],
+            "encode_seconds": t_enc,
+        }
         return res.actions[: self.cfg.execute].numpy().astype(np.float64), info
 
 
@@ -161,9 +176,17 @@ def control_loop(env: Environment, policy: MPCPolicy, seed: int, budget: int, st
             steps += 1
             success = bool(info.get("episode_success", success or info.get("success", False)))
             pos, ang = pose_errors(obs["state"], goal["state"], angle_unit="deg")
-            log.append({"step": steps, "action": [float(a) for a in action], "position_error": pos,  # log
-                        "orientation_error": ang, "success": success, **plan_info,
-                        **({"stage": info["stage"]} if "stage" in info else {})})
+            log.append(
+                {
+                    "step": steps,
+                    "action": [float(a) for a in action],
+                    "position_error": pos,  # log
+                    "orientation_error": ang,
+                    "success": success,
+                    **plan_info,
+                    **({"stage": info["stage"]} if "stage" in info else {}),
+                }
+            )
             if stop_on_success and success:
                 break
             if env.stage.name != goal_stage:  # a multi-stage task moved on: plan towards its next goal
@@ -186,9 +209,16 @@ def control_loop(env: Environment, policy: MPCPolicy, seed: int, budget: int, st
     }
 
 
-def run_episode(env: Environment, policy: MPCPolicy, seed: int, max_steps: int | None = None,
-                video: str | Path | None = None, log_path: str | Path | None = None, stop_on_success: bool = False,
-                progress: bool = False) -> dict:
+def run_episode(
+    env: Environment,
+    policy: MPCPolicy,
+    seed: int,
+    max_steps: int | None = None,
+    video: str | Path | None = None,
+    log_path: str | Path | None = None,
+    stop_on_success: bool = False,
+    progress: bool = False,
+) -> dict:
     """:func:`control_loop` with the task's budget and the wrappers evaluation asks for; returns the record.
 
     Args:

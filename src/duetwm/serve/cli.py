@@ -50,23 +50,36 @@ def run(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     if args.demo:
-        print("duet serve: DEMO MODE - analytic world model from the robot state, not a trained model; "
-              "never drive a real robot with it", file=sys.stderr)
+        print(
+            "duet serve: DEMO MODE - analytic world model from the robot state, not a trained model; "
+            "never drive a real robot with it",
+            file=sys.stderr,
+        )
     serve_cfg = _serve_config(args.config, args.action_space, args.no_safety)
     api_key = args.api_key or os.environ.get("DUET_API_KEY") or None
     if args.host not in ("127.0.0.1", "localhost", "::1") and api_key is None and args.protocol == "openpi":
         print(f"duet serve: warning: listening on {args.host} without an API key", file=sys.stderr)
     overrides = {"samples": args.samples, "iterations": args.iterations, "horizon": args.horizon}
-    policy = build_policy(args.checkpoint, args.goal, demo=args.demo, serve_cfg=serve_cfg,
-                          plan_overrides=_fit_topk(overrides), device=args.device, log_path=args.log)
+    policy = build_policy(
+        args.checkpoint,
+        args.goal,
+        demo=args.demo,
+        serve_cfg=serve_cfg,
+        plan_overrides=_fit_topk(overrides),
+        device=args.device,
+        log_path=args.log,
+    )
     if args.protocol == "openpi":
         from duetwm.serve.openpi_server import OpenPIServer
 
         server = OpenPIServer(policy, host=args.host, port=args.port, api_key=api_key)
         server.start(timeout=120)
-        print(f"duet serve: openpi protocol on ws://{args.host}:{server.port} "
-              f"(action space {serve_cfg.action_space}, safety {'on' if serve_cfg.safety.enabled else 'OFF'}, "
-              f"decisions -> {args.log})", flush=True)
+        print(
+            f"duet serve: openpi protocol on ws://{args.host}:{server.port} "
+            f"(action space {serve_cfg.action_space}, safety {'on' if serve_cfg.safety.enabled else 'OFF'}, "
+            f"decisions -> {args.log})",
+            flush=True,
+        )
         try:
             server.wait()
         finally:
@@ -80,8 +93,10 @@ def run(args: argparse.Namespace) -> int:
     action_mode = "joints" if args.action_space == "joint" else "xyzrpy"
     agent = DuetAgent(policy=policy, action_mode=action_mode)
     server = serve_vlagents(agent, host=args.host, port=args.port)
-    print(f"duet serve: VLAgents agent '{AGENT_NAME}' on {args.host}:{server.port} (rpyc; trusted networks only)",
-          flush=True)
+    print(
+        f"duet serve: VLAgents agent '{AGENT_NAME}' on {args.host}:{server.port} (rpyc; trusted networks only)",
+        flush=True,
+    )
     try:
         server.start()
     finally:
@@ -101,26 +116,44 @@ def _fit_topk(overrides: dict) -> dict:
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
-        "serve", help="serve the planner to a robot (openpi websocket protocol or VLAgents)",
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+        "serve",
+        help="serve the planner to a robot (openpi websocket protocol or VLAgents)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--checkpoint", metavar="RUN", help="training run directory or checkpoint directory")
-    p.add_argument("--goal", nargs="+", metavar="GOAL",
-                   help="goal folder (side.png + wrist.png) or two image files SIDE WRIST")
+    p.add_argument(
+        "--goal", nargs="+", metavar="GOAL", help="goal folder (side.png + wrist.png) or two image files SIDE WRIST"
+    )
     p.add_argument("--protocol", choices=("openpi", "vlagents"), default="openpi")
     p.add_argument("--host", default="127.0.0.1", help="interface to bind (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=8000, help="TCP port (0 = pick a free one)")
     p.add_argument("--api-key", default=None, help="require 'Authorization: Api-Key KEY' (default: $DUET_API_KEY)")
-    p.add_argument("--action-space", choices=("joint", "eef"), default=None,
-                   help="joint = 7 joint positions + gripper (DROID/RoboArena); eef = end-effector deltas + gripper")
+    p.add_argument(
+        "--action-space",
+        choices=("joint", "eef"),
+        default=None,
+        help="joint = 7 joint positions + gripper (DROID/RoboArena); eef = end-effector deltas + gripper",
+    )
     p.add_argument("--config", metavar="YAML", help="serve settings (ServeConfig fields, safety: section)")
     p.add_argument("--samples", type=int, default=None, help="CEM samples per iteration (paper hardware: 500)")
     p.add_argument("--iterations", type=int, default=None, help="CEM iterations (paper hardware: 1)")
     p.add_argument("--horizon", type=int, default=None, help="planning horizon H")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1)")
-    p.add_argument("--log", default="duet-serve-decisions.jsonl", metavar="JSONL",
-                   help="where every planning / safety decision is appended (JSON lines)")
-    p.add_argument("--no-safety", action="store_true",
-                   help="disable the safety filter (simulation only; IK is still checked for joint output)")
-    p.add_argument("--demo", action="store_true",
-                   help="DEMO ONLY: analytic world model from the robot state, no checkpoint; for testing clients")
+    p.add_argument(
+        "--log",
+        default="duet-serve-decisions.jsonl",
+        metavar="JSONL",
+        help="where every planning / safety decision is appended (JSON lines)",
+    )
+    p.add_argument(
+        "--no-safety",
+        action="store_true",
+        help="disable the safety filter (simulation only; IK is still checked for joint output)",
+    )
+    p.add_argument(
+        "--demo",
+        action="store_true",
+        help="DEMO ONLY: analytic world model from the robot state, no checkpoint; for testing clients",
+    )
     p.set_defaults(func=run)

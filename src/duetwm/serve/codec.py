@@ -46,8 +46,12 @@ def _encode(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
         if obj.dtype.kind not in _ALLOWED_KINDS or obj.dtype.fields is not None:
             raise CodecError(f"cannot send an array of dtype {obj.dtype} (only bool, int, uint, float)")
-        return {b"__ndarray__": True, b"data": np.ascontiguousarray(obj).tobytes(), b"dtype": obj.dtype.str,
-                b"shape": list(obj.shape)}
+        return {
+            b"__ndarray__": True,
+            b"data": np.ascontiguousarray(obj).tobytes(),
+            b"dtype": obj.dtype.str,
+            b"shape": list(obj.shape),
+        }
     if isinstance(obj, np.generic):
         if obj.dtype.kind not in _ALLOWED_KINDS:
             raise CodecError(f"cannot send a scalar of dtype {obj.dtype}")
@@ -66,8 +70,10 @@ def _decode_array(obj: dict) -> np.ndarray:
     dtype = _check_dtype(_get(obj, "dtype"))
     shape = _get(obj, "shape")
     data = _get(obj, "data")
-    if not isinstance(shape, (list, tuple)) or len(shape) > MAX_NDIM or not all(
-        isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape
+    if (
+        not isinstance(shape, (list, tuple))
+        or len(shape) > MAX_NDIM
+        or not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape)
     ):
         raise CodecError(f"array shape {shape!r} is not a list of at most {MAX_NDIM} non-negative integers")
     if not isinstance(data, (bytes, bytearray, memoryview)):
@@ -133,8 +139,7 @@ def unpackb(data: bytes | bytearray | memoryview, max_bytes: int = DEFAULT_MAX_B
     if len(data) == 0:
         raise CodecError("empty message")
     try:
-        obj = msgpack.unpackb(
-            data, object_hook=_object_hook, raw=False, strict_map_key=True, use_list=True)
+        obj = msgpack.unpackb(data, object_hook=_object_hook, raw=False, strict_map_key=True, use_list=True)
     except CodecError:
         raise
     except msgpack.ExtraData:

@@ -64,13 +64,25 @@ class SafetyConfig:
             self.workspace_max,
             f"must be above safety.workspace_min={self.workspace_min} on every axis",
         )
-        for name in ("table_height", "table_margin", "max_translation_per_step", "max_rotation_per_step",
-                     "max_joint_step", "joint_limit_margin", "min_manipulability", "ik_tolerance_pos",
-                     "ik_tolerance_rot"):
+        for name in (
+            "table_height",
+            "table_margin",
+            "max_translation_per_step",
+            "max_rotation_per_step",
+            "max_joint_step",
+            "joint_limit_margin",
+            "min_manipulability",
+            "ik_tolerance_pos",
+            "ik_tolerance_rot",
+        ):
             check(math.isfinite(getattr(self, name)), f"safety.{name}", getattr(self, name), "must be finite")
         check(self.table_margin >= 0, "safety.table_margin", self.table_margin, "must be >= 0")
-        check(self.max_translation_per_step > 0, "safety.max_translation_per_step", self.max_translation_per_step,
-              "must be > 0")
+        check(
+            self.max_translation_per_step > 0,
+            "safety.max_translation_per_step",
+            self.max_translation_per_step,
+            "must be > 0",
+        )
         check(self.max_rotation_per_step > 0, "safety.max_rotation_per_step", self.max_rotation_per_step, "must be > 0")
         check(self.max_joint_step > 0, "safety.max_joint_step", self.max_joint_step, "must be > 0")
         check(self.joint_limit_margin >= 0, "safety.joint_limit_margin", self.joint_limit_margin, "must be >= 0")
@@ -78,8 +90,12 @@ class SafetyConfig:
         check(self.ik_tolerance_pos > 0, "safety.ik_tolerance_pos", self.ik_tolerance_pos, "must be > 0")
         check(self.ik_tolerance_rot > 0, "safety.ik_tolerance_rot", self.ik_tolerance_rot, "must be > 0")
         check(self.replan_attempts >= 0, "safety.replan_attempts", self.replan_attempts, "must be >= 0")
-        check(self.max_consecutive_unsafe >= 1, "safety.max_consecutive_unsafe", self.max_consecutive_unsafe,
-              "must be >= 1")
+        check(
+            self.max_consecutive_unsafe >= 1,
+            "safety.max_consecutive_unsafe",
+            self.max_consecutive_unsafe,
+            "must be >= 1",
+        )
 
 
 @dataclass
@@ -123,18 +139,31 @@ class ServeConfig:
     safety: SafetyConfig = field(default_factory=SafetyConfig)
 
     def __post_init__(self):
-        check(self.control_hz > 0 and math.isfinite(self.control_hz), "serve.control_hz", self.control_hz,
-              "must be > 0")
+        check(
+            self.control_hz > 0 and math.isfinite(self.control_hz), "serve.control_hz", self.control_hz, "must be > 0"
+        )
         check(self.plan_dt > 0 and math.isfinite(self.plan_dt), "serve.plan_dt", self.plan_dt, "must be > 0")
         check(self.execute is None or self.execute >= 1, "serve.execute", self.execute, "must be >= 1 or null")
         check(bool(self.side_key), "serve.side_key", self.side_key, "must be a non-empty string")
-        check(bool(self.wrist_key) and self.wrist_key != self.side_key, "serve.wrist_key", self.wrist_key,
-              "must be non-empty and differ from serve.side_key")
-        check(len(self.image_resolution) == 2 and all(v >= 1 for v in self.image_resolution),
-              "serve.image_resolution", self.image_resolution, "needs two positive values (height, width)")
+        check(
+            bool(self.wrist_key) and self.wrist_key != self.side_key,
+            "serve.wrist_key",
+            self.wrist_key,
+            "must be non-empty and differ from serve.side_key",
+        )
+        check(
+            len(self.image_resolution) == 2 and all(v >= 1 for v in self.image_resolution),
+            "serve.image_resolution",
+            self.image_resolution,
+            "needs two positive values (height, width)",
+        )
         check(self.min_image_side >= 1, "serve.min_image_side", self.min_image_side, "must be >= 1")
-        check(self.max_image_side >= self.min_image_side, "serve.max_image_side", self.max_image_side,
-              f"must be >= serve.min_image_side={self.min_image_side}")
+        check(
+            self.max_image_side >= self.min_image_side,
+            "serve.max_image_side",
+            self.max_image_side,
+            f"must be >= serve.min_image_side={self.min_image_side}",
+        )
         check(self.max_message_bytes >= 1024, "serve.max_message_bytes", self.max_message_bytes, "must be >= 1024")
         check(self.max_connections >= 1, "serve.max_connections", self.max_connections, "must be >= 1")
         check(self.planning_threads >= 1, "serve.planning_threads", self.planning_threads, "must be >= 1")

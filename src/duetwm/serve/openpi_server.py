@@ -68,8 +68,10 @@ def parse_request(req: Any, policy: Policy) -> tuple[str, Observation | Goal | N
             return "reset", None
         for k in req:
             if k.startswith("goal/") and k not in (*GOAL_KEYS.values(), GOAL_STATE_KEY):
-                raise RequestError(f"unknown goal key '{k}' (known: {[*GOAL_KEYS.values(), GOAL_STATE_KEY]}); "
-                                   "goals are sent as images, never as paths")
+                raise RequestError(
+                    f"unknown goal key '{k}' (known: {[*GOAL_KEYS.values(), GOAL_STATE_KEY]}); "
+                    "goals are sent as images, never as paths"
+                )
         missing = [GOAL_KEYS[v] for v in policy.views if v not in present and not policy.privileged]
         if missing:
             raise RequestError(f"reset with a goal needs {missing}")
@@ -111,8 +113,15 @@ class OpenPIServer:
         self.port = port
         self.api_key = api_key
         self.pool = ThreadPoolExecutor(max_workers=self.cfg.planning_threads, thread_name_prefix="duet-plan")
-        self.stats = {"connections": 0, "active": 0, "requests": 0, "errors": 0, "rejected_auth": 0,
-                      "disconnects": 0, "busy": 0}
+        self.stats = {
+            "connections": 0,
+            "active": 0,
+            "requests": 0,
+            "errors": 0,
+            "rejected_auth": 0,
+            "disconnects": 0,
+            "busy": 0,
+        }
         self._stats_lock = threading.Lock()
         self._server = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -155,8 +164,9 @@ class OpenPIServer:
                 self.stats["connections"] += 1
         if busy:
             self._count("busy")
-            await self._fail(ws, f"server busy: {self.cfg.max_connections} clients connected",
-                             CloseCode.TRY_AGAIN_LATER)
+            await self._fail(
+                ws, f"server busy: {self.cfg.max_connections} clients connected", CloseCode.TRY_AGAIN_LATER
+            )
             return
         loop = asyncio.get_running_loop()
         client = f"{ws.remote_address[0]}:{ws.remote_address[1]}" if ws.remote_address else "client"
@@ -206,12 +216,24 @@ class OpenPIServer:
         """Serve until :meth:`stop` is called."""
         self._loop = asyncio.get_running_loop()
         self._stop = asyncio.Event()
-        async with serve(self._handler, self.host, self.port, max_size=self.cfg.max_message_bytes,
-                         compression=None, ping_interval=60, ping_timeout=600, close_timeout=5) as server:
+        async with serve(
+            self._handler,
+            self.host,
+            self.port,
+            max_size=self.cfg.max_message_bytes,
+            compression=None,
+            ping_interval=60,
+            ping_timeout=600,
+            close_timeout=5,
+        ) as server:
             self._server = server
             self.port = server.sockets[0].getsockname()[1]
-            log.info("duet openpi server on ws://%s:%d (api key %s)", self.host, self.port,
-                     "required" if self.api_key else "off")
+            log.info(
+                "duet openpi server on ws://%s:%d (api key %s)",
+                self.host,
+                self.port,
+                "required" if self.api_key else "off",
+            )
             if ready is not None:
                 ready.set()
             await self._stop.wait()

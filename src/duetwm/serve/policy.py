@@ -61,8 +61,10 @@ def image_from(key: str, value: Any, cfg: ServeConfig) -> np.ndarray:
         raise RequestError(f"'{key}' has shape {list(value.shape)}, expected [H, W, 3] (channel-last RGB)")
     h, w = value.shape[:2]
     if not (cfg.min_image_side <= h <= cfg.max_image_side and cfg.min_image_side <= w <= cfg.max_image_side):
-        raise RequestError(f"'{key}' is {h}x{w}; height and width must be in "
-                           f"[{cfg.min_image_side}, {cfg.max_image_side}] (requested: {list(cfg.image_resolution)})")
+        raise RequestError(
+            f"'{key}' is {h}x{w}; height and width must be in "
+            f"[{cfg.min_image_side}, {cfg.max_image_side}] (requested: {list(cfg.image_resolution)})"
+        )
     return value
 
 
@@ -185,8 +187,10 @@ def load_goal(paths: list[str] | tuple[str, ...], views: tuple[str, ...] = VIEWS
         files = {v: _find_view_file(folder, v) for v in VIEWS}
         missing = [v for v in views if files[v] is None]
         if missing:
-            raise DuetError(f"goal folder {folder} lacks {', '.join(f'{v}.png' for v in missing)} "
-                            f"(expected side.png and wrist.png; .jpg / .npy also work)")
+            raise DuetError(
+                f"goal folder {folder} lacks {', '.join(f'{v}.png' for v in missing)} "
+                f"(expected side.png and wrist.png; .jpg / .npy also work)"
+            )
         images = {v: read_image(files[v]) for v in VIEWS if files[v] is not None}
         state = None
         if (folder / "state.json").is_file():
@@ -245,10 +249,18 @@ class Policy:
         name: model description for the metadata.
     """
 
-    def __init__(self, model: WorldModel, plan_cfg, cfg: ServeConfig | None = None, goal: Goal | None = None,
-                 make_planner: Callable[[], Any] | None = None,
-                 make_kinematics: Callable[[], Any] | None = None,
-                 decision_log: DecisionLog | None = None, device: str = "cpu", name: str = "duetwm"):
+    def __init__(
+        self,
+        model: WorldModel,
+        plan_cfg,
+        cfg: ServeConfig | None = None,
+        goal: Goal | None = None,
+        make_planner: Callable[[], Any] | None = None,
+        make_kinematics: Callable[[], Any] | None = None,
+        decision_log: DecisionLog | None = None,
+        device: str = "cpu",
+        name: str = "duetwm",
+    ):
         self.model = model
         self.plan_cfg = plan_cfg
         self.cfg = cfg or ServeConfig()
@@ -260,6 +272,7 @@ class Policy:
 
             def make_planner():
                 return CEMPlanner(plan_cfg)
+
         if make_kinematics is None:
             from duetwm.sim.kinematics import PandaKinematics
 
@@ -276,10 +289,16 @@ class Policy:
         else:
             move, turn = max_step_of(plan_cfg.max_action)
             if move > sc.max_translation_per_step or turn > sc.max_rotation_per_step:
-                log.warning("planner bounds plan.max_action=%s allow moves up to %.3f m / %.3f rad, beyond the "
-                            "safety per-step limits (%.3f m, %.3f rad): such plans will be rejected; lower "
-                            "plan.max_action or raise the limits", list(plan_cfg.max_action), move, turn,
-                            sc.max_translation_per_step, sc.max_rotation_per_step)
+                log.warning(
+                    "planner bounds plan.max_action=%s allow moves up to %.3f m / %.3f rad, beyond the "
+                    "safety per-step limits (%.3f m, %.3f rad): such plans will be rejected; lower "
+                    "plan.max_action or raise the limits",
+                    list(plan_cfg.max_action),
+                    move,
+                    turn,
+                    sc.max_translation_per_step,
+                    sc.max_rotation_per_step,
+                )
         self.default_goal = None if goal is None else self.encode_goal(goal)
 
     # -------------------------------------------------------------- encoding
@@ -365,8 +384,9 @@ class PolicySession:
         self.prev_plan: torch.Tensor | None = None
 
     def _log(self, decision: str, reason: str, **extra) -> None:
-        self.policy.log.write(client=self.client, episode=self.episode, step=self.step, decision=decision,
-                              reason=reason, **extra)
+        self.policy.log.write(
+            client=self.client, episode=self.episode, step=self.step, decision=decision, reason=reason, **extra
+        )
 
     def reset(self, goal: Goal | None = None) -> dict:
         """Start a new episode (optionally with a new goal); returns the reply message."""
@@ -432,19 +452,35 @@ class PolicySession:
                 from duetwm.plan.cem import shift_plan
 
                 init_mean = shift_plan(self.prev_plan, E)
-            result = self.planner.plan(self.policy.model, z, torch.as_tensor(state, dtype=torch.float32),
-                                       self.goal, generator=self.generator, init_mean=init_mean)
+            result = self.planner.plan(
+                self.policy.model,
+                z,
+                torch.as_tensor(state, dtype=torch.float32),
+                self.goal,
+                generator=self.generator,
+                init_mean=init_mean,
+            )
             plan = result.actions.detach().cpu().double().numpy()  # [H, 7]
             executed = plan[:E]
             targets = interpolate_plan(pose0, executed, S)  # [E*S, 7]
             verdict = self.filter.check(pose0, targets, q, S, need_joints=cfg.action_space == "joint")
-            self._log("accept" if verdict.safe else "reject", verdict.reason, detail=verdict.detail, attempt=attempt,
-                      cost=result.cost, plan=executed.round(5).tolist())
+            self._log(
+                "accept" if verdict.safe else "reject",
+                verdict.reason,
+                detail=verdict.detail,
+                attempt=attempt,
+                cost=result.cost,
+                plan=executed.round(5).tolist(),
+            )
             if verdict.safe:
                 self.prev_plan = result.actions.detach().cpu()
                 break
-        info.update(cost=result.cost, attempts=attempt + 1, encode_ms=1000 * (t_enc - t0),
-                    plan_ms=1000 * (time.perf_counter() - t_enc))
+        info.update(
+            cost=result.cost,
+            attempts=attempt + 1,
+            encode_ms=1000 * (t_enc - t0),
+            plan_ms=1000 * (time.perf_counter() - t_enc),
+        )
         try:
             if verdict.safe:
                 self.filter.record(True)
@@ -453,20 +489,28 @@ class PolicySession:
             hold = self._hold(q, pose0, gripper)
             hold_targets = np.tile(pose0, (len(hold), 1))
             if self.filter.record(False):
-                self.stopped = (f"{sc.max_consecutive_unsafe} consecutive unsafe planning steps; last: "
-                                f"{verdict.reason}: {verdict.detail}")
+                self.stopped = (
+                    f"{sc.max_consecutive_unsafe} consecutive unsafe planning steps; last: "
+                    f"{verdict.reason}: {verdict.detail}"
+                )
                 self._log("stop", verdict.reason, detail=self.stopped)
                 return PolicyStep(hold, "stopped", self.stopped, hold_targets, np.zeros((0, 7)), info)
-            self._log("hold", verdict.reason, detail=verdict.detail,
-                      consecutive_unsafe=self.filter.consecutive_unsafe)
+            self._log("hold", verdict.reason, detail=verdict.detail, consecutive_unsafe=self.filter.consecutive_unsafe)
             return PolicyStep(hold, "hold", f"{verdict.reason}: {verdict.detail}", hold_targets, np.zeros((0, 7)), info)
         finally:
             self.step += 1
 
 
-def build_policy(checkpoint: str | None = None, goal: list[str] | None = None, *, demo: bool = False,
-                 serve_cfg=None, plan_overrides: dict | None = None, device: str = "cpu",
-                 log_path: str | None = None):
+def build_policy(
+    checkpoint: str | None = None,
+    goal: list[str] | None = None,
+    *,
+    demo: bool = False,
+    serve_cfg=None,
+    plan_overrides: dict | None = None,
+    device: str = "cpu",
+    log_path: str | None = None,
+):
     """The :class:`Policy` ``duet serve`` runs (and the VLAgents adapter builds from a checkpoint).
 
     Args:
@@ -496,5 +540,6 @@ def build_policy(checkpoint: str | None = None, goal: list[str] | None = None, *
     if plan_overrides:
         plan_cfg = replace(plan_cfg, **{k: v for k, v in plan_overrides.items() if v is not None})
     goal_obj = load_goal(goal, tuple(model.views)) if goal else None
-    return Policy(model, plan_cfg, serve_cfg, goal=goal_obj, decision_log=DecisionLog(log_path),
-                  device=device, name=name)
+    return Policy(
+        model, plan_cfg, serve_cfg, goal=goal_obj, decision_log=DecisionLog(log_path), device=device, name=name
+    )

@@ -39,8 +39,17 @@ from duetwm.serve.config import SafetyConfig
 
 log = logging.getLogger("duetwm.serve")
 
-REASONS = ("non_finite", "below_table", "workspace", "step_limit", "no_ik", "joint_limits", "joint_step",
-           "self_collision", "singularity")
+REASONS = (
+    "non_finite",
+    "below_table",
+    "workspace",
+    "step_limit",
+    "no_ik",
+    "joint_limits",
+    "joint_step",
+    "self_collision",
+    "singularity",
+)
 
 
 class Kinematics(Protocol):
@@ -148,24 +157,32 @@ class SafetyFilter:
             return None
         z_min = c.table_height + c.table_margin
         if target[2] < z_min:
-            return "below_table", (f"control step {step}: target z={target[2]:.3f} m is below the table "
-                                   f"({c.table_height:.3f} m + margin {c.table_margin:.3f} m)")
+            return "below_table", (
+                f"control step {step}: target z={target[2]:.3f} m is below the table "
+                f"({c.table_height:.3f} m + margin {c.table_margin:.3f} m)"
+            )
         lo, hi = np.asarray(c.workspace_min), np.asarray(c.workspace_max)
         out = (target[:3] < lo) | (target[:3] > hi)
         if np.any(out):
             axis = "xyz"[int(np.argmax(out))]
-            return "workspace", (f"control step {step}: target position {np.round(target[:3], 3).tolist()} leaves "
-                                 f"the workspace box on {axis} (min {list(c.workspace_min)}, "
-                                 f"max {list(c.workspace_max)})")
+            return "workspace", (
+                f"control step {step}: target position {np.round(target[:3], 3).tolist()} leaves "
+                f"the workspace box on {axis} (min {list(c.workspace_min)}, "
+                f"max {list(c.workspace_max)})"
+            )
         if boundary:
             d = float(np.linalg.norm(target[:3] - prev[:3]))
             if d > c.max_translation_per_step:
-                return "step_limit", (f"control step {step}: moves {d:.3f} m in one planning step "
-                                      f"(limit {c.max_translation_per_step:.3f} m)")
+                return "step_limit", (
+                    f"control step {step}: moves {d:.3f} m in one planning step "
+                    f"(limit {c.max_translation_per_step:.3f} m)"
+                )
             ang = float(np.linalg.norm(G.matrix_to_axis_angle(_pose_matrix(target) @ _pose_matrix(prev).T)))
             if ang > c.max_rotation_per_step:
-                return "step_limit", (f"control step {step}: turns {ang:.3f} rad in one planning step "
-                                      f"(limit {c.max_rotation_per_step:.3f} rad)")
+                return "step_limit", (
+                    f"control step {step}: turns {ang:.3f} rad in one planning step "
+                    f"(limit {c.max_rotation_per_step:.3f} rad)"
+                )
         return None
 
     def _joint(self, q_prev: np.ndarray, target: np.ndarray, step: int) -> tuple[str, str, np.ndarray | None]:
@@ -182,8 +199,14 @@ class SafetyFilter:
             if pos_err > c.ik_tolerance_pos or rot_err > c.ik_tolerance_rot:
                 q = None
         if q is None:
-            return "no_ik", (f"control step {step}: no inverse-kinematics solution for target "
-                             f"{np.round(target[:6], 3).tolist()}"), None
+            return (
+                "no_ik",
+                (
+                    f"control step {step}: no inverse-kinematics solution for target "
+                    f"{np.round(target[:6], 3).tolist()}"
+                ),
+                None,
+            )
         if not c.enabled:
             return "", "", q
         lim = np.asarray(kin.joint_limits, dtype=np.float64)
@@ -191,28 +214,58 @@ class SafetyFilter:
         bad = (q < lo) | (q > hi)
         if np.any(bad):
             j = int(np.argmax(bad))
-            return "joint_limits", (f"control step {step}: joint {j + 1} = {q[j]:.3f} rad is within "
-                                    f"{c.joint_limit_margin:.3f} rad of its limits "
-                                    f"[{lim[j, 0]:.3f}, {lim[j, 1]:.3f}]"), q
+            return (
+                "joint_limits",
+                (
+                    f"control step {step}: joint {j + 1} = {q[j]:.3f} rad is within "
+                    f"{c.joint_limit_margin:.3f} rad of its limits "
+                    f"[{lim[j, 0]:.3f}, {lim[j, 1]:.3f}]"
+                ),
+                q,
+            )
         dq = np.abs(q - q_prev)
         if float(dq.max()) > c.max_joint_step:
             j = int(np.argmax(dq))
-            return "joint_step", (f"control step {step}: joint {j + 1} moves {dq[j]:.3f} rad in one control step "
-                                  f"(limit {c.max_joint_step:.3f} rad)"), q
+            return (
+                "joint_step",
+                (
+                    f"control step {step}: joint {j + 1} moves {dq[j]:.3f} rad in one control step "
+                    f"(limit {c.max_joint_step:.3f} rad)"
+                ),
+                q,
+            )
         if self.collision is not None:
             hits = self.collision.contacts(q)
             if hits:
                 a, b, depth = max(hits, key=lambda h: h[2])
-                return "self_collision", (f"control step {step}: {a} collides with {b} "
-                                          f"({1000 * depth:.1f} mm deep, {len(hits)} contact(s))"), q
+                return (
+                    "self_collision",
+                    (
+                        f"control step {step}: {a} collides with {b} "
+                        f"({1000 * depth:.1f} mm deep, {len(hits)} contact(s))"
+                    ),
+                    q,
+                )
         m = float(kin.manipulability(q))
         if m < c.min_manipulability:
-            return "singularity", (f"control step {step}: manipulability {m:.5f} is below "
-                                   f"{c.min_manipulability:.5f} (near a singularity)"), q
+            return (
+                "singularity",
+                (
+                    f"control step {step}: manipulability {m:.5f} is below "
+                    f"{c.min_manipulability:.5f} (near a singularity)"
+                ),
+                q,
+            )
         return "", "", q
 
-    def check(self, pose0: np.ndarray, targets: np.ndarray, q0: np.ndarray | None = None, substeps: int = 1,
-              need_joints: bool = False) -> Verdict:
+    def check(
+        self,
+        pose0: np.ndarray,
+        targets: np.ndarray,
+        q0: np.ndarray | None = None,
+        substeps: int = 1,
+        need_joints: bool = False,
+    ) -> Verdict:
         """Check a proposal.
 
         Args:

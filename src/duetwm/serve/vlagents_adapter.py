@@ -31,8 +31,9 @@ try:
     from vlagents import register_agent
     from vlagents.policies.interface import Act, Agent, Obs
 except ImportError as e:  # pragma: no cover - exercised only without the extra
-    raise DuetError("the VLAgents adapter needs the optional extra: pip install 'duetwm[vlagents]' "
-                    f"(vlagents==0.3.0): {e}") from None
+    raise DuetError(
+        "the VLAgents adapter needs the optional extra: pip install 'duetwm[vlagents]' " f"(vlagents==0.3.0): {e}"
+    ) from None
 
 from duetwm.serve.policy import Observation, Policy, RequestError, build_policy, image_from, vector_from
 
@@ -54,12 +55,22 @@ class DuetAgent(Agent):
         device: torch device when building from a checkpoint.
     """
 
-    def __init__(self, policy: Policy | None = None, checkpoint: str | None = None,
-                 goal: str | list[str] | None = None, action_mode: str = "xyzrpy",
-                 side_camera: str = "rgb_side", wrist_camera: str = "rgb_wrist", device: str = "cpu",
-                 **kwargs: Any) -> None:
-        super().__init__(default_checkpoint_path=checkpoint or "", checkpoint_path=checkpoint,
-                         checkpoint_step=kwargs.pop("checkpoint_step", None))
+    def __init__(
+        self,
+        policy: Policy | None = None,
+        checkpoint: str | None = None,
+        goal: str | list[str] | None = None,
+        action_mode: str = "xyzrpy",
+        side_camera: str = "rgb_side",
+        wrist_camera: str = "rgb_wrist",
+        device: str = "cpu",
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(
+            default_checkpoint_path=checkpoint or "",
+            checkpoint_path=checkpoint,
+            checkpoint_step=kwargs.pop("checkpoint_step", None),
+        )
         if kwargs:
             raise DuetError(f"DuetAgent got unknown argument(s) {sorted(kwargs)}")
         if action_mode not in ("xyzrpy", "joints"):
@@ -141,6 +152,14 @@ def serve_vlagents(agent: DuetAgent, host: str = "127.0.0.1", port: int = 8080):
     from vlagents.server import AgentService
 
     service = AgentService(agent, AGENT_NAME)
-    return rpyc.ThreadedServer(service, hostname=host, port=port,
-                               protocol_config={"allow_pickle": False, "allow_public_attrs": False,
-                                                "allow_setattr": False, "allow_delattr": False})
+    return rpyc.ThreadedServer(
+        service,
+        hostname=host,
+        port=port,
+        protocol_config={
+            "allow_pickle": False,
+            "allow_public_attrs": False,
+            "allow_setattr": False,
+            "allow_delattr": False,
+        },
+    )

@@ -14,8 +14,12 @@ def add_parser(subparsers) -> None:
         "approaches, grasps and lifts) in randomised simulator scenes and write a LeRobot v3 dataset. "
         "Re-running with the same --out resumes: finished episodes are kept and skipped.",
     )
-    p.add_argument("--scene", choices=("reach", "lift", "mixed"), default="mixed",
-                   help="fixed objects only (reach), a graspable object (lift), or alternating (mixed)")
+    p.add_argument(
+        "--scene",
+        choices=("reach", "lift", "mixed"),
+        default="mixed",
+        help="fixed objects only (reach), a graspable object (lift), or alternating (mixed)",
+    )
     p.add_argument("--episodes", type=int, required=True, help="number of episodes")
     p.add_argument("--out", required=True, help="dataset folder (created, or resumed)")
     p.add_argument("--workers", type=int, default=1, help="worker processes generating episodes")
@@ -32,8 +36,14 @@ def _run(args: argparse.Namespace) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     from duetwm.sim.collect import CollectConfig, collect
 
-    cfg = CollectConfig(scene=args.scene, episodes=args.episodes, steps=args.steps, image_size=args.image_size,
-                        seed=args.seed, workers=args.workers)
+    cfg = CollectConfig(
+        scene=args.scene,
+        episodes=args.episodes,
+        steps=args.steps,
+        image_size=args.image_size,
+        seed=args.seed,
+        workers=args.workers,
+    )
     summary = collect(cfg, args.out, progress=not args.no_progress)
     short = {k: v for k, v in summary.items() if k != "episodes"}
     print(json.dumps(short, indent=2))

@@ -52,9 +52,15 @@ class CollectConfig:
 
         check(self.scene in SCENES, "collect.scene", self.scene, f"must be one of {SCENES}")
         check(isinstance(self.episodes, int) and self.episodes >= 1, "collect.episodes", self.episodes, "must be >= 1")
-        check(isinstance(self.steps, int) and 4 <= self.steps <= 2000, "collect.steps", self.steps, "must be in [4, 2000]")
-        check(isinstance(self.image_size, int) and 16 <= self.image_size <= 1024, "collect.image_size",
-              self.image_size, "must be in [16, 1024]")
+        check(
+            isinstance(self.steps, int) and 4 <= self.steps <= 2000, "collect.steps", self.steps, "must be in [4, 2000]"
+        )
+        check(
+            isinstance(self.image_size, int) and 16 <= self.image_size <= 1024,
+            "collect.image_size",
+            self.image_size,
+            "must be in [16, 1024]",
+        )
         check(isinstance(self.workers, int) and self.workers >= 1, "collect.workers", self.workers, "must be >= 1")
 
 
@@ -92,8 +98,9 @@ class _EnvCache:
             if len(self.envs) >= self.size:
                 old = next(iter(self.envs))
                 self.envs.pop(old).close()
-            self.envs[key] = make_env(task, image_size=self.image_size, background=background, layout=layout,
-                                      render=self.render, record=True)
+            self.envs[key] = make_env(
+                task, image_size=self.image_size, background=background, layout=layout, render=self.render, record=True
+            )
         env = self.envs.pop(key)
         self.envs[key] = env  # most recently used last
         return env
@@ -107,8 +114,11 @@ def _random_pose(rng: np.random.Generator, home: np.ndarray) -> np.ndarray:
 
     p = rng.uniform([0.30, -0.35, T.TABLE_Z_BASE + 0.03], [0.72, 0.35, T.TABLE_Z_BASE + 0.45])
     d = np.array([rng.uniform(-0.35, 0.35), rng.uniform(-0.35, 0.35), rng.uniform(-1.2, 1.2)])
-    r = G.euler_to_matrix(np.array([0.0, 0.0, d[2]])) @ G.euler_to_matrix(np.array([d[0], d[1], 0.0])) @ \
-        G.euler_to_matrix(home[3:6])
+    r = (
+        G.euler_to_matrix(np.array([0.0, 0.0, d[2]]))
+        @ G.euler_to_matrix(np.array([d[0], d[1], 0.0]))
+        @ G.euler_to_matrix(home[3:6])
+    )
     return np.concatenate([p, G.matrix_to_euler(r), [0.0]])
 
 
@@ -133,8 +143,15 @@ def _script(env, rng: np.random.Generator) -> list[tuple[str, np.ndarray, float 
                 lift[:2] += rng.uniform(-0.08, 0.08, 2)
                 down = lift.copy()
                 down[2] = grasp[2] + 0.01
-                segs += [("grasp", pre, -1.0), ("grasp", grasp, -1.0), ("close", grasp, 1.0),
-                         ("lift", lift, 0.0), ("place", down, 0.0), ("open", down, -1.0), ("retreat", pre, -1.0)]
+                segs += [
+                    ("grasp", pre, -1.0),
+                    ("grasp", grasp, -1.0),
+                    ("close", grasp, 1.0),
+                    ("lift", lift, 0.0),
+                    ("place", down, 0.0),
+                    ("open", down, -1.0),
+                    ("retreat", pre, -1.0),
+                ]
                 continue
         if fixed and u < 0.6:
             name = fixed[int(rng.integers(len(fixed)))]
@@ -196,8 +213,9 @@ def _run_script(scene: str, seed: int, steps: int, image_size: int, render: bool
             done = True
         else:
             fast = rng.uniform(0.02, 0.06)
-            a = move_towards(s, target, max_pos=fast, max_rot=rng.uniform(0.1, 0.3),
-                             gripper=dg if dg is not None else 0.0)
+            a = move_towards(
+                s, target, max_pos=fast, max_rot=rng.uniform(0.1, 0.3), gripper=dg if dg is not None else 0.0
+            )
             a[:6] += rng.normal(0, [0.002, 0.002, 0.002, 0.01, 0.01, 0.01])  # small exploration noise
             pe, oe = np.linalg.norm(s[:3] - target[:3]), float(G.euler_orientation_error(s[3:6], target[3:6]))
             done = pe < 0.01 and oe < math.radians(3.0)
@@ -212,11 +230,21 @@ def _run_script(scene: str, seed: int, steps: int, image_size: int, render: bool
             hold = 0
             si += 1
     rec = env.pop_recording()
-    extra = dict(info, seed=int(seed), steps=int(steps), rate_hz=15.0,
-                 tracking_pos_error_mean=float(np.mean(track)), tracking_pos_error_max=float(np.max(track)),
-                 holding_steps=int(grasp_steps))
-    return {**{v: rec[v] for v in env.views if v in rec}, "states": rec["states"],
-            "task": env.task.instruction, "extra": extra}
+    extra = dict(
+        info,
+        seed=int(seed),
+        steps=int(steps),
+        rate_hz=15.0,
+        tracking_pos_error_mean=float(np.mean(track)),
+        tracking_pos_error_max=float(np.max(track)),
+        holding_steps=int(grasp_steps),
+    )
+    return {
+        **{v: rec[v] for v in env.views if v in rec},
+        "states": rec["states"],
+        "task": env.task.instruction,
+        "extra": extra,
+    }
 
 
 def close_cached_envs() -> None:
@@ -258,9 +286,11 @@ def collect(cfg: CollectConfig, out: str, progress: bool = True) -> dict:
         for s in range(cfg.seed, cfg.seed + cfg.episodes):  # a skipped episode must be the one asked for
             e, kind = extras.get(s), scene_for_seed(cfg.scene, s)["kind"]
             if e is not None and (e.get("steps", cfg.steps) != cfg.steps or e.get("kind", kind) != kind):
-                raise ConfigError(f"{out}: episode seed {s} was collected with steps={e.get('steps')}, "
-                                  f"kind={e.get('kind')!r}; resuming asks for steps={cfg.steps}, kind={kind!r} "
-                                  f"(use the same settings, another --seed range or a new --out)")
+                raise ConfigError(
+                    f"{out}: episode seed {s} was collected with steps={e.get('steps')}, "
+                    f"kind={e.get('kind')!r}; resuming asks for steps={cfg.steps}, kind={kind!r} "
+                    f"(use the same settings, another --seed range or a new --out)"
+                )
         if cfg.workers == 1 or len(jobs) <= 1:
             results = (generate_episode(*j) for j in jobs)
             pool = None
@@ -285,8 +315,14 @@ def collect(cfg: CollectConfig, out: str, progress: bool = True) -> dict:
         writer.close()
         close_cached_envs()
     summary = {
-        "out": str(out), "scene": cfg.scene, "episodes_total": writer.num_episodes, "frames_total": writer.num_frames,
-        "written_now": len(written), "skipped_done": cfg.episodes - len(jobs), "failed": failed, "fps": RECORD_HZ,
+        "out": str(out),
+        "scene": cfg.scene,
+        "episodes_total": writer.num_episodes,
+        "frames_total": writer.num_frames,
+        "written_now": len(written),
+        "skipped_done": cfg.episodes - len(jobs),
+        "failed": failed,
+        "fps": RECORD_HZ,
         "tracking_pos_error_mean": float(np.mean([w["tracking_pos_error_mean"] for w in written])) if written else None,
         "episodes": written,
     }

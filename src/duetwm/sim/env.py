@@ -72,7 +72,11 @@ HOLD_LIFT = 0.03  # an object counts as lifted this far above its resting height
 MAX_TILT = math.radians(75.0)  # largest angle between the gripper axis and straight down
 
 _HOME_Q_CACHE: dict[str, np.ndarray] = {}
-_BAD_STATE_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQACC)
+_BAD_STATE_WARNINGS = (
+    mujoco.mjtWarning.mjWARN_BADQPOS,
+    mujoco.mjtWarning.mjWARN_BADQVEL,
+    mujoco.mjtWarning.mjWARN_BADQACC,
+)
 _LAST_MUJOCO_WARNING = [""]  # MuJoCo's last warning text (its warning callback is process-wide)
 
 
@@ -143,10 +147,21 @@ class DuetEnv:
         arm.update(input_type="absolute", input_ref_frame="base", kp=OSC_KP, damping_ratio=1.0)
         scene_cls = build_scene_class()
         self._scene = scene_cls(
-            objects=list(self.objects), background=get_background(background), side_camera=self.side_camera,
-            home_q=self.home_q, robots="Panda", gripper_types="Robotiq85Gripper", controller_configs=cfg,
-            has_renderer=False, has_offscreen_renderer=False, use_camera_obs=False, control_freq=CONTROL_HZ,
-            horizon=10**9, ignore_done=True, hard_reset=False, seed=sim_seed,
+            objects=list(self.objects),
+            background=get_background(background),
+            side_camera=self.side_camera,
+            home_q=self.home_q,
+            robots="Panda",
+            gripper_types="Robotiq85Gripper",
+            controller_configs=cfg,
+            has_renderer=False,
+            has_offscreen_renderer=False,
+            use_camera_obs=False,
+            control_freq=CONTROL_HZ,
+            horizon=10**9,
+            ignore_done=True,
+            hard_reset=False,
+            seed=sim_seed,
         )
         self._scene.reset()
         self.model: mujoco.MjModel = self._scene.sim.model._model
@@ -162,8 +177,14 @@ class DuetEnv:
         self._grip_act = np.array([m.actuator("gripper0_right_finger_1").id, m.actuator("gripper0_right_finger_2").id])
         self._finger_qadr = {
             n: m.joint(f"gripper0_right_{n}").qposadr[0]
-            for n in ("finger_joint", "left_inner_finger_joint", "left_inner_knuckle_joint",
-                      "right_outer_knuckle_joint", "right_inner_finger_joint", "right_inner_knuckle_joint")
+            for n in (
+                "finger_joint",
+                "left_inner_finger_joint",
+                "left_inner_knuckle_joint",
+                "right_outer_knuckle_joint",
+                "right_inner_finger_joint",
+                "right_inner_knuckle_joint",
+            )
         }
         self._site = m.site("gripper0_right_grip_site").id
         self._base = m.body("robot0_base").id
@@ -246,7 +267,9 @@ class DuetEnv:
         name = name or self.task.target
         if name is None:
             return False
-        return bool(self._scene._check_grasp(gripper=self._robot.gripper["right"], object_geoms=self._scene.objects[name]))
+        return bool(
+            self._scene._check_grasp(gripper=self._robot.gripper["right"], object_geoms=self._scene.objects[name])
+        )
 
     def is_holding(self, name: str | None = None) -> bool:
         """Grasped and lifted at least ``HOLD_LIFT`` above its resting height."""
@@ -280,7 +303,7 @@ class DuetEnv:
                 obj = self._scene.objects[spec.name]
                 z = TABLE_TOP_Z - obj.bottom_offset[2] + 0.002
                 a = self._obj_joint[spec.name]
-                d.qpos[a:a + 7] = np.concatenate([[spec.xy[0] + dxy[0], spec.xy[1] + dxy[1], z], quat])
+                d.qpos[a : a + 7] = np.concatenate([[spec.xy[0] + dxy[0], spec.xy[1] + dxy[1], z], quat])
             else:
                 b = self._obj_body[spec.name]
                 m.body_pos[b] = [spec.xy[0] + dxy[0], spec.xy[1] + dxy[1], self._obj_nominal_z[spec.name]]
@@ -423,7 +446,8 @@ class DuetEnv:
         # Safety: a target whose gripper axis would tilt more than MAX_TILT from pointing down keeps
         # the current tilt (only the action's yaw is applied), so the hand never turns up or over.
         if _tilt(G.euler_to_matrix(tgt[3:6])) > MAX_TILT and _tilt(G.euler_to_matrix(tgt[3:6])) > _tilt(
-                G.euler_to_matrix(s[3:6])):
+            G.euler_to_matrix(s[3:6])
+        ):
             r = G.euler_to_matrix(np.array([0.0, 0.0, a[5]])) @ G.euler_to_matrix(s[3:6])
             tgt[3:6] = G.matrix_to_euler(r)
         tgt[6] = float(np.clip(self._grip_cmd + a[6], 0.0, 1.0))
@@ -505,8 +529,12 @@ class DuetEnv:
     def episode_summary(self) -> dict:
         """Per-stage results of the episode so far (see ``metrics.StageTracker.summary``)."""
         return {
-            "task": self.task.name, "family": self.task.family, "seed": self._seed,
-            "background": self.background_name, "layout": self.layout, "camera_seed": self.camera_seed,
+            "task": self.task.name,
+            "family": self.task.family,
+            "seed": self._seed,
+            "background": self.background_name,
+            "layout": self.layout,
+            "camera_seed": self.camera_seed,
             "stages": [t.summary() for t in self._trackers],
             "success": all(t.success for t in self._trackers),
         }
@@ -555,7 +583,7 @@ class DuetEnv:
                 hr = d.site_xmat[self._site].reshape(3, 3).copy()
                 a = self._obj_joint[self.task.target]
                 qo = G.matrix_to_quat(hr @ carry[1])
-                d.qpos[a:a + 7] = np.concatenate([hp + hr @ carry[0], [qo[3], qo[0], qo[1], qo[2]]])
+                d.qpos[a : a + 7] = np.concatenate([hp + hr @ carry[0], [qo[3], qo[0], qo[1], qo[2]]])
             mujoco.mj_forward(m, d)
             obs = {"state": self.state()}
             obs["state"][6] = pose[6]
@@ -613,5 +641,13 @@ def make_env(
     sim_seed: int = 0,
 ) -> DuetEnv:
     """Build the environment of task ``task_name`` (``tasks.TASKS``) under the given shifts."""
-    return DuetEnv(T.get_task(task_name), image_size=image_size, background=background, layout=layout,
-                   camera_seed=camera_seed, render=render, record=record, sim_seed=sim_seed)
+    return DuetEnv(
+        T.get_task(task_name),
+        image_size=image_size,
+        background=background,
+        layout=layout,
+        camera_seed=camera_seed,
+        render=render,
+        record=record,
+        sim_seed=sim_seed,
+    )

@@ -76,6 +76,10 @@ def aggregate(results: list[dict]) -> dict:
     out["success"] = float(np.mean([all(s["success"] for s in r["stages"]) for r in results]))
     fpe = np.array([r["stages"][-1]["fpe"] for r in results])
     fae = np.degrees(np.array([r["stages"][-1]["fae"] for r in results]))
-    out.update(fpe_mean=float(fpe.mean()), fpe_median=float(np.median(fpe)),
-               fae_mean_deg=float(fae.mean()), fae_median_deg=float(np.median(fae)))
+    out.update(
+        fpe_mean=float(fpe.mean()),
+        fpe_median=float(np.median(fpe)),
+        fae_mean_deg=float(fae.mean()),
+        fae_median_deg=float(np.median(fae)),
+    )
     return out

@@ -15,8 +15,9 @@ from duetwm import geometry as G
 PREGRASP_HEIGHT = 0.10
 
 
-def move_towards(state: np.ndarray, goal: np.ndarray, max_pos: float = 0.05, max_rot: float = 0.25,
-                 gripper: float | None = None) -> np.ndarray:
+def move_towards(
+    state: np.ndarray, goal: np.ndarray, max_pos: float = 0.05, max_rot: float = 0.25, gripper: float | None = None
+) -> np.ndarray:
     """Action ``[7]`` moving ``state`` towards ``goal`` with bounded step; ``gripper``: explicit dgripper."""
     dp = goal[:3] - state[:3]
     n = np.linalg.norm(dp)
@@ -57,4 +58,3 @@ class OraclePolicy:
 
     def __call__(self, env, obs=None) -> np.ndarray:
         return oracle_action(env)
-

@@ -52,8 +52,9 @@ OBJECT_KINDS: dict[str, dict] = {
     "apple": dict(text="the red apple", prim="ball", size=(0.035,), rgba=(0.75, 0.08, 0.08, 1)),
     "butter": dict(text="the butter", prim="box", size=(0.045, 0.03, 0.018), rgba=(0.98, 0.9, 0.45, 1)),
     "cup": dict(text="the blue cup", prim="cylinder", size=(0.035, 0.045), rgba=(0.15, 0.3, 0.8, 1)),
-    "cube": dict(text="the red cube", prim="box", size=(0.022, 0.022, 0.022), rgba=(0.85, 0.1, 0.1, 1),
-                 grasp_symmetry=np.pi / 2),
+    "cube": dict(
+        text="the red cube", prim="box", size=(0.022, 0.022, 0.022), rgba=(0.85, 0.1, 0.1, 1), grasp_symmetry=np.pi / 2
+    ),
     "block": dict(text="the green block", prim="box", size=(0.04, 0.02, 0.022), rgba=(0.1, 0.65, 0.2, 1)),
     "orange_cube": dict(text="the orange cube", prim="box", size=(0.022, 0.022, 0.022), rgba=(0.95, 0.45, 0.1, 1)),
     "yellow_ball": dict(text="the yellow ball", prim="ball", size=(0.033,), rgba=(0.95, 0.85, 0.15, 1)),
@@ -132,7 +133,11 @@ def _make_object(spec: ObjectSpec):
     joints = [dict(type="free", damping="0.0005")] if spec.free else None
     if "xml" in info:
         return MujocoXMLObject(
-            xml_path_completion(info["xml"]), name=spec.name, joints=joints, obj_type="all", duplicate_collision_geoms=True
+            xml_path_completion(info["xml"]),
+            name=spec.name,
+            joints=joints,
+            obj_type="all",
+            duplicate_collision_geoms=True,
         )
     cls = {"ball": BallObject, "box": BoxObject, "cylinder": CylinderObject}[info["prim"]]
     rgba = np.array(info["rgba"]) * (np.array(spec.tint) if spec.tint is not None else 1.0)
@@ -194,8 +199,11 @@ def build_scene_class():
             )
 
         def _apply_background(self, arena):
-            textures = {"texplane": self.background.floor, "tex-light-gray-plaster": self.background.walls,
-                        "tex-ceramic": self.background.table}
+            textures = {
+                "texplane": self.background.floor,
+                "tex-light-gray-plaster": self.background.walls,
+                "tex-ceramic": self.background.table,
+            }
             for tex in arena.asset.findall("texture"):
                 name = tex.get("name")
                 if name not in textures:

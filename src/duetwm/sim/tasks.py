@@ -161,8 +161,17 @@ def _reach_tasks() -> list[TaskSpec]:
     stage = (StageSpec("reach", 100, 0.05, None),)
     out = []
     for kind, _ in BREAKFAST:
-        out.append(TaskSpec(f"reach_{kind}", "reach", f"reach above {OBJECT_KINDS[kind]['text']}",
-                            breakfast_objects(), kind, "above_object", stage))
+        out.append(
+            TaskSpec(
+                f"reach_{kind}",
+                "reach",
+                f"reach above {OBJECT_KINDS[kind]['text']}",
+                breakfast_objects(),
+                kind,
+                "above_object",
+                stage,
+            )
+        )
     return out
 
 
@@ -185,8 +194,11 @@ def _angled_reach_tasks() -> list[TaskSpec]:
         target = ObjectSpec(kind, kind, (float(goal_world[0]), float(goal_world[1])), yaw=off[5])
         turn = "clockwise" if off[5] < 0 else "counter-clockwise"
         text = f"reach over {OBJECT_KINDS[kind]['text']}, turning the gripper {turn}"
-        out.append(TaskSpec(name, "angled_reach", text, layout_objects("L3", target), kind, "offset", stage,
-                            offset=off, layout="L3"))
+        out.append(
+            TaskSpec(
+                name, "angled_reach", text, layout_objects("L3", target), kind, "offset", stage, offset=off, layout="L3"
+            )
+        )
     return out
 
 
@@ -208,8 +220,18 @@ def _lift_tasks() -> list[TaskSpec]:
     for name, kind, xy, yaw in specs:
         target = ObjectSpec(kind, kind, xy, yaw=yaw, free=True)
         scenery = (target, ObjectSpec("milk", "milk", (0.18, 0.24)), ObjectSpec("bread", "bread", (-0.12, -0.26)))
-        out.append(TaskSpec(name, "lift", f"pick up {OBJECT_KINDS[kind]['text']} and lift it",
-                            scenery, kind, "grasp", stages, layout="lift"))
+        out.append(
+            TaskSpec(
+                name,
+                "lift",
+                f"pick up {OBJECT_KINDS[kind]['text']} and lift it",
+                scenery,
+                kind,
+                "grasp",
+                stages,
+                layout="lift",
+            )
+        )
     return out
 
 

@@ -79,8 +79,10 @@ def clip_features(batch: dict, encoder, views, device: torch.device):
             feats[v] = batch["feats"][v].to(device, non_blocking=True).float()
         else:
             if encoder is None:
-                raise ConfigError("clips carry no images and no cached features: build the dataset with "
-                                  "load_images=True or pass a feature cache")
+                raise ConfigError(
+                    "clips carry no images and no cached features: build the dataset with "
+                    "load_images=True or pass a feature cache"
+                )
             images = torch.as_tensor(batch[v])  # [B, T, 3, S, S] uint8
             B, T = images.shape[:2]
             z = encoder.encode(images.flatten(0, 1))  # [B*T, P, D]

@@ -49,8 +49,11 @@ def frame_index(frames: list[tuple[str, np.ndarray]]) -> dict[str, np.ndarray]:
         offsets.append(offsets[-1] + len(r))
     if len(set(ids)) != len(ids):
         raise DataError("duplicate episode ids in the data sources; the cache needs unique ids")
-    return {"episode_ids": np.array(ids, dtype=str), "ep_offsets": np.array(offsets, dtype=np.int64),
-            "rows": np.concatenate(rows) if rows else np.zeros(0, np.int64)}
+    return {
+        "episode_ids": np.array(ids, dtype=str),
+        "ep_offsets": np.array(offsets, dtype=np.int64),
+        "rows": np.concatenate(rows) if rows else np.zeros(0, np.int64),
+    }
 
 
 def index_hash(index: dict[str, np.ndarray]) -> str:
@@ -63,9 +66,14 @@ def index_hash(index: dict[str, np.ndarray]) -> str:
 
 def encoder_record(encoder, resize: str) -> dict:
     """What the cache records about the encoder and must match at training time."""
-    return {"fingerprint": encoder.fingerprint(), "name": encoder.name, "dim": int(encoder.dim),
-            "patch_grid": [int(g) for g in encoder.patch_grid], "image_size": int(encoder.image_size),
-            "resize": resize}
+    return {
+        "fingerprint": encoder.fingerprint(),
+        "name": encoder.name,
+        "dim": int(encoder.dim),
+        "patch_grid": [int(g) for g in encoder.patch_grid],
+        "image_size": int(encoder.image_size),
+        "resize": resize,
+    }
 
 
 class FeatureCache:
@@ -89,11 +97,15 @@ class FeatureCache:
         if not isinstance(self.manifest, dict):
             raise CheckpointError(f"{mpath}: not a feature-cache manifest (a JSON object); re-run duet encode")
         if self.manifest.get("version") != CACHE_VERSION:
-            raise CheckpointError(f"{mpath}: cache version {self.manifest.get('version')!r}, this duetwm reads "
-                                  f"version {CACHE_VERSION}")
+            raise CheckpointError(
+                f"{mpath}: cache version {self.manifest.get('version')!r}, this duetwm reads "
+                f"version {CACHE_VERSION}"
+            )
         if not self.manifest.get("complete"):
-            raise CheckpointError(f"{self.dir}: the cache is incomplete (duet encode was interrupted); "
-                                  "re-run the same duet encode command to finish it")
+            raise CheckpointError(
+                f"{self.dir}: the cache is incomplete (duet encode was interrupted); "
+                "re-run the same duet encode command to finish it"
+            )
         if index_hash(index) != self.manifest["index"]["sha256"]:
             raise CheckpointError(f"{self.dir}/index.npz does not match the manifest's index hash")
         self.episode_ids = index["episode_ids"]
@@ -120,24 +132,34 @@ class FeatureCache:
             have["fingerprint"] = want["fingerprint"]
         diff = [f"{k} (cache {have.get(k)!r}, config {want[k]!r})" for k in want if have.get(k) != want[k]]
         if diff:
-            raise CheckpointError(f"feature cache {self.dir} does not match the config's encoder: "
-                                  + "; ".join(diff) + ". Re-run duet encode with this config.")
+            raise CheckpointError(
+                f"feature cache {self.dir} does not match the config's encoder: "
+                + "; ".join(diff)
+                + ". Re-run duet encode with this config."
+            )
 
     def positions(self, episode_id: str, rows) -> np.ndarray:
         """Cache positions of ``rows`` of ``episode_id``; :class:`CheckpointError` if any is not cached."""
         e = self._episode.get(str(episode_id))
         rows = np.asarray(rows, dtype=np.int64)
         if e is None:
-            raise CheckpointError(f"feature cache {self.dir} has no episode {episode_id!r}; "
-                                  "it was encoded from other data (re-run duet encode)")
+            raise CheckpointError(
+                f"feature cache {self.dir} has no episode {episode_id!r}; "
+                "it was encoded from other data (re-run duet encode)"
+            )
         lo, hi = self.ep_offsets[e], self.ep_offsets[e + 1]
         cached = self.rows[lo:hi]
         pos = np.searchsorted(cached, rows)
-        ok = (pos < len(cached)) & (cached[np.minimum(pos, len(cached) - 1)] == rows) if len(cached) else \
-            np.zeros(len(rows), bool)
+        ok = (
+            (pos < len(cached)) & (cached[np.minimum(pos, len(cached) - 1)] == rows)
+            if len(cached)
+            else np.zeros(len(rows), bool)
+        )
         if not ok.all():
-            raise CheckpointError(f"feature cache {self.dir} lacks rows {rows[~ok].tolist()[:5]} of episode "
-                                  f"{episode_id!r} (encoded with other data.frames/fps? re-run duet encode)")
+            raise CheckpointError(
+                f"feature cache {self.dir} lacks rows {rows[~ok].tolist()[:5]} of episode "
+                f"{episode_id!r} (encoded with other data.frames/fps? re-run duet encode)"
+            )
         return lo + pos
 
     def check_covers(self, frames: list[tuple[str, np.ndarray]]) -> None:
@@ -166,13 +188,12 @@ class FeatureCache:
             frames = []
             for p in pos.tolist():
                 s, o = divmod(p, self.shard_frames)
-                frames.append(self._shard(s).get_slice(v)[o:o + 1])
+                frames.append(self._shard(s).get_slice(v)[o : o + 1])
             out[v] = torch.cat(frames, dim=0)  # [T, P, D]
         return out
 
 
-def encode_dataset(cfg, out_dir: str | Path, *, sources=None, device: str | None = None,
-                   progress: bool = True) -> dict:
+def encode_dataset(cfg, out_dir: str | Path, *, sources=None, device: str | None = None, progress: bool = True) -> dict:
     """``duet encode``: write (or finish) the feature cache of ``cfg``'s data and encoder in ``out_dir``.
 
     Every (episode, row) that the clip sampler of ``cfg.data`` can use (all episodes: training and held
@@ -195,33 +216,50 @@ def encode_dataset(cfg, out_dir: str | Path, *, sources=None, device: str | None
         index = frame_index(sorted(reader.usable_rows().items()))
         n_frames = int(index["ep_offsets"][-1])
         if n_frames == 0:
-            raise DataError("the data sources have no frames the clip sampler can use (check data.sources, "
-                            "data.frames and data.fps)")
+            raise DataError(
+                "the data sources have no frames the clip sampler can use (check data.sources, "
+                "data.frames and data.fps)"
+            )
         shard_frames = cfg.train.cache_shard_frames
         n_shards = -(-n_frames // shard_frames)
         manifest = {
-            "version": CACHE_VERSION, "encoder": encoder_record(encoder, cfg.data.resize),
-            "dtype": cfg.train.cache_dtype, "views": list(VIEWS),
-            "index": {"sha256": index_hash(index), "episodes": len(index["episode_ids"]), "frames": n_frames,
-                      "sources": [{"format": s.format, "root": s.root, "index": s.index} for s in cfg.data.sources],
-                      "frames_per_clip": cfg.data.frames, "fps": cfg.data.fps},
-            "shard_frames": shard_frames, "num_shards": n_shards, "complete": False,
+            "version": CACHE_VERSION,
+            "encoder": encoder_record(encoder, cfg.data.resize),
+            "dtype": cfg.train.cache_dtype,
+            "views": list(VIEWS),
+            "index": {
+                "sha256": index_hash(index),
+                "episodes": len(index["episode_ids"]),
+                "frames": n_frames,
+                "sources": [{"format": s.format, "root": s.root, "index": s.index} for s in cfg.data.sources],
+                "frames_per_clip": cfg.data.frames,
+                "fps": cfg.data.fps,
+            },
+            "shard_frames": shard_frames,
+            "num_shards": n_shards,
+            "complete": False,
         }
         mpath = out / "manifest.json"
         if mpath.is_file():
             try:
                 old = json.loads(mpath.read_text())
             except (OSError, ValueError) as e:  # ValueError covers JSONDecodeError and bad UTF-8
-                raise CheckpointError(f"{mpath}: unreadable cache manifest ({e}); delete {out} or use another --out") from None
+                raise CheckpointError(
+                    f"{mpath}: unreadable cache manifest ({e}); delete {out} or use another --out"
+                ) from None
             if not isinstance(old, dict):
                 raise CheckpointError(f"{mpath}: not a feature-cache manifest; delete {out} or use another --out")
-            if isinstance(old.get("encoder"), dict) and encoder.fingerprint_matches(str(old["encoder"].get("fingerprint"))):
+            if isinstance(old.get("encoder"), dict) and encoder.fingerprint_matches(
+                str(old["encoder"].get("fingerprint"))
+            ):
                 manifest["encoder"]["fingerprint"] = old["encoder"]["fingerprint"]  # same features, earlier form
             keys = ("version", "encoder", "dtype", "views", "index", "shard_frames")
             diff = [k for k in keys if old.get(k) != manifest[k]]
             if diff:
-                raise CheckpointError(f"{out} holds a feature cache for another {', '.join(diff)}; "
-                                      "use another --out directory or delete it")
+                raise CheckpointError(
+                    f"{out} holds a feature cache for another {', '.join(diff)}; "
+                    "use another --out directory or delete it"
+                )
         if env.is_main:
             (out / "shards").mkdir(parents=True, exist_ok=True)
             if not mpath.is_file():
@@ -232,8 +270,13 @@ def encode_dataset(cfg, out_dir: str | Path, *, sources=None, device: str | None
 
         mine = [s for s in range(env.rank, n_shards, env.world_size) if not shard_path(out, s).is_file()]
         todo = sum(min(shard_frames, n_frames - s * shard_frames) for s in mine)
-        bar = tqdm(total=todo, desc=f"encode[{env.rank}]" if env.distributed else "encode", unit="frame",
-                   disable=not progress, dynamic_ncols=True)
+        bar = tqdm(
+            total=todo,
+            desc=f"encode[{env.rank}]" if env.distributed else "encode",
+            unit="frame",
+            disable=not progress,
+            dynamic_ncols=True,
+        )
         # frame position -> (episode index, row)
         ep_of = np.repeat(np.arange(len(index["episode_ids"])), np.diff(index["ep_offsets"]))
         dtype = DTYPES[cfg.train.cache_dtype]

@@ -37,17 +37,26 @@ def _torch_save(obj: Any, path: Path) -> None:
     torch.save(obj, path)
 
 
-
-
 # -------------------------------------------------------------------------------------- save / find
 def trainable_state_dict(model: torch.nn.Module) -> dict[str, torch.Tensor]:
     """The world model's weights without any frozen encoder attached to it (``encoder.*``)."""
-    return {k: v.detach().to("cpu").clone().contiguous() for k, v in model.state_dict().items()
-            if not k.startswith("encoder.")}
+    return {
+        k: v.detach().to("cpu").clone().contiguous()
+        for k, v in model.state_dict().items()
+        if not k.startswith("encoder.")
+    }
 
 
-def save_checkpoint(run_dir: str | Path, step: int, *, model_state: dict[str, torch.Tensor], state: dict,
-                    config_yaml: str, meta: dict, keep_last: int = 3) -> Path:
+def save_checkpoint(
+    run_dir: str | Path,
+    step: int,
+    *,
+    model_state: dict[str, torch.Tensor],
+    state: dict,
+    config_yaml: str,
+    meta: dict,
+    keep_last: int = 3,
+) -> Path:
     """Write checkpoint ``step`` atomically, then delete all but the newest ``keep_last``."""
     from safetensors.torch import save_file
 
@@ -133,12 +142,15 @@ def load_model_weights(model: torch.nn.Module, weights: dict[str, torch.Tensor],
         raise CheckpointError(f"{where}: weights do not fit the model built from its config: {e}") from None
     missing = [k for k in missing if not k.startswith("encoder.")]
     if missing or unexpected:
-        raise CheckpointError(f"{where}: weights do not match the model built from its config "
-                              f"(missing {missing[:5]}, unexpected {list(unexpected)[:5]})")
+        raise CheckpointError(
+            f"{where}: weights do not match the model built from its config "
+            f"(missing {missing[:5]}, unexpected {list(unexpected)[:5]})"
+        )
 
 
-def resume(run_dir: str | Path, *, model: torch.nn.Module, optimizer, scheduler, sampler, model_cfg,
-           accepted_fingerprints) -> dict:
+def resume(
+    run_dir: str | Path, *, model: torch.nn.Module, optimizer, scheduler, sampler, model_cfg, accepted_fingerprints
+) -> dict:
     """Continue from the newest checkpoint of ``run_dir``: restore the weights, optimiser, LR scheduler and
     data sampler in place (the loop draws from no global generator, so there is no RNG state to restore).
 
@@ -152,8 +164,10 @@ def resume(run_dir: str | Path, *, model: torch.nn.Module, optimizer, scheduler,
         return {"step": 0, "flops_done": 0.0, "nonfinite_total": 0, "resumed_from": None}
     ck = read_checkpoint(ckpt, with_state=True, device="cpu")
     if ck["meta"].get("encoder_fingerprint") not in accepted_fingerprints:
-        raise CheckpointError(f"cannot resume from {ckpt}: trained with encoder "
-                              f"{ck['meta'].get('encoder_fingerprint')!r}, the config gives {accepted_fingerprints[0]!r}")
+        raise CheckpointError(
+            f"cannot resume from {ckpt}: trained with encoder "
+            f"{ck['meta'].get('encoder_fingerprint')!r}, the config gives {accepted_fingerprints[0]!r}"
+        )
     if ck["config"].model != model_cfg:
         a, b = ck["config"].model.__dict__, model_cfg.__dict__
         diff = [f"model.{k} (checkpoint {a[k]!r}, config {b[k]!r})" for k in a if a[k] != b[k]]
@@ -163,13 +177,16 @@ def resume(run_dir: str | Path, *, model: torch.nn.Module, optimizer, scheduler,
     optimizer.load_state_dict(state["optimizer"])
     scheduler.load_state_dict(state["scheduler"])
     sampler.check_state(state["sampler"])
-    return {"step": int(state["step"]), "flops_done": float(state["flops_done"]),
-            "nonfinite_total": int(state["nonfinite_total"]), "resumed_from": str(ckpt)}
+    return {
+        "step": int(state["step"]),
+        "flops_done": float(state["flops_done"]),
+        "nonfinite_total": int(state["nonfinite_total"]),
+        "resumed_from": str(ckpt),
+    }
 
 
 # --------------------------------------------------------------------------------------- planning
-def load_world_model(run_dir_or_checkpoint: str | Path, device: str | torch.device = "cpu",
-                     with_encoder: bool = True):
+def load_world_model(run_dir_or_checkpoint: str | Path, device: str | torch.device = "cpu", with_encoder: bool = True):
     """Rebuild a trained world model from its run directory (newest checkpoint) or a checkpoint directory.
 
     Returns ``(model, cfg)``: the model in ``eval()`` mode on ``device`` and the experiment config that
@@ -186,10 +203,13 @@ def load_world_model(run_dir_or_checkpoint: str | Path, device: str | torch.devi
     if with_encoder:
         encoder = build_encoder(cfg.encoder, device=device)
         if not encoder.fingerprint_matches(meta["encoder_fingerprint"]):
-            raise CheckpointError(f"{ck['dir']}: the encoder built from its config has fingerprint "
-                                  f"{encoder.fingerprint()!r}, the model was trained on {meta['encoder_fingerprint']!r}")
-    model = build_world_model(cfg.model, enc_dim=int(meta["enc_dim"]), patch_grid=tuple(meta["patch_grid"]),
-                              encoder=encoder)
+            raise CheckpointError(
+                f"{ck['dir']}: the encoder built from its config has fingerprint "
+                f"{encoder.fingerprint()!r}, the model was trained on {meta['encoder_fingerprint']!r}"
+            )
+    model = build_world_model(
+        cfg.model, enc_dim=int(meta["enc_dim"]), patch_grid=tuple(meta["patch_grid"]), encoder=encoder
+    )
     load_model_weights(model, ck["model"], ck["dir"] / "model.safetensors")
     model.to(device).eval()
     return model, cfg

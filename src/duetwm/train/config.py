@@ -74,23 +74,43 @@ class TrainConfig:
         check(self.batch_size >= 1, "train.batch_size", self.batch_size, "must be >= 1")
         check(self.grad_accum >= 1, "train.grad_accum", self.grad_accum, "must be >= 1")
         check(self.lr > 0, "train.lr", self.lr, "must be > 0")
-        check(self.warmup_steps + self.anneal_steps <= self.steps, "train.warmup_steps", self.warmup_steps,
-              f"warmup_steps + anneal_steps must be <= steps ({self.steps})")
+        check(
+            self.warmup_steps + self.anneal_steps <= self.steps,
+            "train.warmup_steps",
+            self.warmup_steps,
+            f"warmup_steps + anneal_steps must be <= steps ({self.steps})",
+        )
         check(self.weight_decay >= 0, "train.weight_decay", self.weight_decay, "must be >= 0")
         check(self.keep_last >= 1, "train.keep_last", self.keep_last, "must be >= 1")
         check(self.max_nonfinite >= 1, "train.max_nonfinite", self.max_nonfinite, "must be >= 1")
-        check(0 < self.warmup_start_lr <= self.lr or self.warmup_steps == 0, "train.warmup_start_lr",
-              self.warmup_start_lr, f"must be in (0, train.lr={self.lr}]")
+        check(
+            0 < self.warmup_start_lr <= self.lr or self.warmup_steps == 0,
+            "train.warmup_start_lr",
+            self.warmup_start_lr,
+            f"must be in (0, train.lr={self.lr}]",
+        )
         check(self.warmup_steps >= 0, "train.warmup_steps", self.warmup_steps, "must be >= 0")
         check(self.anneal_steps >= 0, "train.anneal_steps", self.anneal_steps, "must be >= 0")
-        check(len(self.betas) == 2 and all(0 <= b < 1 for b in self.betas), "train.betas", self.betas,
-              "needs two values in [0, 1)")
+        check(
+            len(self.betas) == 2 and all(0 <= b < 1 for b in self.betas),
+            "train.betas",
+            self.betas,
+            "needs two values in [0, 1)",
+        )
         check(self.grad_clip >= 0, "train.grad_clip", self.grad_clip, "must be >= 0 (0 disables clipping)")
-        check(self.batch_size % self.grad_accum == 0, "train.grad_accum", self.grad_accum,
-              f"must divide train.batch_size={self.batch_size}")
+        check(
+            self.batch_size % self.grad_accum == 0,
+            "train.grad_accum",
+            self.grad_accum,
+            f"must divide train.batch_size={self.batch_size}",
+        )
         for name in ("val_every", "log_every", "ckpt_every"):
             check(getattr(self, name) >= 1, f"train.{name}", getattr(self, name), "must be >= 1")
         check(self.val_clips >= 0, "train.val_clips", self.val_clips, "must be >= 0 (0 disables validation)")
-        check(self.val_rollout_steps is None or self.val_rollout_steps >= 1, "train.val_rollout_steps",
-              self.val_rollout_steps, "must be >= 1 or null")
+        check(
+            self.val_rollout_steps is None or self.val_rollout_steps >= 1,
+            "train.val_rollout_steps",
+            self.val_rollout_steps,
+            "must be >= 1 or null",
+        )
         check(self.cache_shard_frames >= 1, "train.cache_shard_frames", self.cache_shard_frames, "must be >= 1")

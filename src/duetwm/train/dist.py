@@ -73,8 +73,9 @@ def setup(device: str | None = None) -> DistEnv:
         tdist.init_process_group(backend=backend, device_id=dev if dev.type == "cuda" else None)
     else:
         backend = tdist.get_backend()
-    return DistEnv(rank=rank, world_size=world_size, local_rank=local_rank, device=dev, backend=backend,
-                   owns_group=owns)
+    return DistEnv(
+        rank=rank, world_size=world_size, local_rank=local_rank, device=dev, backend=backend, owns_group=owns
+    )
 
 
 def teardown(env: DistEnv) -> None:

@@ -83,8 +83,15 @@ def init_heads_from_vjepa2_ac(model, checkpoint: str | Path) -> None:
             raise CheckpointError(f"train.init_heads_from {str(checkpoint)!r}, head {view!r}: {e}") from None
 
 
-def import_vjepa2_ac(checkpoint: str | Path, out: str | Path, *, encoder_path: str | None = None,
-                     name: str = "vjepa2-ac", heads: int | None = None, force: bool = False) -> Path:
+def import_vjepa2_ac(
+    checkpoint: str | Path,
+    out: str | Path,
+    *,
+    encoder_path: str | None = None,
+    name: str = "vjepa2-ac",
+    heads: int | None = None,
+    force: bool = False,
+) -> Path:
     """Write the run directory ``out`` for the official checkpoint file; returns its checkpoint directory."""
     from duetwm.config import Config
     from duetwm.data.config import DataConfig, SourceConfig
@@ -101,47 +108,70 @@ def import_vjepa2_ac(checkpoint: str | Path, out: str | Path, *, encoder_path: s
     model_cfg, enc_dim = vjepa2_ac_model_config(pred_sd, heads=heads, views=("side",))
     width = _encoder_width(enc_sd)
     if width is not None and width != enc_dim:
-        raise CheckpointError(f"{checkpoint}: the encoder's patch_embed.proj.weight is {width} wide, the "
-                              f"predictor's predictor_embed expects {enc_dim}")
+        raise CheckpointError(
+            f"{checkpoint}: the encoder's patch_embed.proj.weight is {width} wide, the "
+            f"predictor's predictor_embed expects {enc_dim}"
+        )
     enc_cfg = EncoderConfig(name="vjepa2", path=encoder_path or DEFAULT_ENCODER, image_size=IMAGE_SIZE)
     encoder = build_encoder(enc_cfg, device="cpu")
     if encoder.dim != enc_dim:
-        raise CheckpointError(f"encoder {enc_cfg.path!r} is {encoder.dim} wide; the V-JEPA 2-AC predictor in "
-                              f"{checkpoint} was trained on a {enc_dim}-wide encoder (ViT-g/16: 1408)")
+        raise CheckpointError(
+            f"encoder {enc_cfg.path!r} is {encoder.dim} wide; the V-JEPA 2-AC predictor in "
+            f"{checkpoint} was trained on a {enc_dim}-wide encoder (ViT-g/16: 1408)"
+        )
     # the data it was trained on: DROID, left exterior camera (for fine-tuning or validation from this run)
     data = DataConfig(sources=[SourceConfig(format="droid-raw", root="data/droid_raw", side_camera="left")])
     cfg = Config(name=name, encoder=enc_cfg, model=model_cfg, data=data)
     model = build_world_model(model_cfg, enc_dim, tuple(encoder.patch_grid))
     load_into(model.predictors["side"], pred_sd)
-    source = {"format": "vjepa2-ac", "file": checkpoint.name, "sha256": _file_sha256(checkpoint),
-              "encoder_tensors": len(enc_sd), "encoder_params": int(sum(t.numel() for t in enc_sd.values()
-                                                                         if isinstance(t, torch.Tensor)))}
-    meta = {"encoder_fingerprint": encoder.fingerprint(), "enc_dim": int(enc_dim),
-            "patch_grid": [int(g) for g in encoder.patch_grid], "image_size": IMAGE_SIZE, "source": source}
+    source = {
+        "format": "vjepa2-ac",
+        "file": checkpoint.name,
+        "sha256": _file_sha256(checkpoint),
+        "encoder_tensors": len(enc_sd),
+        "encoder_params": int(sum(t.numel() for t in enc_sd.values() if isinstance(t, torch.Tensor))),
+    }
+    meta = {
+        "encoder_fingerprint": encoder.fingerprint(),
+        "enc_dim": int(enc_dim),
+        "patch_grid": [int(g) for g in encoder.patch_grid],
+        "image_size": IMAGE_SIZE,
+        "source": source,
+    }
     out.mkdir(parents=True, exist_ok=True)
     yaml_text = cfg.to_yaml()
     (out / "config.yaml").write_text(yaml_text)
     state = {"step": 0, "flops_done": 0.0, "imported": source}
-    return save_checkpoint(out, 0, model_state=trainable_state_dict(model), state=state, config_yaml=yaml_text,
-                           meta=meta, keep_last=1)
+    return save_checkpoint(
+        out, 0, model_state=trainable_state_dict(model), state=state, config_yaml=yaml_text, meta=meta, keep_last=1
+    )
 
 
 def run(args) -> int:
-    ckpt = import_vjepa2_ac(args.checkpoint, args.out, encoder_path=args.encoder_path, name=args.name,
-                            heads=args.heads, force=args.force)
-    print(f"imported {args.checkpoint} -> {ckpt} (single view 'side' = left exterior camera, 256 px, "
-          f"rope vjepa2); plan with: duet eval --checkpoint {args.out} --suite reach")
+    ckpt = import_vjepa2_ac(
+        args.checkpoint, args.out, encoder_path=args.encoder_path, name=args.name, heads=args.heads, force=args.force
+    )
+    print(
+        f"imported {args.checkpoint} -> {ckpt} (single view 'side' = left exterior camera, 256 px, "
+        f"rope vjepa2); plan with: duet eval --checkpoint {args.out} --suite reach"
+    )
     return 0
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser("import", help="turn an external checkpoint into a run directory (vjepa2-ac)",
-                              description=__doc__.split("\n\n")[0])
+    p = subparsers.add_parser(
+        "import",
+        help="turn an external checkpoint into a run directory (vjepa2-ac)",
+        description=__doc__.split("\n\n")[0],
+    )
     p.add_argument("format", choices=("vjepa2-ac",), help="the checkpoint's format: Meta's V-JEPA 2-AC file")
     p.add_argument("checkpoint", help="the official file ({'encoder': ..., 'predictor': ...})")
     p.add_argument("--out", required=True, help="run directory to write")
-    p.add_argument("--encoder-path", default=None,
-                   help=f"hub id or save_pretrained directory of the V-JEPA 2 encoder (default {DEFAULT_ENCODER})")
+    p.add_argument(
+        "--encoder-path",
+        default=None,
+        help=f"hub id or save_pretrained directory of the V-JEPA 2 encoder (default {DEFAULT_ENCODER})",
+    )
     p.add_argument("--name", default="vjepa2-ac", help="run name (the row name in duet eval tables)")
     p.add_argument("--heads", type=int, default=None, help="attention heads (default width / 64, V-JEPA 2's)")
     p.add_argument("--force", action="store_true", help="overwrite a run already in --out")

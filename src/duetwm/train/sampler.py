@@ -29,14 +29,25 @@ class StepBatchSampler:
     stops after the steps it needs. ``len(micro-batch) == batch_size // (grad_accum * world_size)``.
     """
 
-    def __init__(self, num_items: int, batch_size: int, grad_accum: int = 1, *, rank: int = 0,
-                 world_size: int = 1, seed: int = 0, weights: Sequence[float] | np.ndarray | None = None,
-                 start_step: int = 0):
+    def __init__(
+        self,
+        num_items: int,
+        batch_size: int,
+        grad_accum: int = 1,
+        *,
+        rank: int = 0,
+        world_size: int = 1,
+        seed: int = 0,
+        weights: Sequence[float] | np.ndarray | None = None,
+        start_step: int = 0,
+    ):
         if num_items < 1:
             raise ConfigError("the training set has no clips: check data.sources, data.frames and data.fps")
         if batch_size % (grad_accum * world_size) != 0:
-            raise ConfigError(f"config field 'train.batch_size' = {batch_size}: must be divisible by "
-                              f"train.grad_accum ({grad_accum}) x number of processes ({world_size})")
+            raise ConfigError(
+                f"config field 'train.batch_size' = {batch_size}: must be divisible by "
+                f"train.grad_accum ({grad_accum}) x number of processes ({world_size})"
+            )
         self.num_items = num_items
         self.batch_size = batch_size
         self.grad_accum = grad_accum
@@ -78,8 +89,8 @@ class StepBatchSampler:
         per_micro = self.batch_size // self.grad_accum
         out = []
         for m in range(self.grad_accum):
-            micro = batch[m * per_micro:(m + 1) * per_micro]
-            out.append(micro[self.rank * self.micro_batch:(self.rank + 1) * self.micro_batch].tolist())
+            micro = batch[m * per_micro : (m + 1) * per_micro]
+            out.append(micro[self.rank * self.micro_batch : (self.rank + 1) * self.micro_batch].tolist())
         return out
 
     def __iter__(self) -> Iterator[list[int]]:
@@ -90,8 +101,13 @@ class StepBatchSampler:
 
     def state_dict(self, next_step: int) -> dict:
         """What a checkpoint needs to continue the stream at ``next_step``."""
-        return {"seed": self.seed, "num_items": self.num_items, "batch_size": self.batch_size,
-                "weighted": self.probs is not None, "next_step": next_step}
+        return {
+            "seed": self.seed,
+            "num_items": self.num_items,
+            "batch_size": self.batch_size,
+            "weighted": self.probs is not None,
+            "next_step": next_step,
+        }
 
     def check_state(self, state: dict) -> None:
         """Refuse to resume on a different data stream (other dataset size, seed or global batch)."""
@@ -100,5 +116,7 @@ class StepBatchSampler:
         if diff:
             from duetwm.errors import CheckpointError
 
-            raise CheckpointError("cannot resume: the data sampler differs from the checkpoint's in "
-                                  + ", ".join(f"{k} (checkpoint {state.get(k)!r}, now {mine[k]!r})" for k in diff))
+            raise CheckpointError(
+                "cannot resume: the data sampler differs from the checkpoint's in "
+                + ", ".join(f"{k} (checkpoint {state.get(k)!r}, now {mine[k]!r})" for k in diff)
+            )

@@ -17,8 +17,9 @@ from dataclasses import dataclass
 from duetwm.errors import check
 
 
-def lr_at(step: int, *, lr: float, warmup_start_lr: float, warmup_steps: int, anneal_steps: int,
-          total_steps: int) -> float:
+def lr_at(
+    step: int, *, lr: float, warmup_start_lr: float, warmup_steps: int, anneal_steps: int, total_steps: int
+) -> float:
     """Learning rate of optimiser step ``step`` (see the module docstring)."""
     check(step >= 0, "step", step, "must be >= 0")
     anneal_start = total_steps - anneal_steps
@@ -45,12 +46,23 @@ class Schedule:
 
     @classmethod
     def from_config(cls, train_cfg) -> "Schedule":
-        return cls(lr=train_cfg.lr, warmup_start_lr=train_cfg.warmup_start_lr, warmup_steps=train_cfg.warmup_steps,
-                   anneal_steps=train_cfg.anneal_steps, total_steps=train_cfg.steps)
+        return cls(
+            lr=train_cfg.lr,
+            warmup_start_lr=train_cfg.warmup_start_lr,
+            warmup_steps=train_cfg.warmup_steps,
+            anneal_steps=train_cfg.anneal_steps,
+            total_steps=train_cfg.steps,
+        )
 
     def lr_at(self, step: int) -> float:
-        return lr_at(step, lr=self.lr, warmup_start_lr=self.warmup_start_lr, warmup_steps=self.warmup_steps,
-                     anneal_steps=self.anneal_steps, total_steps=self.total_steps)
+        return lr_at(
+            step,
+            lr=self.lr,
+            warmup_start_lr=self.warmup_start_lr,
+            warmup_steps=self.warmup_steps,
+            anneal_steps=self.anneal_steps,
+            total_steps=self.total_steps,
+        )
 
     def __call__(self, step: int) -> float:
         return self.lr_at(step) / self.lr

@@ -127,8 +127,9 @@ class RunLogger:
 
 
 @torch.no_grad()
-def proxy_sums(model: nn.Module, z: dict[str, torch.Tensor], states: torch.Tensor,
-               actions: torch.Tensor) -> dict[str, torch.Tensor]:
+def proxy_sums(
+    model: nn.Module, z: dict[str, torch.Tensor], states: torch.Tensor, actions: torch.Tensor
+) -> dict[str, torch.Tensor]:
     """Sums behind the planning proxy, per view: ``[|f(a) - z'|, |z - z'|, |f(a) - f(0)|, elements]``.
 
     ``f(a)`` are the teacher-forced one-step predictions of every transition of the clips, ``f(0)`` the
@@ -139,9 +140,15 @@ def proxy_sums(model: nn.Module, z: dict[str, torch.Tensor], states: torch.Tenso
     out = {}
     for v in model.views:
         nxt, cur = z[v][:, 1:].float(), z[v][:, :-1].float()
-        out[v] = torch.tensor([float((pred[v].float() - nxt).abs().sum()), float((cur - nxt).abs().sum()),
-                               float((pred[v].float() - still[v].float()).abs().sum()), float(nxt.numel())],
-                              dtype=torch.float64)
+        out[v] = torch.tensor(
+            [
+                float((pred[v].float() - nxt).abs().sum()),
+                float((cur - nxt).abs().sum()),
+                float((pred[v].float() - still[v].float()).abs().sum()),
+                float(nxt.numel()),
+            ],
+            dtype=torch.float64,
+        )
     return out
 
 
@@ -150,25 +157,36 @@ def proxy_ratios(sums) -> dict[str, float]:
     predicting no change; < 1 beats copying) and ``action_over_world`` (how far the prediction moves with
     the action over how far the latents really move; ~1 when the action explains the change)."""
     err, copy, moved = float(sums[0]), float(sums[1]), float(sums[2])
-    return {"error_over_copy": err / copy if copy > 0 else float("nan"),
-            "action_over_world": moved / copy if copy > 0 else float("nan")}
+    return {
+        "error_over_copy": err / copy if copy > 0 else float("nan"),
+        "action_over_world": moved / copy if copy > 0 else float("nan"),
+    }
 
 
 @torch.no_grad()
-def validate(model: nn.Module, val_ds, indices: list[int], *, encoder, env: dist.DistEnv, micro_batch: int,
-             rollout_steps: int, amp: str) -> dict[str, float]:
+def validate(
+    model: nn.Module,
+    val_ds,
+    indices: list[int],
+    *,
+    encoder,
+    env: dist.DistEnv,
+    micro_batch: int,
+    rollout_steps: int,
+    amp: str,
+) -> dict[str, float]:
     """Loss terms and per-view L1 of ``rollout_steps``-step open-loop rollouts on held-out clips.
 
     ``indices`` are split over ranks (``indices[rank::world]``); sums are all-reduced so every rank returns
     the same means over all of them.
     """
     model.eval()
-    mine = indices[env.rank::env.world_size]
+    mine = indices[env.rank :: env.world_size]
     keys = [f"{v}/{t}" for v in model.views for t in ("tf", "ar")] + [f"{v}/rollout_l1" for v in model.views]
     sums = torch.zeros(len(keys) + 2, dtype=torch.float64)  # terms..., total, count
     proxy = torch.zeros(len(model.views), 4, dtype=torch.float64)  # per view: the sums of proxy_sums
     for start in range(0, len(mine), micro_batch):
-        batch = collate_clips([val_ds[i] for i in mine[start:start + micro_batch]])
+        batch = collate_clips([val_ds[i] for i in mine[start : start + micro_batch]])
         feats, states, actions = clip_features(batch, encoder, model.views, env.device)
         B = states.shape[0]
         with autocast_context(amp, env.device):
@@ -176,8 +194,8 @@ def validate(model: nn.Module, val_ds, indices: list[int], *, encoder, env: dist
             total, terms = model.loss(z, states, actions)
             z0 = {v: z[v][:, 0] for v in model.views}  # [B, P, D]
             pred = model.rollout(z0, states[:, 0], actions[:, :rollout_steps])  # {view: [B, K, P, D]}
-        vals = [float(terms[k]) for k in keys[:2 * len(model.views)]]
-        vals += [float((pred[v].float() - z[v][:, 1:rollout_steps + 1].float()).abs().mean()) for v in model.views]
+        vals = [float(terms[k]) for k in keys[: 2 * len(model.views)]]
+        vals += [float((pred[v].float() - z[v][:, 1 : rollout_steps + 1].float()).abs().mean()) for v in model.views]
         sums += torch.tensor([x * B for x in vals] + [float(total) * B, B], dtype=torch.float64)
         with autocast_context(amp, env.device):
             ps = proxy_sums(model, z, states, actions)
@@ -194,9 +212,17 @@ def validate(model: nn.Module, val_ds, indices: list[int], *, encoder, env: dist
     return out
 
 
-def train(cfg, out_dir: str | Path, *, sources=None, cache_dir: str | Path | None = None,
-          max_steps: int | None = None, resume: bool = False, device: str | None = None,
-          progress: bool = True) -> dict:
+def train(
+    cfg,
+    out_dir: str | Path,
+    *,
+    sources=None,
+    cache_dir: str | Path | None = None,
+    max_steps: int | None = None,
+    resume: bool = False,
+    device: str | None = None,
+    progress: bool = True,
+) -> dict:
     """Train ``cfg``'s world model; write checkpoints and logs to ``out_dir``; return the summary dict.
 
     Args:
@@ -224,8 +250,9 @@ def train(cfg, out_dir: str | Path, *, sources=None, cache_dir: str | Path | Non
         cfg = apply_sources(cfg, sources)
     env = dist.setup(device)
     try:
-        return _train(cfg, Path(out_dir), env, cache_dir=cache_dir, max_steps=max_steps, resume=resume,
-                      progress=progress)
+        return _train(
+            cfg, Path(out_dir), env, cache_dir=cache_dir, max_steps=max_steps, resume=resume, progress=progress
+        )
     finally:
         dist.teardown(env)
 
@@ -268,8 +295,12 @@ def _encoder_and_data(cfg, env: dist.DistEnv, cache_dir):
     from duetwm.train.cache import FeatureCache
 
     encoder = build_encoder(cfg.encoder, device=env.device)
-    enc_info = {"encoder_fingerprint": encoder.fingerprint(), "enc_dim": int(encoder.dim),
-                "patch_grid": list(encoder.patch_grid), "image_size": int(encoder.image_size)}
+    enc_info = {
+        "encoder_fingerprint": encoder.fingerprint(),
+        "enc_dim": int(encoder.dim),
+        "patch_grid": list(encoder.patch_grid),
+        "image_size": int(encoder.image_size),
+    }
     accepted = encoder.accepted_fingerprints()  # its fingerprint and the older, dtype-hashing forms
     enc_flops = encoder_flops_per_image(encoder)
     cache = None
@@ -289,8 +320,18 @@ def _encoder_and_data(cfg, env: dist.DistEnv, cache_dir):
     return encoder, enc_info, accepted, enc_flops, cache, train_ds, val_ds, weights
 
 
-def _backward(ddp_model, loader_iter, encoder, views, term_keys, env: dist.DistEnv, accum: int, amp: str,
-              clip_groups, grad_clip: float) -> torch.Tensor:
+def _backward(
+    ddp_model,
+    loader_iter,
+    encoder,
+    views,
+    term_keys,
+    env: dist.DistEnv,
+    accum: int,
+    amp: str,
+    clip_groups,
+    grad_clip: float,
+) -> torch.Tensor:
     """Forward/backward over ``accum`` micro-batches (DDP syncs gradients on the last one) and gradient
     clipping; returns ``[terms..., total, grad_norm]`` on the CPU (one host sync per step)."""
     micro_terms = torch.zeros(len(term_keys) + 1, device=env.device)  # stays on device: no sync
@@ -313,8 +354,10 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
     tcfg, world, accum = cfg.train, env.world_size, cfg.train.grad_accum
     last_step = tcfg.steps if max_steps is None else min(max_steps, tcfg.steps)
     if tcfg.batch_size % (accum * world) != 0:
-        raise ConfigError(f"config field 'train.batch_size' = {tcfg.batch_size}: must be divisible by "
-                          f"train.grad_accum ({accum}) x number of processes ({world})")
+        raise ConfigError(
+            f"config field 'train.batch_size' = {tcfg.batch_size}: must be divisible by "
+            f"train.grad_accum ({accum}) x number of processes ({world})"
+        )
     micro_batch = tcfg.batch_size // (accum * world)
     if env.is_main:
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -337,19 +380,30 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
     n_params = sum(p.numel() for p in params)
     # gradient clipping acts on the global norm; the independent dual-view baseline clips each view's head
     # on its own, so that it trains exactly like two separate single-view runs
-    clip_groups = ([[p for p in model.predictors[v].parameters() if p.requires_grad] for v in model.views]
-                   if cfg.model.variant == "independent" else [params])
+    clip_groups = (
+        [[p for p in model.predictors[v].parameters() if p.requires_grad] for v in model.views]
+        if cfg.model.variant == "independent"
+        else [params]
+    )
     # FLOPs: forward + backward of the world model ~ 3x its forward; the encoder runs forward only,
     # and only when features are not cached.
     model_flops_step = 3 * int(model.flops_per_clip(cfg.data.frames)) * tcfg.batch_size
     enc_flops_step = 0 if cache is not None else enc_flops * len(model.views) * cfg.data.frames * tcfg.batch_size
     flops_step = model_flops_step + enc_flops_step
-    sampler = StepBatchSampler(len(train_ds), tcfg.batch_size, accum, rank=env.rank, world_size=world,
-                               seed=cfg.data.seed, weights=weights)
+    sampler = StepBatchSampler(
+        len(train_ds), tcfg.batch_size, accum, rank=env.rank, world_size=world, seed=cfg.data.seed, weights=weights
+    )
     counters = {"step": 0, "flops_done": 0.0, "nonfinite_total": 0, "resumed_from": None}
     if resume:
-        counters = resume_checkpoint(run_dir, model=model, optimizer=optimizer, scheduler=scheduler, sampler=sampler,
-                                     model_cfg=cfg.model, accepted_fingerprints=accepted)
+        counters = resume_checkpoint(
+            run_dir,
+            model=model,
+            optimizer=optimizer,
+            scheduler=scheduler,
+            sampler=sampler,
+            model_cfg=cfg.model,
+            accepted_fingerprints=accepted,
+        )
     start_step, flops_done = counters["step"], counters["flops_done"]
     sampler.start_step = start_step
 
@@ -358,9 +412,14 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
         from torch.nn.parallel import DistributedDataParallel as DDP
 
         ddp_model = DDP(ddp_model, device_ids=[env.device.index] if env.device.type == "cuda" else None)
-    loader = DataLoader(EpochItems(train_ds), batch_sampler=sampler, num_workers=cfg.data.num_workers,
-                        collate_fn=collate_clips, pin_memory=env.device.type == "cuda",
-                        persistent_workers=cfg.data.num_workers > 0)
+    loader = DataLoader(
+        EpochItems(train_ds),
+        batch_sampler=sampler,
+        num_workers=cfg.data.num_workers,
+        collate_fn=collate_clips,
+        pin_memory=env.device.type == "cuda",
+        persistent_workers=cfg.data.num_workers > 0,
+    )
 
     # --- logging --------------------------------------------------------------------------------------
     logger = RunLogger(run_dir, enabled=env.is_main)
@@ -369,33 +428,53 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
         if env.device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(env.device)
     if env.is_main and progress:
-        tqdm.write(f"duet train: {n_params / 1e6:.2f}M trainable parameters, {world} process(es), global batch "
-                   f"{tcfg.batch_size} = {world} x {accum} x {micro_batch}, {flops_step:.3g} FLOPs/step "
-                   f"({'cached features' if cache is not None else 'encoding on the fly'})")
+        tqdm.write(
+            f"duet train: {n_params / 1e6:.2f}M trainable parameters, {world} process(es), global batch "
+            f"{tcfg.batch_size} = {world} x {accum} x {micro_batch}, {flops_step:.3g} FLOPs/step "
+            f"({'cached features' if cache is not None else 'encoding on the fly'})"
+        )
     term_keys = [f"{v}/{t}" for v in model.views for t in ("tf", "ar")]
     stats = LossWindow(term_keys, counters["nonfinite_total"])
 
     def save(step: int) -> Path | None:
         path = None
         if env.is_main:
-            state = {"step": step, "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
-                     "sampler": sampler.state_dict(step), "flops_done": flops_done,
-                     "nonfinite_total": stats.nonfinite_total}
-            path = save_checkpoint(run_dir, step, model_state=trainable_state_dict(model), state=state,
-                                   config_yaml=cfg.to_yaml(), meta={**enc_info, "world_size": world},
-                                   keep_last=tcfg.keep_last)
+            state = {
+                "step": step,
+                "optimizer": optimizer.state_dict(),
+                "scheduler": scheduler.state_dict(),
+                "sampler": sampler.state_dict(step),
+                "flops_done": flops_done,
+                "nonfinite_total": stats.nonfinite_total,
+            }
+            path = save_checkpoint(
+                run_dir,
+                step,
+                model_state=trainable_state_dict(model),
+                state=state,
+                config_yaml=cfg.to_yaml(),
+                meta={**enc_info, "world_size": world},
+                keep_last=tcfg.keep_last,
+            )
         dist.barrier(env)
         return path
 
     # --- the loop -----------------------------------------------------------------------------------
     last_train, last_val, t_start, data_iter = {}, {}, time.perf_counter(), iter(loader)
-    bar = tqdm(total=last_step, initial=start_step, desc="train", unit="step", dynamic_ncols=True,
-               disable=not (env.is_main and progress))
+    bar = tqdm(
+        total=last_step,
+        initial=start_step,
+        desc="train",
+        unit="step",
+        dynamic_ncols=True,
+        disable=not (env.is_main and progress),
+    )
     step = start_step
     try:
         while step < last_step:
-            step_vals = _backward(ddp_model, data_iter, encoder, model.views, term_keys, env, accum, tcfg.amp,
-                                  clip_groups, tcfg.grad_clip)  # [terms..., total, grad_norm]
+            step_vals = _backward(
+                ddp_model, data_iter, encoder, model.views, term_keys, env, accum, tcfg.amp, clip_groups, tcfg.grad_clip
+            )  # [terms..., total, grad_norm]
             # every rank takes the same decision: skip the update if any rank saw a non-finite loss or gradient
             bad = torch.tensor([0.0 if bool(torch.isfinite(step_vals).all()) else 1.0])
             dist.all_reduce_sum(bad, env)
@@ -412,14 +491,27 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
             flops_done += flops_step
             bar.update(1)
             if step % tcfg.log_every == 0 or step == last_step:
-                last_train = {**stats.flush(env, tcfg.batch_size), "lr": lr, "flops/step": flops_step,
-                              "flops/total": flops_done, "nonfinite_total": stats.nonfinite_total,
-                              **peak_memory_gb(env.device)}
+                last_train = {
+                    **stats.flush(env, tcfg.batch_size),
+                    "lr": lr,
+                    "flops/step": flops_step,
+                    "flops/total": flops_done,
+                    "nonfinite_total": stats.nonfinite_total,
+                    **peak_memory_gb(env.device),
+                }
                 logger.log("train", step, last_train)
                 bar.set_postfix(loss=f"{last_train['loss/total']:.4f}", lr=f"{lr:.2e}")
             if val_idx and (step % tcfg.val_every == 0 or step == last_step):
-                last_val = validate(model, val_ds, val_idx, encoder=encoder, env=env, micro_batch=micro_batch,
-                                    rollout_steps=K_val, amp=tcfg.amp)
+                last_val = validate(
+                    model,
+                    val_ds,
+                    val_idx,
+                    encoder=encoder,
+                    env=env,
+                    micro_batch=micro_batch,
+                    rollout_steps=K_val,
+                    amp=tcfg.amp,
+                )
                 logger.log("val", step, last_val)
             if step % tcfg.ckpt_every == 0 or step == last_step:
                 save(step)
@@ -429,35 +521,63 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
 
     wall = time.perf_counter() - t_start
     summary = {
-        "name": cfg.name, "run_dir": str(run_dir), "variant": cfg.model.variant, "views": list(model.views),
-        "steps": step, "start_step": start_step, "total_steps": tcfg.steps, "resumed_from": counters["resumed_from"],
-        "world_size": world, "global_batch": tcfg.batch_size, "grad_accum": accum, "micro_batch": micro_batch,
-        "device": str(env.device), "cache": str(cache_dir) if cache_dir is not None else None,
-        "params_trainable": n_params, "train_clips": len(train_ds), "val_clips": len(val_idx),
-        "model_flops_per_step": model_flops_step, "encoder_flops_per_step": enc_flops_step,
-        "flops_per_step": flops_step, "total_flops": flops_done,
+        "name": cfg.name,
+        "run_dir": str(run_dir),
+        "variant": cfg.model.variant,
+        "views": list(model.views),
+        "steps": step,
+        "start_step": start_step,
+        "total_steps": tcfg.steps,
+        "resumed_from": counters["resumed_from"],
+        "world_size": world,
+        "global_batch": tcfg.batch_size,
+        "grad_accum": accum,
+        "micro_batch": micro_batch,
+        "device": str(env.device),
+        "cache": str(cache_dir) if cache_dir is not None else None,
+        "params_trainable": n_params,
+        "train_clips": len(train_ds),
+        "val_clips": len(val_idx),
+        "model_flops_per_step": model_flops_step,
+        "encoder_flops_per_step": enc_flops_step,
+        "flops_per_step": flops_step,
+        "total_flops": flops_done,
         "paper_config_flops": PAPER_TRAIN_FLOPS,
-        "wall_s": wall, "clips_per_s": (step - start_step) * tcfg.batch_size / max(wall, 1e-9),
-        "nonfinite_total": stats.nonfinite_total, "train": last_train, "val": last_val,
+        "wall_s": wall,
+        "clips_per_s": (step - start_step) * tcfg.batch_size / max(wall, 1e-9),
+        "nonfinite_total": stats.nonfinite_total,
+        "train": last_train,
+        "val": last_val,
         "checkpoint": str(ckpt_path) if env.is_main and (ckpt_path := latest_checkpoint(run_dir)) else None,
-        **peak_memory_gb(env.device), "encoder": enc_info,
+        **peak_memory_gb(env.device),
+        "encoder": enc_info,
     }
     if env.is_main:
         write_json(run_dir / "summary.json", summary)
     return summary
 
 
-def _report_nonfinite(stats: LossWindow, step: int, step_vals: torch.Tensor, logger: RunLogger, env: dist.DistEnv,
-                      max_nonfinite: int, run_dir: Path) -> None:
+def _report_nonfinite(
+    stats: LossWindow,
+    step: int,
+    step_vals: torch.Tensor,
+    logger: RunLogger,
+    env: dist.DistEnv,
+    max_nonfinite: int,
+    run_dir: Path,
+) -> None:
     """Log a skipped update; stop the run (:class:`NonFiniteLossError`) after ``max_nonfinite`` in a row."""
     loss, grad_norm, n = float(step_vals[-2]), float(step_vals[-1]), stats.consecutive_nonfinite
     logger.log("nonfinite", step, {"loss": loss, "grad_norm": grad_norm, "consecutive": n})
     if env.is_main:
-        tqdm.write(f"duet train: step {step}: non-finite loss/gradient (loss {loss}, grad norm {grad_norm}); "
-                   f"update skipped ({n}/{max_nonfinite} in a row)")
+        tqdm.write(
+            f"duet train: step {step}: non-finite loss/gradient (loss {loss}, grad norm {grad_norm}); "
+            f"update skipped ({n}/{max_nonfinite} in a row)"
+        )
     if n >= max_nonfinite:
         good = latest_checkpoint(run_dir)
         raise NonFiniteLossError(
             f"{n} consecutive non-finite losses (train.max_nonfinite={max_nonfinite}) at step {step}; stopped. "
             f"Last good checkpoint: {good if good is not None else 'none yet'} (lower train.lr, check the data, "
-            f"or resume with --resume)")
+            f"or resume with --resume)"
+        )
