@@ -15,8 +15,8 @@ demo-quick: setup
 
 # lint: ruff's pyflakes, import-order and bugbear rules, and its formatter, as configured in pyproject.toml
 lint: setup
-	.venv/bin/ruff check src tests benchmarks
-	.venv/bin/ruff format --check src tests benchmarks
+	.venv/bin/ruff check src tests benchmarks scripts
+	.venv/bin/ruff format --check src tests benchmarks scripts
 
 test: lint
 	.venv/bin/python -m pytest -q
