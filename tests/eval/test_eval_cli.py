@@ -34,7 +34,7 @@ def test_duet_eval_baselines_on_real_sim(tmp_path, capsys):
     assert ent == json.loads((out / "results.json").read_text())["entries"]
     assert ent["oracle"]["overall"]["sr"] == 100.0 and ent["zero"]["overall"]["sr"] == 0.0
     assert ent["oracle"]["overall"]["fpe_mean"] < 5.0 < ent["zero"]["overall"]["fpe_mean"]
-    assert "| -- | -- | oracle | 1 | 100.0% |" in (out / "results.md").read_text()
+    assert "| -- | -- | oracle | 1 | 100.0% [21, 100] |" in (out / "results.md").read_text()
     run = json.loads((out / "runs" / "oracle" / "reach_apple" / "run0000.json").read_text())
     assert run["steps"] == 8 and run["seed"] == 0
 

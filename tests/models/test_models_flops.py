@@ -11,8 +11,6 @@ from torch.nn.attention import SDPBackend, sdpa_kernel
 from torch.utils.flop_counter import FlopCounterMode
 from wm_tiny_helpers import tiny_clip, tiny_model
 
-from duetwm.train.trainer import model_flops_per_clip
-
 CASES = [
     ("duet", ("side", "wrist"), {}),
     ("single", ("side",), {}),
@@ -42,7 +40,7 @@ def test_flops_per_clip_equals_the_loss_forward_and_3x_bounds_its_backward(varia
     model = tiny_model(variant, views, **kw)
     z, s, a = tiny_clip(views, B=1, T=5)
     with torch.no_grad():
-        assert counted(lambda: model.loss(z, s, a)) == model.flops_per_clip(5) == model_flops_per_clip(model, 5)
+        assert counted(lambda: model.loss(z, s, a)) == model.flops_per_clip(5)  # what the trainer counts
     B = 3
     z, s, a = tiny_clip(views, B=B, T=5)
     fwd_bwd = counted(lambda: model.loss(z, s, a)[0].backward())

@@ -82,8 +82,10 @@ def _obs():
 
 
 class EncodingModel(LinearModel):
-    def encode_observation(self, obs):
-        return {"side": torch.as_tensor(obs["state"], dtype=torch.float32).reshape(1, 7)}
+    needs_state = True  # latents from the state (duetwm.core.WorldModel)
+
+    def encode(self, images, states=None):
+        return {"side": torch.as_tensor(states, dtype=torch.float32).reshape(1, 1, 7)}
 
 
 def _policy(warm_start):

@@ -124,7 +124,7 @@ PRESETS: dict[str, StudyPreset] = {
             SuiteRun("shifts", runs=1, cases=10, max_steps=40),
             SuiteRun("camera", runs=1, cases=10, max_steps=40),
         ),
-        sim_plan={"samples": 16, "topk": 4, "iterations": 2},
+        sim_plan={"samples": 8, "topk": 2, "iterations": 2},
     ),
     "paper": StudyPreset(
         name="paper",

@@ -25,8 +25,6 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
-import torch
-
 from duetwm.errors import CheckpointError
 
 DEFAULT_ENCODER = "facebook/vjepa2-vitg-fpc64-256"
@@ -47,6 +45,8 @@ def read_official_checkpoint(path: str | Path) -> tuple[dict, dict]:
     if not path.is_file():
         raise CheckpointError(f"{path}: no such V-JEPA 2-AC checkpoint file")
     try:
+        import torch  # here, not at the top: `duet --help` stays torch-free
+
         ck = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises many types for truncated/corrupt pickles
         raise CheckpointError(f"{path}: not a readable torch checkpoint: {e}") from None
@@ -64,7 +64,7 @@ def _encoder_width(enc_sd: dict) -> int | None:
     from duetwm.models.vjepa2_ac import strip_prefixes
 
     w = strip_prefixes(enc_sd).get("patch_embed.proj.weight")
-    return int(w.shape[0]) if isinstance(w, torch.Tensor) else None
+    return int(w.shape[0]) if w is not None else None
 
 
 def init_heads_from_vjepa2_ac(model, checkpoint: str | Path) -> None:
@@ -129,7 +129,7 @@ def import_vjepa2_ac(
         "file": checkpoint.name,
         "sha256": _file_sha256(checkpoint),
         "encoder_tensors": len(enc_sd),
-        "encoder_params": int(sum(t.numel() for t in enc_sd.values() if isinstance(t, torch.Tensor))),
+        "encoder_params": int(sum(t.numel() for t in enc_sd.values() if hasattr(t, "numel"))),
     }
     meta = {
         "encoder_fingerprint": encoder.fingerprint(),
