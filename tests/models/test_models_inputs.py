@@ -41,7 +41,8 @@ def test_sincos_state_is_continuous_across_the_roll_wrap():
         with torch.no_grad():
             for v in m.views:  # make the state token matter so that the raw encoding's jump shows
                 m.predictors[v].state_embed.weight.mul_(50.0)
-        a, b = m.forward_clip(z, near_pi, actions), m.forward_clip(z, near_minus_pi, actions)
+        with torch.no_grad():
+            a, b = m.forward_clip(z, near_pi, actions), m.forward_clip(z, near_minus_pi, actions)
         gap = max(float((a[v] - b[v]).abs().max()) for v in a)
         assert (gap < 1e-3) == continuous, (enc, gap)
 

@@ -391,25 +391,32 @@ def load_records(out: Path, entry: str, tasks: list[str], runs: int) -> list[dic
     return recs
 
 
-def write_results(out: Path, entries: list[Entry], tasks: list[str], runs: int, title: str = "") -> dict:
-    """Aggregate per-run files into ``results.json`` / ``results.md`` / ``results.png``."""
+def write_results(
+    out: Path, entries: list[Entry], tasks: list[str], runs: int | dict[str, int], title: str = ""
+) -> dict:
+    """Aggregate per-run files into ``results.json`` / ``results.md`` / ``results.png``.
+
+    ``runs`` is runs per task for every entry, or ``{entry: runs}`` where entries ran different counts
+    (the study's ``cem-sim`` row).
+    """
     out = Path(out)
-    recs = {e.name: load_records(out, e.name, tasks, runs) for e in entries}
+    per_entry = runs if isinstance(runs, dict) else {e.name: runs for e in entries}
+    recs = {e.name: load_records(out, e.name, tasks, per_entry[e.name]) for e in entries}
     meta = {e.name: {"views": e.views, "kind": e.planner} for e in entries}
     results = tables.aggregate(recs, meta)
-    expected = len(tasks) * runs
+    expected = {name: len(tasks) * n for name, n in per_entry.items()}
     results.update(
         {
             "tasks": tasks,
             "runs_per_task": runs,
-            "expected_runs_per_entry": expected,
-            "complete": all(len(r) == expected for r in recs.values()),
+            "expected_runs_per_entry": expected if isinstance(runs, dict) else len(tasks) * runs,
+            "complete": all(len(recs[name]) == expected[name] for name in recs),
         }
     )
     write_json(out / "results.json", results, indent=1)
     md = tables.markdown_tables(results, title=title)
     if not results["complete"]:
-        md = f"_Incomplete: {sum(len(r) for r in recs.values())} of {expected * len(entries)} runs finished._\n\n" + md
+        md = f"_Incomplete: {sum(len(r) for r in recs.values())} of {sum(expected.values())} runs finished._\n\n" + md
     write_text(out / "results.md", md)
     tables.plot(results, out / "results.png", title=title)
     return results

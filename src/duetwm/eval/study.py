@@ -281,7 +281,8 @@ def eval_stage(
     if sim:
         evaluate(sim, cases, min(suite.sim_runs, suite.runs), seed, out, title=f"{suite.suite} (cem-sim)", **kw)
     # one table for all entries: the cem-sim row over its runs, every other row over suite.runs
-    return write_results(out, entries, cases, suite.runs, title=f"{suite.suite} ({preset.name} study)")
+    runs = {e.name: min(suite.sim_runs, suite.runs) if e.planner == "cem-sim" else suite.runs for e in entries}
+    return write_results(out, entries, cases, runs, title=f"{suite.suite} ({preset.name} study)")
 
 
 # --------------------------------------------------------------------------------------------- tables
@@ -386,7 +387,8 @@ def plot_study(study: dict, path: Path) -> None:
         hi = np.array([rows[n].get("sr_hi", np.nan) for n in names])
         x = np.arange(len(names))
         ax.bar(x, sr, color=["tab:blue" if n == study["reference"] else "tab:gray" for n in names])
-        ax.errorbar(x, sr, yerr=[sr - lo, hi - sr], fmt="none", ecolor="black", capsize=3)
+        yerr = np.clip([sr - lo, hi - sr], 0.0, None)  # Wilson bounds equal SR at 0% and 100% (rounding)
+        ax.errorbar(x, sr, yerr=yerr, fmt="none", ecolor="black", capsize=3)
         ax.set_xticks(x)
         ax.set_xticklabels(names, rotation=45, ha="right", fontsize=8)
         ax.set_ylim(0, 100)
