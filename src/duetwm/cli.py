@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from duetwm.errors import DuetError
@@ -37,7 +38,16 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def headless_rendering() -> None:
+    """Render offscreen with EGL when no display is there and the user chose no MuJoCo GL backend
+    (the one place every rendering command goes through; a user's own ``MUJOCO_GL`` always wins)."""
+    if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
+        os.environ["MUJOCO_GL"] = "egl"
+        os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+
 def main(argv: list[str] | None = None) -> int:
+    headless_rendering()
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
