@@ -41,6 +41,28 @@ def test_every_preset_config_loads():
             assert cfg.model.variant in ("duet", "noxattn", "single")
 
 
+def test_the_presets_shared_plan_reaches_every_entry(tmp_path, monkeypatch):
+    # Checkpoints trained with another search (here 0.3 rad) are evaluated with the study's own.
+    from dataclasses import replace
+
+    import duetwm.train.checkpoint as ck
+    from duetwm.config import load_config
+
+    def fake_load(path, with_encoder=False, **kw):
+        cfg = load_config("study-single-side" if Path(path).name in ("side", "wrist") else "study-duet")
+        return None, replace(cfg, plan=replace(cfg.plan, init_std=(0.03,) * 3 + (0.3,) * 3 + (0.2,), samples=99))
+
+    monkeypatch.setattr(ck, "load_world_model", fake_load)
+    cpu = replace(S.PRESETS["cpu"], plan={"init_std": (0.03,) * 3 + (0.05,) * 3 + (0.2,)})
+    reach = next(s for s in cpu.suites if s.suite == "reach")
+    entries = {e.name: e for e in S.study_entries(cpu, tmp_path, reach)}
+    assert set(entries) == {"DUET", "noxattn", "side", "wrist", "independent", "cem-sim", "random", "zero", "oracle"}
+    for e in entries.values():
+        assert e.plan.init_std == cpu.plan["init_std"], e.name
+    assert entries["DUET"].plan.samples == 99  # what the preset does not set stays the checkpoint's
+    assert entries["cem-sim"].plan.samples == cpu.sim_plan["samples"]
+
+
 def test_evenly_spaced_subsets():
     items = list(range(10))
     assert S.evenly_spaced(items, None) == items and S.evenly_spaced(items, 20) == items

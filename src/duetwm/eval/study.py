@@ -79,6 +79,9 @@ class StudyPreset:
         independent: add the independent dual-view baseline (the side and wrist runs joined).
         suites: the evaluation suites.
         baselines: model-free rows (``random``, ``zero``, ``oracle``).
+        plan: planner settings every entry of the study shares, applied over each checkpoint's own
+            ``plan`` section, so that every row of a table searches alike (and a study re-evaluated
+            with other settings does not need retraining).
         sim_plan: planner overrides of the ``cem-sim`` upper bound (fewer samples: each is a render).
         reference: the entry the paired comparisons are made against.
     """
@@ -91,6 +94,7 @@ class StudyPreset:
     suites: tuple[SuiteRun, ...]
     independent: bool = True
     baselines: tuple[str, ...] = ("random", "zero", "oracle")
+    plan: dict = field(default_factory=dict)
     sim_plan: dict = field(default_factory=dict)
     reference: str = "DUET"
 
@@ -217,6 +221,9 @@ def study_entries(preset: StudyPreset, train_dir: Path, suite: SuiteRun) -> list
     from duetwm.eval.runner import Entry
     from duetwm.train.checkpoint import load_world_model
 
+    def shared(plan):
+        return replace(plan, **preset.plan)
+
     entries, cfgs = [], {}
     for m in preset.models:
         _, cfg = load_world_model(train_dir / m.name, with_encoder=False)
@@ -226,7 +233,7 @@ def study_entries(preset: StudyPreset, train_dir: Path, suite: SuiteRun) -> list
                 name=m.name,
                 planner="cem",
                 checkpoints=[str(train_dir / m.name)],
-                plan=cfg.plan,
+                plan=shared(cfg.plan),
                 views=list(cfg.model.views),
                 image_size=cfg.encoder.image_size,
             )
@@ -238,7 +245,7 @@ def study_entries(preset: StudyPreset, train_dir: Path, suite: SuiteRun) -> list
                 name="independent",
                 planner="cem",
                 checkpoints=[str(train_dir / "side"), str(train_dir / "wrist")],
-                plan=cfgs["side"].plan,
+                plan=shared(cfgs["side"].plan),
                 views=["side", "wrist"],
                 image_size=ref.encoder.image_size,
             )
@@ -248,14 +255,14 @@ def study_entries(preset: StudyPreset, train_dir: Path, suite: SuiteRun) -> list
             Entry(
                 name="cem-sim",
                 planner="cem-sim",
-                plan=replace(ref.plan, **preset.sim_plan),
+                plan=replace(shared(ref.plan), **preset.sim_plan),
                 views=["side", "wrist"],
                 image_size=ref.encoder.image_size,
                 encoder=EncoderConfig(**asdict(ref.encoder)),
             )
         )
     for b in preset.baselines:
-        entries.append(Entry(name=b, planner=b, plan=ref.plan, image_size=ref.encoder.image_size))
+        entries.append(Entry(name=b, planner=b, plan=shared(ref.plan), image_size=ref.encoder.image_size))
     return entries
 
 
