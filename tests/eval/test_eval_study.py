@@ -95,10 +95,22 @@ def test_paired_tables_read_the_per_run_files(tmp_path):
     assert (c["fpe_wins"], c["fpe_losses"], c["fpe_ties"]) == (3, 1, 0)
 
 
-def run_quick(out: Path) -> dict:
+def run_quick(out: Path, *extra: str) -> dict:
     env = dict(os.environ)
     proc = subprocess.run(
-        [sys.executable, "-m", "duetwm.cli", "study", "--preset", "cpu", "--quick", "--json", "--out", str(out)],
+        [
+            sys.executable,
+            "-m",
+            "duetwm.cli",
+            "study",
+            "--preset",
+            "cpu",
+            "--quick",
+            "--json",
+            "--out",
+            str(out),
+            *extra,
+        ],
         capture_output=True,
         text=True,
         env=env,
@@ -132,6 +144,17 @@ def test_quick_study_runs_every_stage_and_resumes(tmp_path):
     assert again["tables"] == first["tables"]
     study2 = json.loads(Path(again["study"]).read_text())
     assert all(t["skipped"] for t in study2["train"].values())
+
+    # another seed reuses the data and models and evaluates other scenes, next to seed 0's results
+    other = run_quick(out, "--seed", "5")
+    assert Path(other["study"]) == out / "seed-5" / "study.json"
+    study3 = json.loads(Path(other["study"]).read_text())
+    assert all(t["skipped"] for t in study3["train"].values())
+    seeds = {
+        d: {json.loads(p.read_text())["seed"] for p in (d / "eval" / "reach" / "runs" / "DUET").rglob("run*.json")}
+        for d in (out, out / "seed-5")
+    }
+    assert seeds[out] and seeds[out / "seed-5"] and not seeds[out] & seeds[out / "seed-5"]
 
 
 def test_eval_shards_need_trained_models(tmp_path):

@@ -120,7 +120,13 @@ def _study_args(p, default_out: str | None) -> None:
         help="study directory" + (f" (default {default_out})" if default_out else ""),
     )
     p.add_argument("--quick", action="store_true", help="smoke test of the same stages (minutes)")
-    p.add_argument("--seed", type=int, default=0, help="moves every evaluation seed (seed + 1000 t + r)")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="moves every evaluation seed (seed + 1000 t + r); seeds at least the run count apart meet disjoint "
+        "scenes; data and models are reused and another seed writes OUT/seed-S/",
+    )
     p.add_argument("--workers", type=int, default=1, help="parallel processes for collection and evaluation")
     p.add_argument("--json", action="store_true", help="print only the final tables as one JSON object")
     p.add_argument("--force", action="store_true", help="delete --out and redo every stage")

@@ -423,7 +423,12 @@ def run_study(
     force: bool = False,
     as_json: bool = False,
 ) -> dict:
-    """Run (or resume) a study; writes ``OUT/study.{json,md}`` and returns the study record."""
+    """Run (or resume) a study; writes ``OUT/study.{json,md}`` and returns the study record.
+
+    The data and the trained models do not depend on ``seed``, which moves only the evaluation seeds:
+    another seed reuses them and writes its evaluation and tables under ``OUT/seed-S/``, next to seed
+    0's, so that the spread over seeds is a few more evaluations, not a new study.
+    """
     from duetwm.core import write_json, write_text
     from duetwm.eval.goal_free import collect_goal_free
     from duetwm.eval.runner import suite_tasks
@@ -442,6 +447,8 @@ def run_study(
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
     data_dir, cache_dir, train_dir = out / "data", out / "cache", out / "train"
+    results = out if seed == 0 else out / f"seed-{seed}"
+    results.mkdir(exist_ok=True)
     progress = not as_json
     log = (lambda *a: print(*a, file=sys.stderr)) if as_json else print
     timings: dict[str, float] = {}
@@ -460,7 +467,7 @@ def run_study(
                 f"run `duet study --preset {preset.name} --out {out}` once without --shard "
                 "(it collects, encodes and trains, then evaluates), or train first, then start the shards"
             )
-    prev = out / "study.json"
+    prev = results / "study.json"
     old = json.loads(prev.read_text()) if prev.is_file() else {}
     if shard[1] == 1:
         log(
@@ -501,14 +508,14 @@ def run_study(
         )
         res = timed(
             f"eval_{s.suite}",
-            lambda s=s: eval_stage(preset, s, train_dir, out / "eval" / s.suite, seed, workers, shard, progress),
+            lambda s=s: eval_stage(preset, s, train_dir, results / "eval" / s.suite, seed, workers, shard, progress),
         )
         cases = evenly_spaced(suite_tasks(s.suite), s.cases)
         names = list(res["entries"])
         suites[s.suite] = {
             "results": res,
-            "table": (out / "eval" / s.suite / "results.md").read_text(),
-            "paired": paired_tables(out / "eval" / s.suite, names, cases, s.runs, preset.reference)
+            "table": (results / "eval" / s.suite / "results.md").read_text(),
+            "paired": paired_tables(results / "eval" / s.suite, names, cases, s.runs, preset.reference)
             if preset.reference in names
             else {},
         }
@@ -529,10 +536,10 @@ def run_study(
         "timings": timings,
         "preset_settings": asdict(preset),
     }
-    write_json(out / "study.json", study)
-    plot_study(study, out / "study.png")
+    write_json(results / "study.json", study)
+    plot_study(study, results / "study.png")
     md = study_markdown(study)
-    write_text(out / "study.md", md)
+    write_text(results / "study.md", md)
     if as_json:
         print(
             json.dumps(
@@ -543,12 +550,12 @@ def run_study(
                     "proxy": study["proxy"],
                     "paired": {k: v["paired"] for k, v in suites.items()},
                     "timings": timings,
-                    "study": str(out / "study.json"),
+                    "study": str(results / "study.json"),
                 },
                 indent=1,
             )
         )
     else:
         print(md)
-        print(f"[study] {out / 'study.md'}, {out / 'study.json'}, {out / 'study.png'}")
+        print(f"[study] {results / 'study.md'}, {results / 'study.json'}, {results / 'study.png'}")
     return study
