@@ -71,11 +71,17 @@ def home_state() -> np.ndarray:
 
 
 def analytic_policy(
-    goal_state: np.ndarray | None, *, samples: int = 64, safety: dict | None = None, log_path=None, **serve_kw
+    goal_state: np.ndarray | None,
+    *,
+    samples: int = 64,
+    safety: dict | None = None,
+    log_path=None,
+    plan: dict | None = None,
+    **serve_kw,
 ) -> Policy:
     """The analytic (pose-based) world model behind a real CEM planner and the Panda model."""
     model = AnalyticWorldModel()
-    plan_cfg = PlanConfig(samples=samples, topk=max(4, samples // 8), iterations=2, temperature=0.1)
+    plan_cfg = PlanConfig(samples=samples, topk=max(4, samples // 8), iterations=2, temperature=0.1, **(plan or {}))
     cfg = ServeConfig(safety=SafetyConfig(**{**SIM_SAFETY, **(safety or {})}), **serve_kw)
     img = np.zeros((IMAGE, IMAGE, 3), np.uint8)
     goal = None if goal_state is None else Goal({"side": img, "wrist": img}, np.asarray(goal_state, float))

@@ -56,3 +56,16 @@ def test_demo_policy_is_marked_and_needs_a_goal_state(tmp_path):
         build_policy(goal=[str(write_goal_dir(tmp_path / "nostate"))], demo=True)
     with pytest.raises(DuetError, match="--checkpoint"):
         build_policy(goal=None)
+
+
+def test_velocity_chunk_and_client_resize_options():
+    args = build_parser().parse_args(
+        ["serve", "--demo", "--action-space", "joint_velocity", "--chunk", "12", "--client-resize", "pad"]
+    )
+    cfg = _serve_config(None, args.action_space, False, chunk=args.chunk, client_resize=args.client_resize)
+    assert (cfg.action_space, cfg.chunk, cfg.client_resize) == ("joint_velocity", 12, "pad")
+    assert _serve_config(None, None, False, chunk=None).chunk is None  # not given: the YAML / default stays
+    with pytest.raises(ConfigError, match="serve.chunk"):
+        _serve_config(None, None, False, chunk=0)
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["serve", "--client-resize", "crop"])

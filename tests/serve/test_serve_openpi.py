@@ -281,3 +281,45 @@ def test_busy_server_refuses_extra_clients():
         msg = extra.recv(timeout=10)
         assert isinstance(msg, str) and "server busy" in msg
         _ok(first)
+
+
+def test_healthz_answers_200_without_a_websocket():
+    """Load balancers probe GET /healthz over plain HTTP: 200 without a websocket or the API key."""
+    import urllib.error
+    import urllib.request
+
+    policy = analytic_policy(_goal(), samples=16)
+    with OpenPIServer(policy, port=0, api_key="s3cret") as srv:
+        with urllib.request.urlopen(f"http://127.0.0.1:{srv.port}/healthz", timeout=10) as resp:
+            assert resp.status == 200 and resp.read() == b"ok\n"
+        with pytest.raises(urllib.error.HTTPError) as exc:  # any other plain HTTP request is no websocket
+            urllib.request.urlopen(f"http://127.0.0.1:{srv.port}/", timeout=10)
+        assert exc.value.code == 426
+        client = WebsocketClientPolicy("127.0.0.1", srv.port, api_key="s3cret")  # websockets still served
+        _ok(client)
+        client._ws.close()
+        assert srv.stats["connections"] == 1
+
+
+def test_stopped_episode_is_told_in_every_reply_until_reset_or_a_new_connection():
+    """openpi-client 0.1.2's reset() sends nothing; a stop lasts until an `endpoint: reset` request
+    (what RoboArena's client sends, with its session id) or a new connection, which starts afresh."""
+    policy = analytic_policy(_goal(), samples=16, safety={"table_height": 0.3})  # every target below the table
+    with OpenPIServer(policy, port=0) as srv:
+        client = WebsocketClientPolicy("127.0.0.1", srv.port)
+        replies = [client.infer(droid_request(HOME_Q)) for _ in range(3)]
+        assert [r["status"] for r in replies] == ["hold", "hold", "stopped"]
+        client.reset()  # local only: nothing reaches the server
+        for _ in range(2):
+            r = client.infer(droid_request(HOME_Q))
+            assert r["status"] == "stopped" and r["stop"] is True and "below_table" in r["reason"]
+            np.testing.assert_allclose(r["actions"][:, :7], np.tile(HOME_Q, (4, 1)))  # hold the joints
+            assert set(r["server_timing"]) >= {"encode_ms", "plan_ms", "safety_ms", "ik_ms", "infer_ms"}
+        fresh = WebsocketClientPolicy("127.0.0.1", srv.port)  # a new connection is a new episode
+        r = fresh.infer(droid_request(HOME_Q))
+        assert r["status"] == "hold" and (r["info"]["episode"], r["info"]["step"]) == (0, 0)
+        reply = client.infer({"endpoint": "reset", "session_id": "abc-A"})  # RoboArena's reset(reset_info)
+        assert reply["status"] == "reset" and reply["episode"] == 1
+        assert client.infer(droid_request(HOME_Q))["status"] == "hold"
+        client._ws.close()
+        fresh._ws.close()

@@ -32,7 +32,7 @@ def test_joint_targets_reach_the_interpolated_poses():
 
 def test_eef_deltas_chain_to_the_targets():
     policy = analytic_policy(_goal(), samples=48, action_space="eef")
-    assert policy.metadata()["action_space"] == "eef_delta" and policy.metadata()["action_dim"] == 7
+    assert policy.metadata()["action_space"] == "duetwm_eef_delta" and policy.metadata()["action_dim"] == 7
     s0 = home_state()
     step = policy.new_session().infer(Observation({}, None, 0.0, s0[:6].copy()))  # pose only, no joints
     assert step.status == "ok" and step.actions.shape == (4, 7)

@@ -21,7 +21,8 @@ from dataclasses import replace
 from pathlib import Path
 
 
-def _serve_config(path: str | None, action_space: str | None, no_safety: bool):
+def _serve_config(path: str | None, action_space: str | None, no_safety: bool, **fields):
+    """``ServeConfig`` from ``--config`` YAML, then the command-line fields that were given (not None)."""
     import yaml
 
     from duetwm.config import from_dict
@@ -35,8 +36,9 @@ def _serve_config(path: str | None, action_space: str | None, no_safety: bool):
         except (OSError, yaml.YAMLError) as e:
             raise ConfigError(f"serve config {path}: {e}") from None
     cfg = from_dict(ServeConfig, data, "serve")
-    if action_space is not None:
-        cfg = replace(cfg, action_space=action_space)
+    given = {k: v for k, v in {"action_space": action_space, **fields}.items() if v is not None}
+    if given:
+        cfg = replace(cfg, **given)
     if no_safety:
         cfg = replace(cfg, safety=replace(cfg.safety, enabled=False))
     return cfg
@@ -55,7 +57,9 @@ def run(args: argparse.Namespace) -> int:
             "never drive a real robot with it",
             file=sys.stderr,
         )
-    serve_cfg = _serve_config(args.config, args.action_space, args.no_safety)
+    serve_cfg = _serve_config(
+        args.config, args.action_space, args.no_safety, chunk=args.chunk, client_resize=args.client_resize
+    )
     api_key = args.api_key or os.environ.get("DUET_API_KEY") or None
     if args.host not in ("127.0.0.1", "localhost", "::1") and api_key is None and args.protocol == "openpi":
         print(f"duet serve: warning: listening on {args.host} without an API key", file=sys.stderr)
@@ -90,6 +94,10 @@ def run(args: argparse.Namespace) -> int:
     from duetwm.serve.vlagents_adapter import AGENT_NAME, DuetAgent, serve_vlagents
 
     # VLAgents / RCS default to Cartesian targets; joint targets only when asked for explicitly.
+    if serve_cfg.action_space == "joint_velocity":
+        raise DuetError(
+            "--action-space joint_velocity is a DROID (openpi protocol) action space; VLAgents takes joint or eef"
+        )
     action_mode = "joints" if args.action_space == "joint" else "xyzrpy"
     agent = DuetAgent(policy=policy, action_mode=action_mode)
     server = serve_vlagents(agent, host=args.host, port=args.port)
@@ -131,9 +139,23 @@ def add_parser(subparsers) -> None:
     p.add_argument("--api-key", default=None, help="require 'Authorization: Api-Key KEY' (default: $DUET_API_KEY)")
     p.add_argument(
         "--action-space",
-        choices=("joint", "eef"),
+        choices=("joint", "joint_velocity", "eef"),
         default=None,
-        help="joint = 7 joint positions + gripper (DROID/RoboArena); eef = end-effector deltas + gripper",
+        help="joint = 7 joint positions + gripper (RoboArena); joint_velocity = DROID normalised joint "
+        "velocities + gripper (openpi's DROID example); eef = duetwm end-effector deltas + gripper",
+    )
+    p.add_argument(
+        "--chunk",
+        type=int,
+        default=None,
+        help="actions per reply (default: 10 for joint_velocity, execute x control steps per planning step otherwise)",
+    )
+    p.add_argument(
+        "--client-resize",
+        choices=("pad", "squash", "none"),
+        default=None,
+        help="how the client resized its camera frames (openpi DROID example: pad; RoboArena: squash); undone "
+        "before the model's own data.resize",
     )
     p.add_argument("--config", metavar="YAML", help="serve settings (ServeConfig fields, safety: section)")
     p.add_argument("--samples", type=int, default=None, help="CEM samples per iteration (paper hardware: 500)")

@@ -103,9 +103,18 @@ class ServeConfig:
     """How observations come in and actions go out.
 
     Attributes:
-        action_space: ``joint`` = joint position targets (7) + gripper, what DROID / RoboArena clients
-            execute; ``eef`` = end-effector deltas ``[dx, dy, dz, droll, dpitch, dyaw]`` per control
-            step (the duetwm action convention) + absolute gripper target.
+        action_space: ``joint`` = joint position targets (7) + gripper, what RoboArena clients execute
+            (DROID ``RobotEnv(action_space="joint_position")``); ``joint_velocity`` = DROID's normalised
+            joint velocities (7; joint delta per control step = velocity x ``max_joint_delta``) +
+            gripper position, what openpi's DROID example client executes; ``eef`` = end-effector deltas
+            ``[dx, dy, dz, droll, dpitch, dyaw]`` per control step (duetwm's own convention, no DROID
+            action space) + absolute gripper target.
+        chunk: control-step actions per reply; ``None`` = 10 for ``joint_velocity`` (the length
+            openpi's DROID client asserts), else ``execute`` x ``substeps``. The server plans
+            ``ceil(chunk / substeps)`` steps ahead (at most the planner's horizon); control steps beyond
+            the planned ones repeat the last target (zero velocity).
+        max_joint_delta: joint change (radians) per control step of a unit joint velocity (DROID's
+            ``relative_max_joint_delta``, 0.2 for every joint).
         control_hz: rate at which the client executes the returned actions (DROID: 15 Hz).
         plan_dt: duration of one planning step (the world model's frame interval; 4 fps -> 0.25 s).
         execute: planned steps returned per request (each becomes ``substeps`` control steps);
@@ -114,6 +123,12 @@ class ServeConfig:
         wrist_key: observation key of the wrist camera image.
         image_resolution: ``(height, width)`` the client is asked to resize images to (metadata only;
             any size within ``[min_image_side, max_image_side]`` is accepted, the encoder resizes).
+        client_resize: how the client resized its camera frames to ``image_resolution``, undone
+            before the model's own resize (``data.resize`` of its training config): ``pad``
+            (letterboxed, openpi-client's ``resize_with_pad``: the black bands are cut off), ``squash``
+            (stretched, RoboArena's client) or ``none`` (frames arrive at the camera's aspect ratio).
+        camera_size: ``(height, width)`` of the robot's camera frames before the client resized them
+            (DROID's ZED cameras: 720 x 1280); gives the aspect ratio ``pad`` / ``squash`` undo.
         min_image_side: smallest accepted image height/width.
         max_image_side: largest accepted image height/width.
         max_message_bytes: largest accepted request (websocket frame) in bytes.
@@ -123,13 +138,17 @@ class ServeConfig:
         safety: the safety filter.
     """
 
-    action_space: Literal["joint", "eef"] = "joint"
+    action_space: Literal["joint", "joint_velocity", "eef"] = "joint"
+    chunk: int | None = None
+    max_joint_delta: float = 0.2
     control_hz: float = 15.0
     plan_dt: float = 0.25
     execute: int | None = None
     side_key: str = "observation/exterior_image_1_left"
     wrist_key: str = "observation/wrist_image_left"
     image_resolution: tuple[int, int] = (224, 224)
+    client_resize: Literal["none", "pad", "squash"] = "none"
+    camera_size: tuple[int, int] = (720, 1280)
     min_image_side: int = 16
     max_image_side: int = 1280
     max_message_bytes: int = 16 * 1024 * 1024
@@ -144,6 +163,8 @@ class ServeConfig:
         )
         check(self.plan_dt > 0 and math.isfinite(self.plan_dt), "serve.plan_dt", self.plan_dt, "must be > 0")
         check(self.execute is None or self.execute >= 1, "serve.execute", self.execute, "must be >= 1 or null")
+        check(self.chunk is None or self.chunk >= 1, "serve.chunk", self.chunk, "must be >= 1 or null")
+        check(self.max_joint_delta > 0, "serve.max_joint_delta", self.max_joint_delta, "must be > 0")
         check(bool(self.side_key), "serve.side_key", self.side_key, "must be a non-empty string")
         check(
             bool(self.wrist_key) and self.wrist_key != self.side_key,
@@ -155,6 +176,12 @@ class ServeConfig:
             len(self.image_resolution) == 2 and all(v >= 1 for v in self.image_resolution),
             "serve.image_resolution",
             self.image_resolution,
+            "needs two positive values (height, width)",
+        )
+        check(
+            len(self.camera_size) == 2 and all(v >= 1 for v in self.camera_size),
+            "serve.camera_size",
+            self.camera_size,
             "needs two positive values (height, width)",
         )
         check(self.min_image_side >= 1, "serve.min_image_side", self.min_image_side, "must be >= 1")

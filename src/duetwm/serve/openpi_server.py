@@ -9,7 +9,8 @@ Per connection:
    inference (DROID keys, below), ``"reset"`` = a new episode, optionally with a new goal
    (``goal/side_image``, ``goal/wrist_image`` uint8 images; ``goal/state`` for privileged-state
    models); the reply is one binary msgpack frame (``{"actions": [N, 8], ...}`` or the reset status);
-4. a malformed request gets one text frame ``"error: <reason>"`` and the connection is closed
+4. ``GET /healthz`` (plain HTTP, no websocket, no API key) answers 200 ``ok`` while the server runs;
+5. a malformed request gets one text frame ``"error: <reason>"`` and the connection is closed
    (1007 invalid data, 1009 too big, 1011 internal error); other connections are unaffected.
 
 Inference keys (DROID): ``observation/exterior_image_1_left`` (or ``ServeConfig.side_key``),
@@ -25,6 +26,7 @@ from __future__ import annotations
 
 import asyncio
 import hmac
+import http
 import logging
 import threading
 import time
@@ -35,10 +37,11 @@ import numpy as np
 import websockets
 from websockets.asyncio.server import ServerConnection, serve
 from websockets.frames import CloseCode
+from websockets.http11 import Request, Response
 
 from duetwm.errors import DuetError
 from duetwm.serve import codec
-from duetwm.serve.policy import Goal, Observation, Policy, RequestError, image_from, vector_from
+from duetwm.serve.policy import TIMING_KEYS, Goal, Observation, Policy, RequestError, image_from, vector_from
 
 log = logging.getLogger("duetwm.serve")
 
@@ -48,6 +51,7 @@ CARTESIAN_KEY = "observation/cartesian_position"
 GOAL_KEYS = {"side": "goal/side_image", "wrist": "goal/wrist_image"}
 GOAL_STATE_KEY = "goal/state"
 MAX_KEYS = 64
+HEALTH_PATH = "/healthz"
 
 
 def parse_request(req: Any, policy: Policy) -> tuple[str, Observation | Goal | None]:
@@ -89,8 +93,8 @@ def parse_request(req: Any, policy: Policy) -> tuple[str, Observation | Goal | N
         raise RequestError(f"missing key '{GRIPPER_KEY}' (gripper position [1], 0 = open, 1 = closed)")
     gripper = float(vector_from(GRIPPER_KEY, req[GRIPPER_KEY], 1)[0])
     pose = vector_from(CARTESIAN_KEY, req[CARTESIAN_KEY], 6) if CARTESIAN_KEY in req else None
-    if joints is None and cfg.action_space == "joint":
-        raise RequestError(f"missing key '{JOINT_KEY}' (joint positions [7], needed for joint-position actions)")
+    if joints is None and cfg.action_space != "eef":
+        raise RequestError(f"missing key '{JOINT_KEY}' (joint positions [7], needed for joint actions)")
     if joints is None and pose is None:
         raise RequestError(f"missing key '{CARTESIAN_KEY}' (end-effector pose [6]) or '{JOINT_KEY}'")
     return "infer", Observation(images, joints, gripper, pose)
@@ -135,6 +139,13 @@ class OpenPIServer:
             self.stats[key] += n
 
     # -------------------------------------------------------------- connection handling
+    def _health(self, connection: ServerConnection, request: Request) -> Response | None:
+        """``GET /healthz`` -> 200 ``ok`` over plain HTTP (load balancers, cluster launchers); no auth,
+        no websocket, nothing about the model. Every other path goes on to the websocket handshake."""
+        if request.path.split("?", 1)[0] != HEALTH_PATH:
+            return None
+        return connection.respond(http.HTTPStatus.OK, "ok\n")
+
     def _authorised(self, ws: ServerConnection) -> bool:
         if self.api_key is None:
             return True
@@ -200,7 +211,8 @@ class OpenPIServer:
                 else:
                     step = await loop.run_in_executor(self.pool, session.infer, payload)
                     reply = step.to_message()
-                reply["server_timing"] = {"infer_ms": 1000 * (time.perf_counter() - t0)}
+                timing = {**dict.fromkeys(TIMING_KEYS, 0.0), **reply.get("server_timing", {})}
+                reply["server_timing"] = {**timing, "infer_ms": 1000 * (time.perf_counter() - t0)}
                 data = codec.packb(reply)
             except DuetError as e:
                 await self._fail(ws, str(e), CloseCode.INVALID_DATA)
@@ -220,6 +232,7 @@ class OpenPIServer:
             self._handler,
             self.host,
             self.port,
+            process_request=self._health,
             max_size=self.cfg.max_message_bytes,
             compression=None,
             ping_interval=60,

@@ -10,11 +10,13 @@ One inference (:meth:`PolicySession.infer`):
 1. encode the current observation (the goal latents are cached);
 2. plan with CEM in the world model from the current state ``[x, y, z, roll, pitch, yaw, gripper]``;
 3. interpolate the first ``execute`` planned 0.25 s steps into ``substeps`` control steps each
-   (position linearly, rotation along the geodesic, gripper linearly) -> target poses ``[N, 7]``;
+   (position linearly, rotation along the geodesic, gripper linearly) -> target poses ``[N, 7]``
+   (``N = chunk``: cut to the chunk, or filled up by repeating the last target);
 4. run the safety filter on the targets (IK on the Franka model gives the joint targets); on a
    rejection replan up to ``replan_attempts`` times, then hold; after ``max_consecutive_unsafe``
    unsafe planning steps the episode stops (every later request gets the stop response until reset);
-5. return ``actions [N, 8]`` (joint positions + gripper) or ``[N, 7]`` (end-effector deltas + gripper).
+5. return ``actions [N, 8]`` (joint positions or DROID joint velocities + gripper) or ``[N, 7]``
+   (end-effector deltas + gripper), with the time spent per stage (``PolicyStep.timing``).
 
 The protocol adapters (:mod:`duetwm.serve.openpi_server`, :mod:`duetwm.serve.vlagents_adapter`)
 only translate keys and validate types with :func:`image_from` / :func:`vector_from`.
@@ -24,6 +26,7 @@ from __future__ import annotations
 
 import itertools
 import logging
+import math
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -37,11 +40,17 @@ from duetwm.core import VIEWS, WorldModel
 from duetwm.encoders.base import channels_first
 from duetwm.errors import DuetError
 from duetwm.serve.config import ServeConfig
+from duetwm.serve.images import prepare_image
 from duetwm.serve.safety import DecisionLog, SafetyFilter
 
 log = logging.getLogger("duetwm.serve")
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".npy")
+# Control steps per reply in the joint-velocity space: openpi's DROID client asserts actions (10, 8).
+DROID_VELOCITY_CHUNK = 10
+# The wire name of each action space; only the joint ones are DROID ``RobotEnv`` action spaces.
+ACTION_SPACE_NAMES = {"joint": "joint_position", "joint_velocity": "joint_velocity", "eef": "duetwm_eef_delta"}
+TIMING_KEYS = ("encode_ms", "plan_ms", "safety_ms", "ik_ms")
 
 
 class RequestError(DuetError, ValueError):
@@ -103,10 +112,15 @@ class Observation:
 
 @dataclass
 class Goal:
-    """A goal given as images per view (and, for privileged-state models only, a state ``[7]``)."""
+    """A goal given as images per view (and, for privileged-state models only, a state ``[7]``).
+
+    ``client_resize`` says how the images were resized before they came (``None``: as the
+    observations, ``ServeConfig.client_resize``; goal files are read as camera frames, ``"none"``).
+    """
 
     images: dict[str, np.ndarray]
     state: np.ndarray | None = None
+    client_resize: str | None = None
 
 
 @dataclass
@@ -119,7 +133,9 @@ class PolicyStep:
         reason: ``ok`` or the safety reason.
         targets: end-effector target poses ``[N, 7]`` (xyz, Euler "xyz", gripper) of the proposal.
         plan: the executed planned actions ``[E, 7]`` (planning steps).
-        info: diagnostics (cost, timings, attempts, episode and step counters).
+        info: diagnostics (cost, attempts, episode and step counters).
+        timing: milliseconds per stage, :data:`TIMING_KEYS` (``encode_ms``, ``plan_ms`` summed over
+            replans, ``safety_ms`` the filter without IK, ``ik_ms``).
     """
 
     actions: np.ndarray
@@ -128,6 +144,7 @@ class PolicyStep:
     targets: np.ndarray
     plan: np.ndarray
     info: dict = field(default_factory=dict)
+    timing: dict = field(default_factory=lambda: dict.fromkeys(TIMING_KEYS, 0.0))
 
     def to_message(self) -> dict:
         """The wire form used by the protocol adapters."""
@@ -139,6 +156,7 @@ class PolicyStep:
             "targets": self.targets.astype(np.float64),
             "plan": self.plan.astype(np.float64),
             "info": self.info,
+            "server_timing": dict(self.timing),
         }
 
 
@@ -198,9 +216,9 @@ def load_goal(paths: list[str] | tuple[str, ...], views: tuple[str, ...] = VIEWS
                 state = vector_from("state.json", json.loads((folder / "state.json").read_text()), 7)
             except (RequestError, ValueError) as e:
                 raise DuetError(f"goal state {folder / 'state.json'}: {e}") from None
-        return Goal(images, state)
+        return Goal(images, state, client_resize="none")
     if len(paths) == 2:
-        return Goal({"side": read_image(paths[0]), "wrist": read_image(paths[1])})
+        return Goal({"side": read_image(paths[0]), "wrist": read_image(paths[1])}, client_resize="none")
     raise DuetError(f"--goal takes a folder or two image files (side, wrist), got {[str(p) for p in paths]}")
 
 
@@ -247,6 +265,8 @@ class Policy:
         decision_log: where decisions go (default: in memory + logger).
         device: torch device of the model.
         name: model description for the metadata.
+        data_resize: how the model's training frames were resized (its ``data.resize``: ``squash`` or
+            ``crop``); received images are prepared the same way (:mod:`duetwm.serve.images`).
     """
 
     def __init__(
@@ -260,6 +280,7 @@ class Policy:
         decision_log: DecisionLog | None = None,
         device: str = "cpu",
         name: str = "duetwm",
+        data_resize: str = "squash",
     ):
         self.model = model
         self.plan_cfg = plan_cfg
@@ -267,6 +288,7 @@ class Policy:
         self.views = tuple(model.views)
         self.device = torch.device(device)
         self.name = name
+        self.data_resize = data_resize
         if make_planner is None:
             from duetwm.plan.cem import CEMPlanner
 
@@ -282,7 +304,17 @@ class Policy:
         self.log = decision_log or DecisionLog(None)
         self.privileged = bool(model.needs_state)
         self._ids = itertools.count()
-        self.execute = min(self.cfg.execute or plan_cfg.execute, plan_cfg.horizon)
+        self.chunk, self.execute = chunk_and_execute(self.cfg, plan_cfg)
+        if self.execute * self.cfg.substeps < self.chunk:
+            log.warning(
+                "the planner's horizon (%d steps = %d control steps) is shorter than the chunk (%d): the last "
+                "%d actions of every reply hold the last target (zero velocity); openpi's DROID client executes "
+                "8 per reply: --horizon 2 plans all of them",
+                plan_cfg.horizon,
+                self.execute * self.cfg.substeps,
+                self.chunk,
+                self.chunk - self.execute * self.cfg.substeps,
+            )
         sc = self.cfg.safety
         if not sc.enabled:
             log.warning("safety filter DISABLED: actions go to the robot unchecked (simulation only)")
@@ -303,14 +335,23 @@ class Policy:
 
     # -------------------------------------------------------------- encoding
     @torch.no_grad()
-    def encode(self, images: dict[str, np.ndarray], state: np.ndarray | None) -> dict[str, torch.Tensor]:
-        """Observation -> latents ``{view: [P, D]}`` (model space)."""
+    def encode(
+        self, images: dict[str, np.ndarray], state: np.ndarray | None, client_resize: str | None = None
+    ) -> dict[str, torch.Tensor]:
+        """Observation -> latents ``{view: [P, D]}`` (model space); images resized by the client as
+        ``client_resize`` (default ``ServeConfig.client_resize``) are first prepared as in training."""
         if self.privileged and state is None:
             raise RequestError("this (privileged-state) model needs the robot state to encode an observation")
         missing = [v for v in self.views if v not in images]
         if missing and not self.privileged:
             raise RequestError(f"missing camera image(s) for view(s) {missing}")
-        batch = {v: channels_first(images[v])[None].to(self.device) for v in self.views if v in images}  # [1, 3, H, W]
+        how = client_resize or self.cfg.client_resize
+        prepared = {
+            v: prepare_image(images[v], how, self.data_resize, self.cfg.camera_size, key=v)
+            for v in self.views
+            if v in images
+        }
+        batch = {v: channels_first(img)[None].to(self.device) for v, img in prepared.items()}  # [1, 3, H, W]
         states = None if state is None else torch.as_tensor(np.asarray(state, dtype=np.float32))[None].to(self.device)
         z = self.model.encode(batch, states)
         return {v: z[v][0] for v in self.views}  # [P, D]
@@ -319,7 +360,7 @@ class Policy:
         """Goal -> latents (checked for the views the model needs)."""
         if self.privileged and goal.state is None:
             raise RequestError("this (privileged-state) model needs a goal state [7] (state.json / 'goal/state')")
-        return self.encode(goal.images, goal.state)
+        return self.encode(goal.images, goal.state, goal.client_resize)
 
     # -------------------------------------------------------------- sessions
     def new_session(self, client: str = "") -> "PolicySession":
@@ -330,16 +371,21 @@ class Policy:
     def metadata(self) -> dict:
         """What a client should send and what it gets back (sent on connect by the openpi server)."""
         cfg = self.cfg
-        joint = cfg.action_space == "joint"
+        joint = cfg.action_space != "eef"
         return {
             "image_resolution": list(cfg.image_resolution),
             "needs_wrist_camera": "wrist" in self.views,
             "n_external_cameras": 1 if "side" in self.views else 0,
             "needs_stereo_camera": False,
             "needs_session_id": False,
-            "action_space": "joint_position" if joint else "eef_delta",
+            "action_space": ACTION_SPACE_NAMES[cfg.action_space],
             "action_dim": 8 if joint else 7,
-            "action_chunk": self.execute * cfg.substeps,
+            "action_chunk": self.chunk,
+            "planned_control_steps": min(self.chunk, self.execute * cfg.substeps),
+            "max_joint_delta": cfg.max_joint_delta,
+            "data": {"resize": self.data_resize},
+            "client_resize": cfg.client_resize,
+            "camera_size": list(cfg.camera_size),
             "control_hz": cfg.control_hz,
             "plan_dt": cfg.plan_dt,
             "side_image_key": cfg.side_key,
@@ -351,6 +397,20 @@ class Policy:
             "views": list(self.views),
             "server": "duetwm",
         }
+
+
+def chunk_and_execute(cfg: ServeConfig, plan_cfg) -> tuple[int, int]:
+    """``(chunk, execute)``: control-step actions per reply and planned steps they come from.
+
+    Without ``cfg.chunk`` the joint-position and eef spaces return ``execute x substeps`` actions
+    (``execute`` = ``cfg.execute`` or the planner's), joint velocities :data:`DROID_VELOCITY_CHUNK`.
+    A chunk needs ``ceil(chunk / substeps)`` planned steps, at most the planner's horizon.
+    """
+    if cfg.chunk is None and cfg.action_space != "joint_velocity":
+        execute = min(cfg.execute or plan_cfg.execute, plan_cfg.horizon)
+        return execute * cfg.substeps, execute
+    chunk = cfg.chunk or DROID_VELOCITY_CHUNK
+    return chunk, min(math.ceil(chunk / cfg.substeps), plan_cfg.horizon)
 
 
 def max_step_of(max_action) -> tuple[float, float]:
@@ -401,31 +461,44 @@ class PolicySession:
         return {"status": "reset", "episode": self.episode, "has_goal": self.goal is not None}
 
     # -------------------------------------------------------------- helpers
-    def _hold(self, q: np.ndarray | None, pose: np.ndarray, gripper: float) -> np.ndarray:
-        n = self.cfg.substeps
-        if self.cfg.action_space == "joint":
-            if q is None:
-                raise RequestError("joint action space needs 'joint_position' in the observation")
-            return np.tile(np.concatenate([q, [gripper]]), (n, 1))
-        return np.tile(np.concatenate([np.zeros(6), [gripper]]), (n, 1))
+    def _hold(self, q: np.ndarray | None, gripper: float) -> np.ndarray:
+        """``chunk`` actions that keep the robot where it is."""
+        n, space = self.policy.chunk, self.cfg.action_space
+        if space != "eef" and q is None:
+            raise RequestError("joint action spaces need 'joint_position' in the observation")
+        still = {"joint": q, "joint_velocity": np.zeros(7), "eef": np.zeros(6)}[space]
+        return np.tile(np.concatenate([still, [gripper]]), (n, 1))
 
-    def _outputs(self, pose0: np.ndarray, targets: np.ndarray, joints: np.ndarray | None) -> np.ndarray:
+    def _outputs(
+        self, pose0: np.ndarray, targets: np.ndarray, joints: np.ndarray | None, q0: np.ndarray | None
+    ) -> np.ndarray:
         grip = np.clip(targets[:, 6:7], 0.0, 1.0)
         if self.cfg.action_space == "joint":
             return np.concatenate([joints, grip], axis=1)  # [N, 8]
+        if self.cfg.action_space == "joint_velocity":
+            # DROID moves each joint by velocity x max_joint_delta per control step, from where it is;
+            # a row beyond +-1 (only without the filter's joint-step limit) is scaled down as DROID does.
+            vel = np.diff(np.concatenate([q0[None], joints], axis=0), axis=0) / self.cfg.max_joint_delta  # [N, 7]
+            vel /= np.maximum(1.0, np.abs(vel).max(axis=1, keepdims=True))
+            return np.concatenate([vel, grip], axis=1)  # [N, 8]
         chain = np.concatenate([pose0[None], targets], axis=0)  # [N+1, 7]
         deltas = G.actions_from_states(chain)  # [N, 7]
         return np.concatenate([deltas[:, :6], grip], axis=1)  # [N, 7]
+
+    def _targets(self, pose0: np.ndarray, executed: np.ndarray) -> np.ndarray:
+        """Control-step targets ``[chunk, 7]``: interpolated, cut to the chunk or filled with the last one."""
+        targets = interpolate_plan(pose0, executed, self.cfg.substeps)[: self.policy.chunk]  # [<=chunk, 7]
+        fill = self.policy.chunk - len(targets)
+        return np.concatenate([targets, np.tile(targets[-1:], (fill, 1))]) if fill > 0 else targets
 
     # -------------------------------------------------------------- inference
     def infer(self, obs: Observation) -> PolicyStep:
         """Plan, filter and return one action chunk for ``obs`` (see the module docstring)."""
         cfg, sc = self.cfg, self.cfg.safety
-        t0 = time.perf_counter()
         if self.goal is None:
             raise RequestError("no goal: the server was started without --goal, send a 'reset' with goal images first")
-        if cfg.action_space == "joint" and obs.joints is None:
-            raise RequestError("joint action space needs 'joint_position' [7] in the observation")
+        if cfg.action_space != "eef" and obs.joints is None:
+            raise RequestError(f"the {cfg.action_space} action space needs 'joint_position' [7] in the observation")
         if obs.pose is None and (obs.joints is None or self.kin is None):
             raise RequestError("the observation needs 'cartesian_position' [6] (or joint positions and a robot model)")
         gripper = float(np.clip(obs.gripper, 0.0, 1.0))
@@ -435,18 +508,23 @@ class PolicySession:
         state = np.concatenate([obs.pose, [gripper]]) if obs.pose is not None else kin_pose
         pose0 = kin_pose if kin_pose is not None else state
         info: dict[str, Any] = {"episode": self.episode, "step": self.step}
+        timing = dict.fromkeys(TIMING_KEYS, 0.0)
 
         if self.stopped is not None:
-            hold = self._hold(q, pose0, gripper)
-            self._log("stop", "stopped", detail=self.stopped)
-            return PolicyStep(hold, "stopped", self.stopped, np.tile(pose0, (len(hold), 1)), np.zeros((0, 7)), info)
+            hold = self._hold(q, gripper)
+            self._log("stop", "stopped", detail=self.stopped, timing=timing)
+            return PolicyStep(
+                hold, "stopped", self.stopped, np.tile(pose0, (len(hold), 1)), np.zeros((0, 7)), info, timing
+            )
 
+        t0 = time.perf_counter()
         z = self.policy.encode(obs.images, state)
-        t_enc = time.perf_counter()
+        timing["encode_ms"] = 1000 * (time.perf_counter() - t0)
         E, S = self.policy.execute, cfg.substeps
         attempts = 1 + (sc.replan_attempts if sc.enabled else 0)
         verdict = None
         for attempt in range(attempts):
+            t_plan = time.perf_counter()
             init_mean = None
             if self.policy.plan_cfg.warm_start and self.prev_plan is not None and attempt == 0:
                 from duetwm.plan.cem import shift_plan
@@ -462,8 +540,17 @@ class PolicySession:
             )
             plan = result.actions.detach().cpu().double().numpy()  # [H, 7]
             executed = plan[:E]
-            targets = interpolate_plan(pose0, executed, S)  # [E*S, 7]
-            verdict = self.filter.check(pose0, targets, q, S, need_joints=cfg.action_space == "joint")
+            targets = self._targets(pose0, executed)  # [chunk, 7]
+            t_safety = time.perf_counter()
+            verdict = self.filter.check(pose0, targets, q, S, need_joints=cfg.action_space != "eef")
+            t_end = time.perf_counter()
+            step_timing = {
+                "plan_ms": 1000 * (t_safety - t_plan),
+                "safety_ms": 1000 * (t_end - t_safety) - verdict.ik_ms,
+                "ik_ms": verdict.ik_ms,
+            }
+            for k, v in step_timing.items():
+                timing[k] += v
             self._log(
                 "accept" if verdict.safe else "reject",
                 verdict.reason,
@@ -471,32 +558,36 @@ class PolicySession:
                 attempt=attempt,
                 cost=result.cost,
                 plan=executed.round(5).tolist(),
+                timing={"encode_ms": timing["encode_ms"] if attempt == 0 else 0.0, **step_timing},
             )
             if verdict.safe:
                 self.prev_plan = result.actions.detach().cpu()
                 break
-        info.update(
-            cost=result.cost,
-            attempts=attempt + 1,
-            encode_ms=1000 * (t_enc - t0),
-            plan_ms=1000 * (time.perf_counter() - t_enc),
-        )
+        info.update(cost=result.cost, attempts=attempt + 1)
         try:
             if verdict.safe:
                 self.filter.record(True)
-                return PolicyStep(self._outputs(pose0, targets, verdict.joints), "ok", "ok", targets, executed, info)
+                actions = self._outputs(pose0, targets, verdict.joints, q)
+                return PolicyStep(actions, "ok", "ok", targets, executed, info, timing)
             self.prev_plan = None
-            hold = self._hold(q, pose0, gripper)
+            hold = self._hold(q, gripper)
             hold_targets = np.tile(pose0, (len(hold), 1))
             if self.filter.record(False):
                 self.stopped = (
                     f"{sc.max_consecutive_unsafe} consecutive unsafe planning steps; last: "
                     f"{verdict.reason}: {verdict.detail}"
                 )
-                self._log("stop", verdict.reason, detail=self.stopped)
-                return PolicyStep(hold, "stopped", self.stopped, hold_targets, np.zeros((0, 7)), info)
-            self._log("hold", verdict.reason, detail=verdict.detail, consecutive_unsafe=self.filter.consecutive_unsafe)
-            return PolicyStep(hold, "hold", f"{verdict.reason}: {verdict.detail}", hold_targets, np.zeros((0, 7)), info)
+                self._log("stop", verdict.reason, detail=self.stopped, timing=timing)
+                return PolicyStep(hold, "stopped", self.stopped, hold_targets, np.zeros((0, 7)), info, timing)
+            self._log(
+                "hold",
+                verdict.reason,
+                detail=verdict.detail,
+                consecutive_unsafe=self.filter.consecutive_unsafe,
+                timing=timing,
+            )
+            reason = f"{verdict.reason}: {verdict.detail}"
+            return PolicyStep(hold, "hold", reason, hold_targets, np.zeros((0, 7)), info, timing)
         finally:
             self.step += 1
 
@@ -530,16 +621,24 @@ def build_policy(
         from duetwm.plan.analytic import AnalyticWorldModel
 
         model, plan_cfg, name = AnalyticWorldModel(), PlanConfig(samples=128, topk=16, temperature=0.1), "DEMO analytic"
+        data_resize = "squash"
     else:
         if checkpoint is None:
             raise DuetError("--checkpoint RUN is required (or --demo for the analytic test model)")
         from duetwm.train.checkpoint import load_world_model
 
         model, cfg = load_world_model(checkpoint, device=device, with_encoder=True)
-        plan_cfg, name = cfg.plan, f"{cfg.name} ({Path(checkpoint).name})"
+        plan_cfg, name, data_resize = cfg.plan, f"{cfg.name} ({Path(checkpoint).name})", cfg.data.resize
     if plan_overrides:
         plan_cfg = replace(plan_cfg, **{k: v for k, v in plan_overrides.items() if v is not None})
     goal_obj = load_goal(goal, tuple(model.views)) if goal else None
     return Policy(
-        model, plan_cfg, serve_cfg, goal=goal_obj, decision_log=DecisionLog(log_path), device=device, name=name
+        model,
+        plan_cfg,
+        serve_cfg,
+        goal=goal_obj,
+        decision_log=DecisionLog(log_path),
+        device=device,
+        name=name,
+        data_resize=data_resize,
     )

@@ -74,12 +74,14 @@ class Verdict:
         detail: human-readable explanation naming the control step and the offending value.
         joints: joint targets ``[N, 7]`` when the robot model was used and every target had an IK
             solution up to the failure (``None`` otherwise).
+        ik_ms: milliseconds of the check spent in inverse kinematics (the rest is the other checks).
     """
 
     safe: bool
     reason: str = "ok"
     detail: str = ""
     joints: np.ndarray | None = None
+    ik_ms: float = 0.0
 
 
 def _pose_matrix(pose: np.ndarray) -> np.ndarray:
@@ -132,6 +134,7 @@ class SafetyFilter:
         self.cfg = cfg
         self.kin = kinematics
         self.consecutive_unsafe = 0
+        self._ik_seconds = 0.0
         self.collision = None
         if cfg.check_self_collision and kinematics is not None and hasattr(kinematics, "model"):
             from duetwm.sim.kinematics import ARM_JOINTS
@@ -191,7 +194,9 @@ class SafetyFilter:
         kin = self.kin
         quat = G.euler_to_quat(np.asarray(target[3:6], dtype=np.float64))
         # Search the full joint range; the margin below decides (so "joint_limits" is reported as such).
+        t0 = time.perf_counter()
         q = kin.ik(np.asarray(target[:3], dtype=np.float64), quat, q_prev, limit_margin=0.0)
+        self._ik_seconds += time.perf_counter() - t0
         if q is not None:
             p, qq = kin.fk(q)
             pos_err = float(np.linalg.norm(p - target[:3]))
@@ -279,6 +284,12 @@ class SafetyFilter:
 
         With ``cfg.enabled`` false only finiteness and (when joints are needed) IK are checked.
         """
+        self._ik_seconds = 0.0
+        verdict = self._check(pose0, targets, q0, substeps, need_joints)
+        verdict.ik_ms = 1000 * self._ik_seconds
+        return verdict
+
+    def _check(self, pose0, targets, q0, substeps: int, need_joints: bool) -> Verdict:
         pose0 = np.asarray(pose0, dtype=np.float64)
         targets = np.asarray(targets, dtype=np.float64)
         use_joints = self.kin is not None and q0 is not None
