@@ -27,8 +27,8 @@ def _serve(agent):
     return server, thread
 
 
-def _remote(port):
-    remote = RemoteAgent("127.0.0.1", port, AGENT_NAME)
+def _remote(port, **kw):
+    remote = RemoteAgent("127.0.0.1", port, AGENT_NAME, **kw)
     deadline = time.time() + 60
     while not remote.is_initialized():
         assert time.time() < deadline, "agent did not initialise"
@@ -109,3 +109,45 @@ def test_agent_reports_stop_as_done_and_converts_the_gripper():
     # A closed gripper (VLAgents 0) reaches the planner as duetwm's 1 = closed.
     agent.reset()
     assert agent.act(obs(0.0)).acts[0]["arm"].gripper == pytest.approx(0.0)
+
+
+@pytest.mark.slow
+def test_goal_image_from_the_remote_agent_is_the_planning_goal(tmp_path):
+    """`Obs.goal_image` ([2, H, W, 3]: side, wrist) is encoded like an openpi reset goal; the same image
+    again changes nothing, a different one starts a new episode; a wrongly shaped one is a clear error."""
+    import torch
+    from serve_helpers import IMAGE, write_tiny_checkpoint
+
+    from duetwm.serve.policy import Goal, build_policy
+
+    policy = build_policy(str(write_tiny_checkpoint(tmp_path / "run")), None)  # no default goal
+    agent = DuetAgent(policy=policy, action_mode="xyzrpy")
+    server, thread = _serve(agent)
+    rng = np.random.default_rng(3)
+    goals = [rng.integers(0, 255, (2, IMAGE, IMAGE, 3), dtype=np.uint8) for _ in range(2)]
+    s0 = home_state()
+
+    def obs(goal_image=None):
+        img = rng.integers(0, 255, (IMAGE, IMAGE, 3), dtype=np.uint8)
+        single = SingleObs(cameras={"rgb_side": img, "rgb_wrist": img}, xyzrpy=s0[:6], joints=HOME_Q, gripper=1.0)
+        return Obs(obs={"right": single}, goal_image=goal_image)
+
+    try:
+        remote = _remote(server.port, image_size=None)  # as they are (its default stretches to 224 x 224)
+        with pytest.raises(Exception, match="no goal"):
+            remote.act(obs())
+        infos = [remote.act(obs(goals[0])).acts[-1]["right"].info for _ in range(2)]
+        assert [(i["episode"], i["step"]) for i in infos] == [(1, 0), (1, 1)]  # sent again: same episode
+        assert all(i["status"] in ("ok", "hold") for i in infos)
+        want = policy.encode_goal(Goal({"side": goals[0][0], "wrist": goals[0][1]}))
+        for v in policy.views:
+            torch.testing.assert_close(agent.session.goal[v], want[v])
+        assert remote.act(obs(goals[1])).acts[-1]["right"].info["episode"] == 2  # a new goal: a new episode
+        want = policy.encode_goal(Goal({"side": goals[1][0], "wrist": goals[1][1]}))
+        torch.testing.assert_close(agent.session.goal["wrist"], want["wrist"])
+        with pytest.raises(Exception, match=r"goal_image.*expected \[2, H, W, 3\]"):
+            remote.act(obs(goals[1][0]))  # one image for a dual-view model
+        remote.close()
+    finally:
+        server.close()
+        thread.join(10)

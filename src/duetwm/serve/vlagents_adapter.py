@@ -6,6 +6,10 @@ Robot Control Stack evaluation loop) sends ``Obs`` with one arm's ``SingleObs`` 
 returned chunk of ``SingleAct`` (``action`` + ``gripper``). :class:`DuetAgent` maps that onto the
 protocol-agnostic :class:`duetwm.serve.policy.PolicySession`, safety filter included.
 
+Goals: ``Obs.goal_image`` (``[2, H, W, 3]``, side then wrist; ``[H, W, 3]`` for a single-view model)
+is encoded and used exactly as a goal sent with an openpi ``reset``: a goal image that differs from the
+last one starts a new episode with it; the same image sent again with every observation changes nothing.
+
 Conventions: VLAgents / RCS use ``gripper = 1`` for open and ``0`` for closed (the opposite of
 DROID and of duetwm, where 0 = open); the agent converts both ways. Actions (``action_mode``):
 ``xyzrpy`` = absolute end-effector target pose per control step (RCS Cartesian control),
@@ -19,12 +23,14 @@ rpyc server with pickling and public attributes off on the server side.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import threading
 from typing import Any
 
 import numpy as np
 
+from duetwm.core import VIEWS
 from duetwm.errors import DuetError
 
 try:
@@ -35,7 +41,7 @@ except ImportError as e:  # pragma: no cover - exercised only without the extra
         "the VLAgents adapter needs the optional extra: pip install 'duetwm[vlagents]' " f"(vlagents==0.3.0): {e}"
     ) from None
 
-from duetwm.serve.policy import Observation, Policy, RequestError, build_policy, image_from, vector_from
+from duetwm.serve.policy import Goal, Observation, Policy, RequestError, build_policy, image_from, vector_from
 
 log = logging.getLogger("duetwm.serve")
 
@@ -83,6 +89,7 @@ class DuetAgent(Agent):
         self.action_mode = action_mode
         self.side_camera, self.wrist_camera = side_camera, wrist_camera
         self.session = None
+        self._goal_digest: bytes | None = None  # of the last goal_image taken (sent again: no reset)
         self._lock = threading.Lock()
 
     def initialize(self) -> None:
@@ -120,6 +127,29 @@ class DuetAgent(Agent):
         open_ = 1.0 if single.gripper is None else float(vector_from("gripper", single.gripper, 1)[0])
         return robot, Observation(images, joints, 1.0 - open_, pose)  # VLAgents 1 = open -> duetwm 0 = open
 
+    def _new_goal(self, obs: Obs) -> tuple[Goal | None, bytes | None]:
+        """A new goal from ``obs.goal_image`` (``None`` when absent or the same as the last one)."""
+        if obs.goal_image is None:
+            return None, None
+        arr = np.asarray(obs.goal_image)
+        digest = hashlib.sha256(str((arr.shape, arr.dtype.str)).encode() + arr.tobytes()).digest()
+        if digest == self._goal_digest:
+            return None, None
+        views = self.policy.views
+        if arr.ndim == 3 and len(views) == 1:
+            images = {views[0]: image_from("goal_image", arr, self.policy.cfg)}
+        elif arr.ndim == 4 and arr.shape[0] == len(VIEWS):
+            frames = {v: arr[i] for i, v in enumerate(VIEWS)}
+            images = {
+                v: np.array(image_from(f"goal_image[{VIEWS.index(v)}]", frames[v], self.policy.cfg)) for v in views
+            }
+        else:
+            raise RequestError(
+                f"'goal_image' has shape {list(arr.shape)}; expected [{len(VIEWS)}, H, W, 3] (the {' and '.join(VIEWS)} "
+                "goal images stacked in that order)" + (" or [H, W, 3]" if len(views) == 1 else "")
+            )
+        return Goal(images), digest
+
     def act(self, obs: Obs) -> Act:
         """One planning step -> a chunk of ``N`` control-step actions."""
         super().act(obs)  # step counter, instruction, image payload decoding (shared memory / JPEG)
@@ -127,13 +157,22 @@ class DuetAgent(Agent):
             if self.session is None:
                 self.initialize()
             robot, o = self._observation(obs)
+            goal, digest = self._new_goal(obs)
+            if goal is not None:  # as an openpi reset with goal images: a new episode towards it
+                self.session.reset(goal)
+                self._goal_digest = digest
             step = self.session.infer(o)
         grippers = 1.0 - np.clip(step.targets[:, 6], 0.0, 1.0)  # back to VLAgents' 1 = open
         if self.action_mode == "joints":
             actions = step.actions[:, :7]
         else:
             actions = step.targets[:, :6]  # absolute xyzrpy targets (hold = current pose)
-        info = {"status": step.status, "reason": step.reason}
+        info = {
+            "status": step.status,
+            "reason": step.reason,
+            "episode": step.info["episode"],
+            "step": step.info["step"],
+        }
         infos = [dict(info) for _ in range(len(actions))]
         return self._chunk_act(robot, actions, grippers=grippers, infos=infos, done=step.status == "stopped")
 
