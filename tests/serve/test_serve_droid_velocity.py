@@ -110,3 +110,19 @@ def test_joint_velocities_integrate_to_the_filtered_joint_targets_and_fill_the_c
     reached = np.array([kin.fk(qi)[0] for qi in q])
     np.testing.assert_allclose(reached, step.targets[:, :3], atol=0.006)  # IK tolerance 5 mm
     assert set(step.timing) == {"encode_ms", "plan_ms", "safety_ms", "ik_ms"} and step.timing["ik_ms"] > 0
+
+
+def test_hold_and_stop_replies_keep_the_chunk_shape_and_log_timing():
+    """openpi's DROID client asserts (10, 8) on every reply: holds and stops are 10 zero velocities."""
+    from duetwm.serve.policy import Observation
+
+    policy = analytic_policy(
+        PandaKinematics().fk_state(HOME_Q), samples=16, action_space="joint_velocity", safety={"table_height": 0.3}
+    )
+    session, img = policy.new_session(), np.zeros((64, 64, 3), np.uint8)
+    steps = [session.infer(Observation({"side": img, "wrist": img}, HOME_Q.copy(), 1.0)) for _ in range(4)]
+    assert [s.status for s in steps] == ["hold", "hold", "stopped", "stopped"]
+    for s in steps:
+        assert s.actions.shape == (10, 8) and np.all(s.actions[:, :7] == 0) and np.all(s.actions[:, 7] == 1.0)
+    rejects = [r for r in policy.log.records if r["decision"] == "reject"]
+    assert rejects and all(set(r["timing"]) == {"encode_ms", "plan_ms", "safety_ms", "ik_ms"} for r in rejects)

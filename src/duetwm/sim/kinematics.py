@@ -25,6 +25,10 @@ EEF_SITE = "gripper0_right_grip_site"
 BASE_BODY = "robot0_base"
 # robosuite's Panda ``init_qpos``: the home configuration of every episode.
 HOME_Q = np.array([0.0, np.pi / 16.0, 0.0, -np.pi / 2.0 - np.pi / 3.0, 0.0, np.pi - 0.2, np.pi / 4])
+# DROID's ``RobotEnv.reset_joints``, where DROID / RoboArena episodes start. Unlike ``HOME_Q`` (wrist
+# folded: turning the hand about the base x axis takes ~3 rad of joint motion per rad) it is well
+# conditioned (~0.7 rad per rad).
+DROID_HOME_Q = np.array([0.0, -np.pi / 5, 0.0, -4 * np.pi / 5, 0.0, 3 * np.pi / 5, 0.0])
 
 _MODEL_LOCK = threading.Lock()
 _MODEL_CACHE: dict[str, mujoco.MjModel] = {}
@@ -156,12 +160,16 @@ class PandaKinematics:
                 e = np.concatenate([pos - p, rotation_error(r_goal, r)])
                 if np.linalg.norm(e[:3]) < pos_tol and np.linalg.norm(e[3:]) < rot_tol:
                     return q
-                j = self._jac()
-                jjt = j @ j.T + (damping**2) * np.eye(6)
-                dq = j.T @ np.linalg.solve(jjt, e)
-                # Null-space posture term keeps the elbow / redundant joint near home.
-                # (exact pseudo-inverse projector, so the pull does not leak into the task error)
-                dq += (np.eye(7) - np.linalg.pinv(j, rcond=1e-4) @ j) @ (posture_gain * (self.home_q - q))
+                # One SVD gives both terms (a LAPACK solve of the 6x6 system is up to 30x slower with
+                # multi-threaded OpenBLAS on a busy machine): damped least squares
+                # J^T (J J^T + d^2 I)^-1 e = V diag(s / (s^2 + d^2)) U^T e, and the exact null-space
+                # projector I - pinv(J) J = I - V_r V_r^T, so the posture pull towards home (which keeps
+                # the elbow / redundant joint central) does not leak into the task error.
+                u, sv, vt = np.linalg.svd(self._jac(), full_matrices=False)  # [6, 6], [6], [6, 7]
+                dq = vt.T @ (sv / (sv**2 + damping**2) * (u.T @ e))
+                vr = vt[sv > 1e-4 * sv[0]]
+                pull = posture_gain * (self.home_q - q)
+                dq += pull - vr.T @ (vr @ pull)
                 step = np.linalg.norm(dq)
                 if step > 0.3:  # trust region: at most ~17 deg of joint motion per iteration
                     dq *= 0.3 / step
