@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -84,6 +85,16 @@ def run_train(args) -> int:
         device=args.device,
         progress=not args.no_progress,
     )
+    if s["preempted"]:
+        from duetwm.train.preempt import REQUEUE_EXIT_CODE
+
+        if s.get("checkpoint") is not None:  # rank 0
+            print(
+                f"duet train: {s['preempted']} at step {s['steps']}/{s['total_steps']}: checkpoint {s['checkpoint']}; "
+                f"exit {REQUEUE_EXIT_CODE} (requeue me; --resume continues from it)",
+                file=sys.stderr,
+            )
+        return REQUEUE_EXIT_CODE
     if s.get("checkpoint") is None:  # not rank 0
         return 0
     if args.json:

@@ -7,7 +7,8 @@
 3. optional resume from the newest checkpoint of ``out_dir`` (``checkpoint.resume``);
 4. the loop: ``grad_accum`` micro-batches per step (bf16 autocast on CUDA), gradient clipping, a skipped
    update on a non-finite loss (:class:`LossWindow` keeps the counts), logging (tqdm, TensorBoard,
-   ``metrics.jsonl``), validation, checkpoints;
+   ``metrics.jsonl``), validation, checkpoints; ``SIGUSR1`` / ``SIGTERM`` end it after the current step
+   with a checkpoint (:mod:`duetwm.train.preempt`; ``summary["preempted"]`` names the signal);
 5. ``summary.json`` with losses, validation metrics, throughput and FLOPs.
 
 Only rank 0 writes files. Every rank follows the same deterministic sequence of collectives.
@@ -34,6 +35,7 @@ from duetwm.train import dist
 from duetwm.train.batches import CachedClips, EpochItems, build_clip_datasets, clip_features, collate_clips, val_indices
 from duetwm.train.checkpoint import latest_checkpoint, save_checkpoint, trainable_state_dict
 from duetwm.train.checkpoint import resume as resume_checkpoint
+from duetwm.train.preempt import Preemption
 from duetwm.train.sampler import StepBatchSampler
 from duetwm.train.schedule import Schedule
 
@@ -100,16 +102,45 @@ def encoder_flops_per_image(encoder) -> int:
     return int(total[0])
 
 
-class RunLogger:
-    """Rank-0 logging: TensorBoard scalars plus the same values as JSON lines in ``metrics.jsonl``."""
+def truncate_metrics(path: Path, step: int) -> int:
+    """Drop the lines of ``metrics.jsonl`` logged after ``step`` (and a torn last line); returns how many.
 
-    def __init__(self, run_dir: Path, enabled: bool):
+    A run killed after its last checkpoint logged steps a resume repeats; cutting them keeps one curve.
+    """
+    if not path.is_file():
+        return 0
+    lines = path.read_text().splitlines()
+    kept = [line for line in lines if _logged_step(line) <= step]
+    if len(kept) < len(lines):
+        write_text(path, "".join(f"{line}\n" for line in kept))
+    return len(lines) - len(kept)
+
+
+def _logged_step(line: str) -> float:
+    """The ``step`` of one ``metrics.jsonl`` line (infinite for a torn or foreign line)."""
+    try:
+        return int(json.loads(line)["step"])
+    except (ValueError, KeyError, TypeError):
+        return float("inf")
+
+
+class RunLogger:
+    """Rank-0 logging: TensorBoard scalars plus the same values as JSON lines in ``metrics.jsonl``.
+
+    ``resume_step``: a resumed run first cuts both logs back to the checkpoint's step (TensorBoard's
+    ``purge_step``, :func:`truncate_metrics`), so the steps it repeats appear once.
+    """
+
+    def __init__(self, run_dir: Path, enabled: bool, resume_step: int | None = None):
         self.enabled = enabled
         self.tb = None
         if enabled:
             from torch.utils.tensorboard import SummaryWriter
 
-            self.tb = SummaryWriter(log_dir=str(run_dir / "tb"))
+            purge = None if resume_step is None else resume_step + 1
+            self.tb = SummaryWriter(log_dir=str(run_dir / "tb"), purge_step=purge)
+            if resume_step is not None:
+                truncate_metrics(run_dir / "metrics.jsonl", resume_step)
             self.jsonl = open(run_dir / "metrics.jsonl", "a")
 
     def log(self, kind: str, step: int, values: dict[str, float]) -> None:
@@ -250,9 +281,17 @@ def train(
         cfg = apply_sources(cfg, sources)
     env = dist.setup(device)
     try:
-        return _train(
-            cfg, Path(out_dir), env, cache_dir=cache_dir, max_steps=max_steps, resume=resume, progress=progress
-        )
+        with Preemption() as preempt:
+            return _train(
+                cfg,
+                Path(out_dir),
+                env,
+                cache_dir=cache_dir,
+                max_steps=max_steps,
+                resume=resume,
+                progress=progress,
+                preempt=preempt,
+            )
     finally:
         dist.teardown(env)
 
@@ -348,7 +387,7 @@ def _backward(
     return torch.cat([micro_terms, norm.detach().float().reshape(1)]).double().cpu()
 
 
-def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resume, progress) -> dict:
+def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resume, progress, preempt) -> dict:
     from duetwm.models.world_model import build_world_model
 
     tcfg, world, accum = cfg.train, env.world_size, cfg.train.grad_accum
@@ -422,7 +461,7 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
     )
 
     # --- logging --------------------------------------------------------------------------------------
-    logger = RunLogger(run_dir, enabled=env.is_main)
+    logger = RunLogger(run_dir, enabled=env.is_main, resume_step=start_step if resume else None)
     if env.is_main:
         write_text(run_dir / "config.yaml", cfg.to_yaml())
         if env.device.type == "cuda":
@@ -471,7 +510,7 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
     )
     step = start_step
     try:
-        while step < last_step:
+        while step < last_step and not preempt.requested(env):
             step_vals = _backward(
                 ddp_model, data_iter, encoder, model.views, term_keys, env, accum, tcfg.amp, clip_groups, tcfg.grad_clip
             )  # [terms..., total, grad_norm]
@@ -515,6 +554,8 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
                 logger.log("val", step, last_val)
             if step % tcfg.ckpt_every == 0 or step == last_step:
                 save(step)
+        if step < last_step and step > start_step and step % tcfg.ckpt_every != 0:  # preempted: keep this step
+            save(step)
     finally:
         bar.close()
         logger.close()
@@ -529,6 +570,7 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
         "start_step": start_step,
         "total_steps": tcfg.steps,
         "resumed_from": counters["resumed_from"],
+        "preempted": preempt.signal_name if step < last_step else None,
         "world_size": world,
         "global_batch": tcfg.batch_size,
         "grad_accum": accum,
