@@ -1,6 +1,8 @@
 """``duet eval`` job bookkeeping: shared seeds, sharding, resumability, result files."""
 
 import json
+import time
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -150,3 +152,28 @@ def test_joining_two_models_of_one_view_is_refused(monkeypatch):
     monkeypatch.setattr(duetwm.train.checkpoint, "load_world_model", lambda *a, **k: (Wrist(), None))
     with pytest.raises(ConfigError, match="two 'wrist' models"):
         runner.load_entry_model(Entry("w+w", "cem", checkpoints=["a", "b"]))
+
+
+def _record_entries(args):
+    """One shard: merges its own entries into eval_config.json, one at a time (a subprocess)."""
+    out, shard, n, start = args
+    from duetwm.eval.runner import record_eval_config
+
+    while time.time() < start:  # every shard starts at the same moment
+        time.sleep(0.001)
+    for i in range(n):
+        entry = {"name": f"s{shard}-e{i}", "planner": "oracle", "plan": {}, "image_size": 64}
+        config = {"entries": [entry], "tasks": ["reach"], "runs": 1, "seed": 0, "shard": [shard, 4]}
+        record_eval_config(Path(out), {**config, "max_steps": None, "stop_on_success": False})
+
+
+def test_parallel_shards_keep_every_entry_of_eval_config(tmp_path):
+    """Four shards merging into one eval_config.json at once lose no entry (the file lock)."""
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    n, start = 25, time.time() + 3.0
+    with cf.ProcessPoolExecutor(4, mp_context=mp.get_context("spawn")) as pool:
+        list(pool.map(_record_entries, [(str(tmp_path), k, n, start) for k in range(4)]))
+    names = {e["name"] for e in json.loads((tmp_path / "eval_config.json").read_text())["entries"]}
+    assert names == {f"s{k}-e{i}" for k in range(4) for i in range(n)}

@@ -310,8 +310,7 @@ def evaluate(
         "max_steps": max_steps,
         "stop_on_success": stop_on_success,
     }
-    config["entries"] = _check_resume(out / "eval_config.json", json.loads(json.dumps(config)))
-    write_json(out / "eval_config.json", config, indent=1)
+    record_eval_config(out, config)
     bar = tqdm(total=len(todo), desc="eval", disable=not progress)
     if workers <= 1 or len(todo) <= 1:
         for j in todo:
@@ -333,6 +332,22 @@ def evaluate(
                 bar.update(1)
     bar.close()
     return write_results(out, entries, names, runs, title=title)
+
+
+def record_eval_config(out: Path, config: dict) -> dict:
+    """Check ``config`` against ``out/eval_config.json`` and merge its entries in, under a file lock.
+
+    Shards started at the same moment each read, merge and write the file; the lock
+    (``out/.eval_config.json.lock``) makes that one step, so no shard's entries drop out.
+    Returns the config as written.
+    """
+    from filelock import FileLock
+
+    path = out / "eval_config.json"
+    with FileLock(str(out / ".eval_config.json.lock"), timeout=600):
+        merged = {**config, "entries": _check_resume(path, json.loads(json.dumps(config)))}
+        write_json(path, merged, indent=1)
+    return merged
 
 
 def _check_resume(path: Path, config: dict) -> list[dict]:
