@@ -21,6 +21,10 @@ class CheckpointError(DuetError, ValueError):
     """A checkpoint or feature cache is missing, corrupt or does not match the config."""
 
 
+class RenderingError(DuetError):
+    """MuJoCo's offscreen rendering cannot start (no EGL / OSMesa driver, or GLFW without a display)."""
+
+
 class SimulationUnstable(DuetError):
     """MuJoCo found a diverging state (e.g. "Nan, Inf or huge value in QACC") and reset the simulation.
 

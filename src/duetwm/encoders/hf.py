@@ -71,6 +71,9 @@ _HUB_ID = re.compile(r"^[A-Za-z0-9][\w.\-]*/[\w.\-]+$")
 
 
 def _classes(kind: str):
+    from duetwm.quiet import quiet_transformers
+
+    quiet_transformers()  # no "Loading weights" bar
     if kind == "dinov3":
         from transformers import DINOv3ViTConfig, DINOv3ViTModel
 

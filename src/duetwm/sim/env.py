@@ -33,7 +33,6 @@ import logging
 import math
 import weakref
 
-import mujoco
 import numpy as np
 
 from duetwm import geometry as G
@@ -42,6 +41,7 @@ from duetwm.errors import ConfigError, SimulationUnstable
 from duetwm.sim import tasks as T
 from duetwm.sim.kinematics import PandaKinematics
 from duetwm.sim.metrics import StageTracker
+from duetwm.sim.rendering import mujoco, open_renderer
 from duetwm.sim.scene import OBJECT_KINDS, SIDE_CAMERA, TABLE_TOP_Z, build_scene_class
 from duetwm.sim.shifts import get_background, perturb_camera
 
@@ -123,7 +123,6 @@ class DuetEnv:
     ):
         from robosuite.controllers import load_composite_controller_config
 
-        logging.getLogger("robosuite_logs").setLevel(logging.ERROR)  # robosuite logs every controller config
         # MuJoCo's warnings go to Python logging, not to MUJOCO_LOG.TXT in the working directory; a step
         # with diverging accelerations raises SimulationUnstable.
         mujoco.set_mju_user_warning(_on_mujoco_warning)
@@ -205,7 +204,7 @@ class DuetEnv:
             m.vis.global_.offwidth = max(int(m.vis.global_.offwidth), image_size)
             m.vis.global_.offheight = max(int(m.vis.global_.offheight), image_size)
             m.vis.quality.offsamples = 0
-            self._renderer = mujoco.Renderer(m, image_size, image_size)
+            self._renderer = open_renderer(m, image_size, image_size)
         self._opt = mujoco.MjvOption()
         self._seg_renderer: mujoco.Renderer | None = None
         self.episode_steps = task.episode_steps
@@ -369,7 +368,7 @@ class DuetEnv:
     def render_segmentation(self, view: str) -> np.ndarray:
         """``int32 [S, S]`` geom id per pixel (-1 background) for ``view`` (tests / tools)."""
         if self._seg_renderer is None:
-            self._seg_renderer = mujoco.Renderer(self.model, self.image_size, self.image_size)
+            self._seg_renderer = open_renderer(self.model, self.image_size, self.image_size)
             self._seg_renderer.enable_segmentation_rendering()
         self._seg_renderer.update_scene(self.data, camera=CAMERAS[view], scene_option=self._opt)
         seg = self._seg_renderer.render()

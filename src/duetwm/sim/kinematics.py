@@ -14,11 +14,11 @@ from __future__ import annotations
 
 import threading
 
-import mujoco
 import numpy as np
 
 from duetwm import geometry as G
 from duetwm.errors import check
+from duetwm.sim.rendering import mujoco
 
 ARM_JOINTS = tuple(f"robot0_joint{i}" for i in range(1, 8))
 EEF_SITE = "gripper0_right_grip_site"

@@ -19,6 +19,7 @@ import contextlib
 import json
 import random
 import resource
+import sys
 import time
 from pathlib import Path
 
@@ -431,7 +432,8 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
         tqdm.write(
             f"duet train: {n_params / 1e6:.2f}M trainable parameters, {world} process(es), global batch "
             f"{tcfg.batch_size} = {world} x {accum} x {micro_batch}, {flops_step:.3g} FLOPs/step "
-            f"({'cached features' if cache is not None else 'encoding on the fly'})"
+            f"({'cached features' if cache is not None else 'encoding on the fly'})",
+            file=sys.stderr,
         )
     term_keys = [f"{v}/{t}" for v in model.views for t in ("tf", "ar")]
     stats = LossWindow(term_keys, counters["nonfinite_total"])
@@ -572,7 +574,8 @@ def _report_nonfinite(
     if env.is_main:
         tqdm.write(
             f"duet train: step {step}: non-finite loss/gradient (loss {loss}, grad norm {grad_norm}); "
-            f"update skipped ({n}/{max_nonfinite} in a row)"
+            f"update skipped ({n}/{max_nonfinite} in a row)",
+            file=sys.stderr,
         )
     if n >= max_nonfinite:
         good = latest_checkpoint(run_dir)
