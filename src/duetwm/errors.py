@@ -22,7 +22,18 @@ class CheckpointError(DuetError, ValueError):
 
 
 class RenderingError(DuetError):
-    """MuJoCo's offscreen rendering cannot start (no EGL / OSMesa driver, or GLFW without a display)."""
+    """MuJoCo's offscreen rendering cannot start (no EGL / OSMesa driver, or GLFW without a display).
+
+    Attributes: ``backend`` (the ``MUJOCO_GL`` in effect), ``cause`` (the library's error, one line) and
+    ``hint`` (what to install or set).
+    """
+
+    def __init__(self, backend: str, cause: str, hint: str):
+        self.backend, self.cause, self.hint = backend, cause, hint
+        super().__init__(f"offscreen rendering (MUJOCO_GL={backend}) cannot start ({cause}); {hint}")
+
+    def __reduce__(self):  # picklable across worker processes
+        return type(self), (self.backend, self.cause, self.hint)
 
 
 class SimulationUnstable(DuetError):

@@ -1,5 +1,5 @@
 """Open one episode through the data module (``read_episode`` / ``list_episodes``; format detected
-by ``duetwm.data.cli.detect_format`` unless given), or through a ``duet data index`` file."""
+by ``duetwm.data.sources.detect_format`` unless given), or through a ``duet data index`` file."""
 
 from __future__ import annotations
 
@@ -13,8 +13,8 @@ def read(path: str, index: int | None = None, fmt: str | None = None, side_camer
     or RLDS shard gives its first episode). With ``index``, ``path`` may be any dataset root and the
     episode is the ``index``-th of ``list_episodes`` (the numbering ``duet data inspect`` / ``clip`` use).
     """
-    from duetwm.data.cli import detect_format
     from duetwm.data.readers import list_episodes, read_episode
+    from duetwm.data.sources import detect_format
 
     fmt = fmt or detect_format(path)
     if index is None:

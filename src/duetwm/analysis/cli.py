@@ -9,8 +9,8 @@ from duetwm.errors import DataError
 
 EPISODE_HELP = (
     "a clip .npz written by `duet data clip`, an episode path the data module reads (DROID raw "
-    "folder, RoboArena npz), SOURCE#N for episode N of any dataset root (numbered as `duet data inspect` "
-    "does), or INDEX.parquet#N for the N-th usable episode of a `duet data index` file"
+    "folder, RoboArena npz), SOURCE#N for episode N of a dataset [FORMAT:]PATH such as lerobot:data/sim#0 "
+    "(numbered as `duet data inspect` does), or INDEX.parquet#N for the N-th usable episode of a `duet data index` file"
 )
 ENCODER_HELP = (
     "frozen encoder NAME[@SIZE][=PATH], e.g. dinov3, vjepa2@256=/ckpt/vjepa2, efficientnet-lite0@128 "

@@ -15,6 +15,7 @@ import numpy as np
 
 from duetwm.analysis.core import sample_rows
 from duetwm.core import VIEWS
+from duetwm.data.sources import split_source
 from duetwm.errors import DataError
 
 
@@ -145,10 +146,14 @@ def load_episode(
     spec: str, fps: float | None = 4.0, fmt: str | None = None, side_camera: str = "right"
 ) -> AnalysisEpisode:
     """``spec``: a clip ``.npz`` (``duet data clip``); a path the data module reads; ``SOURCE#N`` for
-    episode N of a LeRobot root / RLDS shard; or ``INDEX.parquet#N`` for the N-th usable episode of an
+    episode N of a dataset (``SOURCE`` is ``[FORMAT:]PATH`` as everywhere, e.g. ``lerobot:data/sim#0``); or ``INDEX.parquet#N`` for the N-th usable episode of an
     index written by ``duet data index``."""
     m = _INDEXED.match(spec)
     path, index = (m["path"], int(m["index"])) if m else (spec, None)
+    prefix, path = split_source(path, "episode")  # the datasets' [FORMAT:]PATH syntax
+    if prefix is not None and fmt is not None and prefix != fmt:
+        raise DataError(f"episode {spec!r} says {prefix!r} but --format says {fmt!r}")
+    fmt = prefix or fmt
     if path.endswith(".npz") and index is None and fmt is None and (not Path(path).is_file() or _is_clip(path)):
         return read_clip_npz(path)
     if not Path(path).exists():

@@ -8,31 +8,9 @@ from pathlib import Path
 
 from duetwm.core import atomic_path, write_json
 from duetwm.data.config import FORMATS
+from duetwm.data.sources import parse_source
 
-
-def detect_format(path: str) -> str:
-    """Guess the format of ``path`` from its files (LeRobot meta, h5, TFRecord, RoboArena npz)."""
-    from duetwm.errors import DataError
-
-    p = Path(path)
-    if (p / "meta" / "info.json").exists():
-        return "lerobot"
-    if p.is_file():
-        if ".tfrecord" in p.name:
-            return "droid-rlds"
-        if p.name.endswith("_npz_file.npz"):
-            return "roboarena"
-        if p.name == "trajectory.h5":
-            return "droid-raw"
-    if p.is_dir():
-        for pattern, fmt in (
-            ("trajectory.h5", "droid-raw"),
-            ("*.tfrecord*", "droid-rlds"),
-            ("*_npz_file.npz", "roboarena"),
-        ):
-            if next(p.rglob(pattern), None) is not None:
-                return fmt
-    raise DataError(f"{path}: cannot tell the dataset format; pass --format ({', '.join(FORMATS)})")
+SOURCE_HELP = "dataset as [FORMAT:]PATH, e.g. lerobot:data/sim (FORMAT: " + ", ".join(FORMATS) + "; default: detected)"
 
 
 def _reader_args(p: argparse.ArgumentParser) -> None:
@@ -72,8 +50,8 @@ def add_parser(subparsers) -> None:
     sub.required = True
 
     q = sub.add_parser("index", help="scan a dataset once and write a parquet index of usable episodes")
-    q.add_argument("root")
-    q.add_argument("--format", required=True, choices=FORMATS)
+    q.add_argument("root", metavar="SOURCE", help=SOURCE_HELP)
+    q.add_argument("--format", choices=FORMATS, default=None, help="the format, if SOURCE has no FORMAT: prefix")
     q.add_argument("--out", required=True, help="index file (.parquet); a summary .json is written next to it")
     q.add_argument("--frames", type=int, default=8, help="clip length the episodes must hold (default 8)")
     q.add_argument("--fps", type=float, default=4.0, help="clip rate on the control clock (default 4)")
@@ -88,16 +66,16 @@ def add_parser(subparsers) -> None:
     q.set_defaults(func=_index)
 
     q = sub.add_parser("inspect", help="episodes, cameras, lengths and rates of a dataset or one episode")
-    q.add_argument("path")
-    q.add_argument("--format", choices=FORMATS, default=None, help="default: detected from the files")
+    q.add_argument("path", metavar="SOURCE", help=SOURCE_HELP)
+    q.add_argument("--format", choices=FORMATS, default=None, help="the format, if SOURCE has no FORMAT: prefix")
     q.add_argument("--json", action="store_true", help="print JSON instead of a table")
     q.add_argument("--limit", type=int, default=20, help="read at most this many episodes (default 20)")
     _reader_args(q)
     q.set_defaults(func=_inspect)
 
     q = sub.add_parser("clip", help="write one clip (side, wrist, states, actions) to an npz")
-    q.add_argument("path")
-    q.add_argument("--format", choices=FORMATS, default=None, help="default: detected from the files")
+    q.add_argument("path", metavar="SOURCE", help=SOURCE_HELP)
+    q.add_argument("--format", choices=FORMATS, default=None, help="the format, if SOURCE has no FORMAT: prefix")
     q.add_argument("--episode", type=int, default=0, help="episode number under PATH (order of `inspect`)")
     q.add_argument("--start", type=int, required=True, help="first row of the clip")
     q.add_argument("--frames", type=int, default=8)
@@ -126,16 +104,17 @@ def _index(args) -> int:
     except ConfigError as e:
         raise DataError(str(e)) from None
     out = Path(args.out)
+    src = parse_source(args.root, args.format)
     rows, meta = build_index(
-        args.root,
-        args.format,
+        src.root,
+        src.format,
         out=out,
         cfg=cfg,
-        reader_options=_reader_options(args, args.format),
+        reader_options=_reader_options(args, src.format),
         progress=not args.quiet,
     )
     s = summary(rows)
-    s.update(index=str(out), root=args.root, format=args.format)
+    s.update(index=str(out), root=src.root, format=src.format)
     write_json(out.with_suffix(".json"), s, default=str)
     print(f"{s['episodes']} episodes, {s['usable']} usable ({s['usable_rows']} rows) -> {out}")
     print(f"{'status':<16}{'episodes':>10}")
@@ -174,11 +153,12 @@ def _inspect(args) -> int:
     from duetwm.data.readers import list_episodes, read_episode
     from duetwm.errors import DataError
 
-    fmt = args.format or detect_format(args.path)
+    src = parse_source(args.path, args.format)
+    fmt = src.format
     opts = _reader_options(args, fmt)
     list_opts = {k: v for k, v in opts.items() if k not in ("side_camera", "frame_slack")}
-    refs = list_episodes(args.path, fmt, **list_opts)
-    report = {"path": args.path, "format": fmt, "episodes": len(refs), "read": []}
+    refs = list_episodes(src.root, fmt, **list_opts)
+    report = {"path": src.root, "format": fmt, "episodes": len(refs), "read": []}
     for path, key in refs[: args.limit]:
         try:
             with read_episode(path, format=fmt, episode=key or None, **opts) as ep:
@@ -188,7 +168,7 @@ def _inspect(args) -> int:
     if args.json:
         print(json.dumps(report, indent=2, default=str))
         return 0
-    print(f"{args.path}: {fmt}, {len(refs)} episodes (showing {len(report['read'])})")
+    print(f"{src.root}: {fmt}, {len(refs)} episodes (showing {len(report['read'])})")
     print(f"{'#':>4}  {'length':>6}  {'Hz':>5}  {'side':>12}  {'wrist':>12}  {'success':>7}  episode / task")
     for i, r in enumerate(report["read"]):
         if "error" in r:
@@ -210,11 +190,12 @@ def _clip(args) -> int:
     from duetwm.data.readers import list_episodes, read_episode
     from duetwm.errors import DataError
 
-    fmt = args.format or detect_format(args.path)
+    src = parse_source(args.path, args.format)
+    fmt = src.format
     opts = _reader_options(args, fmt)
-    refs = list_episodes(args.path, fmt, **{k: v for k, v in opts.items() if k not in ("side_camera", "frame_slack")})
+    refs = list_episodes(src.root, fmt, **{k: v for k, v in opts.items() if k not in ("side_camera", "frame_slack")})
     if not 0 <= args.episode < len(refs):
-        raise DataError(f"{args.path}: --episode {args.episode} out of range ({len(refs)} episodes)")
+        raise DataError(f"{src.root}: --episode {args.episode} out of range ({len(refs)} episodes)")
     path, key = refs[args.episode]
     with read_episode(path, format=fmt, episode=key or None, **opts) as ep:
         clip = sample_clip(ep, args.start, args.frames, args.fps)

@@ -46,7 +46,7 @@ def rendering_error(cause: BaseException | str) -> RenderingError:
     text = cause if isinstance(cause, str) else f"{type(cause).__name__}: {cause}"
     text = " ".join(str(text).split())
     gl = globals().get("GL_BACKEND") or backend()
-    return RenderingError(f"offscreen rendering (MUJOCO_GL={gl}) cannot start ({text}); {fix_hint(gl)}")
+    return RenderingError(gl, text, fix_hint(gl))
 
 
 # MuJoCo fixes its backend when first imported (robosuite later sets MUJOCO_GL=egl in os.environ regardless).

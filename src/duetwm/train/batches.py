@@ -17,25 +17,11 @@ from torch.utils.data import Dataset, default_collate
 from duetwm.errors import ConfigError
 
 
-def parse_source(spec):
-    """``"FORMAT:ROOT"`` (the CLI's ``--data``) or a ``SourceConfig`` -> ``SourceConfig``."""
-    from duetwm.data.config import FORMATS, SourceConfig
-
-    if isinstance(spec, SourceConfig):
-        return spec
-    if not isinstance(spec, str) or ":" not in spec:
-        raise ConfigError(f"--data {spec!r}: expected FORMAT:ROOT with FORMAT one of {list(FORMATS)}")
-    fmt, root = spec.split(":", 1)
-    if fmt not in FORMATS:
-        raise ConfigError(f"--data {spec!r}: unknown format {fmt!r} (known: {list(FORMATS)})")
-    if not root:
-        raise ConfigError(f"--data {spec!r}: empty dataset root")
-    return SourceConfig(format=fmt, root=root)
-
-
 def apply_sources(cfg, sources):
-    """A copy of ``cfg`` whose ``data.sources`` are ``sources`` (``FORMAT:ROOT`` strings or SourceConfigs)."""
-    parsed = [parse_source(s) for s in sources]
+    """A copy of ``cfg`` whose ``data.sources`` are ``sources`` (``[FORMAT:]PATH`` strings or SourceConfigs)."""
+    from duetwm.data.sources import parse_source
+
+    parsed = [parse_source(s, what="--data") for s in sources]
     if not parsed:
         raise ConfigError("no data sources given")
     return dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, sources=parsed))

@@ -12,9 +12,9 @@ def _common(p: argparse.ArgumentParser) -> None:
         "--data",
         action="append",
         default=None,
-        metavar="FORMAT:ROOT",
+        metavar="[FORMAT:]PATH",
         help="dataset replacing the config's data.sources (repeatable; FORMAT is droid-raw, "
-        "droid-rlds, lerobot or roboarena)",
+        "droid-rlds, lerobot or roboarena, detected from the files when left out)",
     )
     p.add_argument("--device", default=None, help="auto (default: CUDA if available), cpu, cuda, cuda:1")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
