@@ -29,8 +29,7 @@ def test_duet_eval_baselines_on_real_sim(tmp_path, capsys):
         "--json",
     ]
     assert main(args) == 0
-    printed = capsys.readouterr().out
-    ent = json.loads(printed[printed.index("{") :])
+    ent = json.loads(capsys.readouterr().out)  # --json: nothing else on stdout
     assert ent == json.loads((out / "results.json").read_text())["entries"]
     assert ent["oracle"]["overall"]["sr"] == 100.0 and ent["zero"]["overall"]["sr"] == 0.0
     assert ent["oracle"]["overall"]["fpe_mean"] < 5.0 < ent["zero"]["overall"]["fpe_mean"]
