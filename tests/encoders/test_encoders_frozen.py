@@ -189,7 +189,7 @@ def test_bad_inputs_give_clear_errors(effnet, tmp_path, tiny_vjepa2_dir):
 
 
 def test_uncached_hub_id_offline_is_a_checkpoint_error():
-    with pytest.raises(CheckpointError, match="huggingface-cli login"):
+    with pytest.raises(CheckpointError, match="hf auth login"):
         build_encoder(EncoderConfig(name="dinov3"))  # gated paper checkpoint, not in the offline cache
 
 
@@ -218,7 +218,7 @@ def test_corrupt_or_missing_weights_are_checkpoint_errors(tiny_dinov3_dir, tmp_p
     weights.unlink()
     with pytest.raises(CheckpointError, match="cannot load dinov3 weights") as info:
         build_encoder(EncoderConfig(name="dinov3", path=str(d), image_size=64))
-    assert "huggingface-cli" not in str(info.value)  # a local directory: the gated-hub hint would mislead
+    assert "hf auth login" not in str(info.value)  # a local directory: the gated-hub hint would mislead
 
 
 def test_unavailable_or_malformed_device_is_a_config_error():

@@ -25,7 +25,7 @@ from duetwm.encoders.base import FrozenEncoder
 from duetwm.encoders.config import EncoderConfig
 from duetwm.errors import CheckpointError
 
-# The paper's checkpoints (the DINOv3 one is gated: accept the licence on the hub, then `huggingface-cli login`).
+# The paper's checkpoints (the DINOv3 one is gated: accept the licence on the hub, then `hf auth login`).
 DEFAULT_PATHS = {
     "dinov3": "facebook/dinov3-vith16plus-pretrain-lvd1689m",
     "vjepa2": "facebook/vjepa2-vitg-fpc64-256",
@@ -200,7 +200,7 @@ class _HFEncoder(FrozenEncoder):
         except (OSError, SafetensorError, RuntimeError, ValueError) as e:  # missing, corrupt or mismatched weights
             hint = (
                 " — the DINOv3 checkpoints are gated: accept the licence on huggingface.co and run "
-                "`huggingface-cli login`"
+                "`hf auth login`"
                 if cfg.name == "dinov3" and not self.local
                 else ""
             )
