@@ -11,7 +11,6 @@ from pathlib import Path
 import pytest
 
 from duetwm.cli import build_parser, main
-from duetwm.data import testing as T
 
 sys.path.insert(0, str(Path(__file__).parent / "train"))
 from _train_helpers import tiny_config, write_tiny_dataset  # noqa: E402

@@ -10,9 +10,10 @@ from duetwm.sim.rendering import EGL_PACKAGES
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _collect(tmp_path, **env_over):
+def _collect(tmp_path, workers=1, **env_over):
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "PYOPENGL_PLATFORM")} | env_over
-    argv = ["collect", "--episodes", "1", "--steps", "4", "--image-size", "32", "--no-progress"]
+    argv = ["collect", "--episodes", str(workers), "--workers", str(workers), "--steps", "4", "--image-size", "32"]
+    argv.append("--no-progress")
     return subprocess.run(
         [sys.executable, "-m", "duetwm.cli", *argv, "--out", str(tmp_path / "d")],
         capture_output=True,
@@ -24,7 +25,8 @@ def _collect(tmp_path, **env_over):
 
 def test_missing_mesa_egl_vendor_is_one_line_with_the_fix(tmp_path):
     # libglvnd without Mesa's vendor file is what a machine without libegl-mesa0 has
-    proc = _collect(tmp_path, MUJOCO_GL="egl", __EGL_VENDOR_LIBRARY_FILENAMES=str(tmp_path / "none.json"))
+    # in worker processes: the error crosses the pool, which is shut down without noise
+    proc = _collect(tmp_path, 2, MUJOCO_GL="egl", __EGL_VENDOR_LIBRARY_FILENAMES=str(tmp_path / "none.json"))
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr

@@ -199,8 +199,7 @@ class _HFEncoder(FrozenEncoder):
             model = model_cls.from_pretrained(self.source, config=config, dtype=self.dtype)
         except (OSError, SafetensorError, RuntimeError, ValueError) as e:  # missing, corrupt or mismatched weights
             hint = (
-                " — the DINOv3 checkpoints are gated: accept the licence on huggingface.co and run "
-                "`hf auth login`"
+                " — the DINOv3 checkpoints are gated: accept the licence on huggingface.co and run " "`hf auth login`"
                 if cfg.name == "dinov3" and not self.local
                 else ""
             )

@@ -31,9 +31,6 @@ def add_parser(subparsers) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    import os
-
-    os.environ.setdefault("MUJOCO_GL", "egl")
     from duetwm.sim.collect import CollectConfig, collect
 
     cfg = CollectConfig(

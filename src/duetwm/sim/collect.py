@@ -282,6 +282,7 @@ def collect(cfg: CollectConfig, out: str, progress: bool = True) -> dict:
     jobs = [(cfg.scene, s, cfg.steps, cfg.image_size) for s in seeds]
     written, failed = [], []
     bar = tqdm(total=cfg.episodes, initial=cfg.episodes - len(jobs), desc="collect", unit="ep", disable=not progress)
+    pool = None
     try:
         for s in range(cfg.seed, cfg.seed + cfg.episodes):  # a skipped episode must be the one asked for
             e, kind = extras.get(s), scene_for_seed(cfg.scene, s)["kind"]
@@ -293,7 +294,6 @@ def collect(cfg: CollectConfig, out: str, progress: bool = True) -> dict:
                 )
         if cfg.workers == 1 or len(jobs) <= 1:
             results = (generate_episode(*j) for j in jobs)
-            pool = None
         else:
             import multiprocessing as mp
 
@@ -311,6 +311,8 @@ def collect(cfg: CollectConfig, out: str, progress: bool = True) -> dict:
             pool.close()
             pool.join()
     finally:
+        if pool is not None:  # a worker's error stops the others now (and no Pool.__del__ noise at exit)
+            pool.terminate()
         bar.close()
         writer.close()
         close_cached_envs()
