@@ -25,9 +25,13 @@ def backend() -> str:
     return os.environ.get("MUJOCO_GL", "").strip().lower() or "glfw"
 
 
+# MuJoCo fixes its backend when first imported (robosuite later sets MUJOCO_GL=egl in os.environ regardless).
+GL_BACKEND = backend()
+
+
 def fix_hint(gl: str | None = None) -> str:
-    """What to do when backend ``gl`` (default: the one in effect) cannot start."""
-    gl = gl or backend()
+    """What to do when backend ``gl`` (default: the one MuJoCo was imported with) cannot start."""
+    gl = gl or GL_BACKEND
     platform = os.environ.get("PYOPENGL_PLATFORM", "").strip().lower()
     if gl in ("egl", "osmesa") and platform not in ("", gl):
         return f"PYOPENGL_PLATFORM={platform} contradicts MUJOCO_GL={gl}: unset PYOPENGL_PLATFORM"
@@ -45,12 +49,9 @@ def rendering_error(cause: BaseException | str) -> RenderingError:
     """The one-line error for a backend that failed with ``cause``."""
     text = cause if isinstance(cause, str) else f"{type(cause).__name__}: {cause}"
     text = " ".join(str(text).split())
-    gl = globals().get("GL_BACKEND") or backend()
-    return RenderingError(gl, text, fix_hint(gl))
+    return RenderingError(GL_BACKEND, text, fix_hint(GL_BACKEND))
 
 
-# MuJoCo fixes its backend when first imported (robosuite later sets MUJOCO_GL=egl in os.environ regardless).
-GL_BACKEND = backend()
 try:
     import mujoco  # noqa: E402  (imports the GL backend named by MUJOCO_GL)
 except (ImportError, OSError, AttributeError, RuntimeError) as e:
