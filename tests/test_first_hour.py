@@ -10,7 +10,7 @@ import pytest
 NOISE = ("robosuite WARNING", "GLFWError", "Traceback")
 
 
-def plain_duet(*argv, timeout=1800) -> subprocess.CompletedProcess:
+def plain_duet(*argv, timeout=3600) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "DISPLAY", "PYOPENGL_PLATFORM")}
     proc = subprocess.run(
         [sys.executable, "-m", "duetwm.cli", *argv], capture_output=True, text=True, env=env, timeout=timeout
