@@ -25,7 +25,7 @@ from duetwm.encoders.base import FrozenEncoder
 from duetwm.encoders.config import EncoderConfig
 from duetwm.errors import CheckpointError
 
-# The paper's checkpoints (the DINOv3 one is gated: accept the licence on the hub, then `huggingface-cli login`).
+# The paper's checkpoints (the DINOv3 one is gated: accept the licence on the hub, then `hf auth login`).
 DEFAULT_PATHS = {
     "dinov3": "facebook/dinov3-vith16plus-pretrain-lvd1689m",
     "vjepa2": "facebook/vjepa2-vitg-fpc64-256",
@@ -71,6 +71,9 @@ _HUB_ID = re.compile(r"^[A-Za-z0-9][\w.\-]*/[\w.\-]+$")
 
 
 def _classes(kind: str):
+    from duetwm.quiet import quiet_transformers
+
+    quiet_transformers()  # no "Loading weights" bar
     if kind == "dinov3":
         from transformers import DINOv3ViTConfig, DINOv3ViTModel
 
@@ -196,8 +199,7 @@ class _HFEncoder(FrozenEncoder):
             model = model_cls.from_pretrained(self.source, config=config, dtype=self.dtype)
         except (OSError, SafetensorError, RuntimeError, ValueError) as e:  # missing, corrupt or mismatched weights
             hint = (
-                " — the DINOv3 checkpoints are gated: accept the licence on huggingface.co and run "
-                "`huggingface-cli login`"
+                " — the DINOv3 checkpoints are gated: accept the licence on huggingface.co and run " "`hf auth login`"
                 if cfg.name == "dinov3" and not self.local
                 else ""
             )
