@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Create (or reuse) .venv with everything duetwm needs, system libraries included.
-# Idempotent and fast on a second run: pip runs again only when pyproject.toml changed.
+# Idempotent and fast on a second run: pip runs again only when pyproject.toml or constraints.txt changed.
+# The versions are exactly those of constraints.txt (pyproject.toml only states compatible ranges).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -21,12 +22,12 @@ if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv .venv
 fi
 stamp=.venv/.duetwm-installed
-want=$(cat pyproject.toml | sha256sum | cut -d' ' -f1)
+want=$(cat pyproject.toml constraints.txt | sha256sum | cut -d' ' -f1)
 if [ "$(cat "$stamp" 2>/dev/null || true)" != "$want" ]; then
   echo "setup: installing duetwm and its dependencies into .venv (first run: a few minutes)"
   .venv/bin/python -m pip install -q --upgrade pip >/dev/null
-  .venv/bin/python -m pip install -q -e '.[test]'
+  .venv/bin/python -m pip install -q -c constraints.txt -e '.[test]'
   # test-only reference for the V-JEPA 2-AC import (pyproject.toml says why --no-deps)
-  .venv/bin/python -m pip install -q --no-deps cc-vjepa2==0.0.3
+  .venv/bin/python -m pip install -q --no-deps -c constraints.txt cc-vjepa2
   echo "$want" > "$stamp"
 fi

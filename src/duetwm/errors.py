@@ -44,3 +44,20 @@ def check(cond: bool, field: str, value: Any, why: str) -> None:
     """Raise :class:`ConfigError` naming ``field`` and ``value`` unless ``cond`` holds."""
     if not cond:
         raise ConfigError(f"config field '{field}' = {value!r}: {why}")
+
+
+class MissingExtra(DuetError, ImportError):
+    """An optional part of duetwm is used but its pip extra (``duetwm[sim]``, ...) is not installed."""
+
+
+def require(module: str, extra: str, what: str):
+    """Import and return ``module``, or raise :class:`MissingExtra` with a one-line fix naming ``extra``.
+
+    ``what`` says what needs it (``"the simulator"``); the extras are declared in ``pyproject.toml``.
+    """
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError as e:
+        raise MissingExtra(f"{what} needs the [{extra}] extra ({e}): pip install 'duetwm[{extra}]'") from None

@@ -16,7 +16,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from duetwm.data.episode import Episode, JpegFrames, MissingCameraError, VideoFrames, check_frame_count
-from duetwm.errors import DataError
+from duetwm.errors import DataError, require
 
 DROID_RATE = 15.0
 SIDE_CAMERAS = ("right", "left", "ext1", "ext2")
@@ -78,8 +78,7 @@ def read_droid_raw(path: str | os.PathLike, side_camera: str = "right", frame_sl
     The episode is indexed by h5 rows (15 Hz). A video with up to ``frame_slack`` frames fewer than
     the h5 shortens the episode to the video; a larger mismatch is a :class:`DataError`.
     """
-    import h5py
-
+    h5py = require("h5py", "droid", "the DROID raw reader")
     folder = Path(path)
     if folder.name == "trajectory.h5":
         folder = folder.parent
@@ -178,9 +177,7 @@ def iter_tfrecord(path: str | os.PathLike, start: int = 0) -> Iterator[tuple[int
     here so that truncation and corruption become a :class:`DataError` naming the file and offset;
     the CRC is the ``tfrecord`` package's.
     """
-    from tfrecord.writer import TFRecordWriter
-
-    crc = TFRecordWriter.masked_crc
+    crc = require("tfrecord.writer", "droid", "the DROID RLDS reader").TFRecordWriter.masked_crc
     size = os.path.getsize(path)
     with open(path, "rb") as f:
         f.seek(start)
@@ -205,7 +202,8 @@ def iter_tfrecord(path: str | os.PathLike, start: int = 0) -> Iterator[tuple[int
 def parse_example(record: bytes, where: str) -> dict[str, Any]:
     """A serialised ``tf.train.Example`` -> ``{key: list of bytes | float32 array | int64 array}``."""
     from google.protobuf.message import DecodeError
-    from tfrecord import example_pb2
+
+    example_pb2 = require("tfrecord.example_pb2", "droid", "the DROID RLDS reader")
 
     ex = example_pb2.Example()
     try:

@@ -11,10 +11,11 @@ from __future__ import annotations
 
 from typing import Any
 
-import msgpack
 import numpy as np
 
-from duetwm.errors import DuetError
+from duetwm.errors import DuetError, require
+
+msgpack = require("msgpack", "serve", "the serving protocol's message codec")
 
 # dtype kinds allowed on the wire: bool, signed/unsigned integers, floats.
 _ALLOWED_KINDS = frozenset("biuf")

@@ -32,11 +32,13 @@ from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
-import websockets
-from websockets.asyncio.server import ServerConnection, serve
-from websockets.frames import CloseCode
 
-from duetwm.errors import DuetError
+from duetwm.errors import DuetError, require
+
+websockets = require("websockets", "serve", "duet serve")
+from websockets.asyncio.server import ServerConnection, serve  # noqa: E402  (after the extra check)
+from websockets.frames import CloseCode  # noqa: E402
+
 from duetwm.serve import codec
 from duetwm.serve.policy import Goal, Observation, Policy, RequestError, image_from, vector_from
 

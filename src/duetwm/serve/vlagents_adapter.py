@@ -25,15 +25,11 @@ from typing import Any
 
 import numpy as np
 
-from duetwm.errors import DuetError
+from duetwm.errors import DuetError, require
 
-try:
-    from vlagents import register_agent
-    from vlagents.policies.interface import Act, Agent, Obs
-except ImportError as e:  # pragma: no cover - exercised only without the extra
-    raise DuetError(
-        "the VLAgents adapter needs the optional extra: pip install 'duetwm[vlagents]' " f"(vlagents==0.3.0): {e}"
-    ) from None
+require("vlagents", "vlagents", "duet serve --protocol vlagents")
+from vlagents import register_agent  # noqa: E402  (after the extra check)
+from vlagents.policies.interface import Act, Agent, Obs  # noqa: E402
 
 from duetwm.serve.policy import Observation, Policy, RequestError, build_policy, image_from, vector_from
 

@@ -33,17 +33,18 @@ import logging
 import math
 import weakref
 
-import mujoco
 import numpy as np
 
 from duetwm import geometry as G
 from duetwm.core import VIEWS, pose_errors
-from duetwm.errors import ConfigError, SimulationUnstable
+from duetwm.errors import ConfigError, SimulationUnstable, require
 from duetwm.sim import tasks as T
 from duetwm.sim.kinematics import PandaKinematics
 from duetwm.sim.metrics import StageTracker
 from duetwm.sim.scene import OBJECT_KINDS, SIDE_CAMERA, TABLE_TOP_Z, build_scene_class
 from duetwm.sim.shifts import get_background, perturb_camera
+
+mujoco = require("mujoco", "sim", "the simulator")
 
 CAMERAS = {"side": "side", "wrist": "robot0_eye_in_hand"}
 PHYSICS_HZ = 300

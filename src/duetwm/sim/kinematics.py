@@ -14,11 +14,12 @@ from __future__ import annotations
 
 import threading
 
-import mujoco
 import numpy as np
 
 from duetwm import geometry as G
-from duetwm.errors import check
+from duetwm.errors import check, require
+
+mujoco = require("mujoco", "sim", "the robot model (simulator and serve safety filter)")
 
 ARM_JOINTS = tuple(f"robot0_joint{i}" for i in range(1, 8))
 EEF_SITE = "gripper0_right_grip_site"
@@ -34,6 +35,7 @@ def panda_robotiq_model() -> mujoco.MjModel:
     """The compiled MuJoCo model of robosuite's Panda with the Robotiq 2F-85 (cached per process)."""
     with _MODEL_LOCK:
         if "panda" not in _MODEL_CACHE:
+            require("robosuite", "sim", "the robot model")
             from robosuite.models.grippers import Robotiq85Gripper
             from robosuite.models.robots import Panda
 

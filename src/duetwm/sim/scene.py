@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from duetwm.errors import ConfigError
+from duetwm.errors import ConfigError, require
 
 # World-frame geometry of the scene (robosuite's table arena; metres).
 TABLE_FULL_SIZE = (0.8, 1.0, 0.05)
@@ -151,6 +151,7 @@ def _make_object(spec: ObjectSpec):
 
 def build_scene_class():
     """Create the ``DuetScene`` class lazily (importing robosuite takes ~2 s; keep it out of import time)."""
+    require("robosuite", "sim", "the simulator")
     from robosuite.environments.manipulation.manipulation_env import ManipulationEnv
     from robosuite.models.arenas import TableArena
     from robosuite.models.tasks import ManipulationTask
