@@ -10,6 +10,7 @@ value of the wrong type.
 from __future__ import annotations
 
 import dataclasses
+import re
 import types
 import typing
 from pathlib import Path
@@ -179,12 +180,56 @@ def load_config(name_or_path: str | Path | dict, overrides: dict | None = None) 
         except yaml.YAMLError as e:
             raise ConfigError(f"config file {path} is not valid YAML: {e}") from None
     if overrides:
-        data = _merge(data, overrides)
+        data = merge(data, overrides)
     return from_dict(Config, data)
 
 
-def _merge(base: dict, over: dict) -> dict:
+_EXPONENT_FLOAT = re.compile(r"^[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+$")  # 1e-3: YAML 1.1 reads it as a string
+
+
+def add_set_argument(parser) -> None:
+    """The ``--set KEY.PATH=VALUE`` option (repeatable) of the commands that load a config."""
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY.PATH=VALUE",
+        dest="overrides",
+        help="override one config field, e.g. --set train.lr=3e-4 --set encoder.path=facebook/dinov3-vitl16-pretrain-lvd1689m "
+        "(VALUE is YAML: 5, true, null, [1, 2]; unknown keys and wrong types are errors; repeatable)",
+    )
+
+
+def parse_overrides(items: list[str] | tuple[str, ...]) -> dict:
+    """``["train.steps=5", "plan.samples=64"]`` -> ``{"train": {"steps": 5}, "plan": {"samples": 64}}``.
+
+    Each value is parsed as YAML (``5`` an integer, ``true`` a boolean, ``[1, 2]`` a list, ``null``), and
+    ``1e-3`` as a number. The keys are checked later, by the strict loader, against the dataclasses.
+    """
+    out: dict = {}
+    for item in items:
+        key, eq, text = item.partition("=")
+        parts = key.strip().split(".")
+        if not eq or not all(p.strip() for p in parts):
+            raise ConfigError(f"--set {item!r}: expected KEY.PATH=VALUE (e.g. train.steps=1000)")
+        try:
+            value = yaml.safe_load(text) if text.strip() else ""
+        except yaml.YAMLError as e:
+            raise ConfigError(f"--set {item!r}: the value is not valid YAML ({e})") from None
+        if isinstance(value, str) and _EXPONENT_FLOAT.match(value.strip()):
+            value = float(value)
+        node = out
+        for depth, part in enumerate(parts[:-1]):
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"--set {item!r}: {'.'.join(parts[: depth + 1])} was set to a value before")
+        node[parts[-1]] = value
+    return out
+
+
+def merge(base: dict, over: dict) -> dict:
+    """``base`` with the nested mapping ``over`` merged into it (``over`` wins; neither is modified)."""
     out = dict(base)
     for k, v in over.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+        out[k] = merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
     return out

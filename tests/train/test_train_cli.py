@@ -80,3 +80,26 @@ def test_bad_input_exits_with_a_clear_error(tiny_data, tmp_path, capsys):
         )
         assert "must be >= 1" in capsys.readouterr().err
     assert not (tmp_path / "r0").exists()
+
+
+def test_set_overrides_reach_the_run_and_its_written_config(tiny_data, tmp_path, capsys):
+    import yaml
+
+    path = tmp_path / "tiny.yaml"
+    path.write_text(tiny_config(tiny_data).to_yaml())  # 10 steps, lr 1e-3
+    cache, run = str(tmp_path / "cache"), str(tmp_path / "run")
+    common = ["--config", str(path), "--device", "cpu", "--no-progress"]
+    assert main(["encode", *common, "--out", cache, "--set", "encoder.batch_size=7"]) == 0
+    assert yaml.safe_load((tmp_path / "cache" / "config.yaml").read_text())["encoder"]["batch_size"] == 7
+    capsys.readouterr()
+    sets = ["--set", "train.steps=3", "--set", "train.lr=5e-4", "--set", "train.warmup_steps=1"]
+    sets += ["--set", "train.anneal_steps=1", "--set", "train.ckpt_every=3", "--set", "name=over"]
+    assert main(["train", *common, "--cache", cache, "--out", run, "--json", *sets, "--set", "train.val_every=3"]) == 0
+    assert json.loads(capsys.readouterr().out)["steps"] == 3
+    written = yaml.safe_load((tmp_path / "run" / "config.yaml").read_text())
+    assert (written["name"], written["train"]["steps"], written["train"]["lr"]) == ("over", 3, 5e-4)
+    assert written["encoder"]["batch_size"] == 64  # the encode run's override is not the train run's
+    assert main(["train", *common, "--out", run, "--set", "train.stepz=3"]) == 2
+    assert "unknown config field(s) ['train.stepz']" in capsys.readouterr().err
+    assert main(["train", *common, "--out", run, "--set", "train.lr=fast"]) == 2
+    assert "config field 'train.lr' = 'fast': expected a number" in capsys.readouterr().err

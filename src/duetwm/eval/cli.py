@@ -6,6 +6,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from duetwm.config import add_set_argument
+
 SUITES = ("reach", "angled_reach", "lift", "shifts", "camera")
 # The paper's runs per case: reach 10 tasks x 10, angled reach 4 x 10, lift 4 x 10, shifts 100 cases x 1,
 # camera 30 perturbations x 1 (the default of --runs).
@@ -65,6 +67,7 @@ def add_parser(subparsers) -> None:
     ):
         p.add_argument(f"--{name}", type=tp, default=None, help=f"override plan.{name}")
     p.add_argument("--optimizer", choices=("cem", "mppi"), default=None, help="override plan.optimizer")
+    add_set_argument(p)
     p.add_argument(
         "--max-steps",
         type=int,
@@ -124,6 +127,7 @@ def _study_args(p, default_out: str | None) -> None:
     p.add_argument("--workers", type=int, default=1, help="parallel processes for collection and evaluation")
     p.add_argument("--json", action="store_true", help="print only the final tables as one JSON object")
     p.add_argument("--force", action="store_true", help="delete --out and redo every stage")
+    add_set_argument(p)  # applied to every entry's model config (the trained runs' config.yaml records it)
 
 
 def _plan_config(args, base):
@@ -148,7 +152,21 @@ def _plan_config(args, base):
         over["topk"] = min(cfg.topk, over["samples"])
     if "horizon" in over and "execute" not in over:
         over["execute"] = min(cfg.execute, over["horizon"])
-    return replace(cfg, **over) if over else cfg
+    cfg = replace(cfg, **over) if over else cfg
+    return _set_plan(cfg, args.overrides)
+
+
+def _set_plan(cfg, items: list[str]):
+    """``cfg`` with the ``--set plan.KEY=VALUE`` overrides (duet eval plans; other sections are refused)."""
+    from duetwm.config import from_dict, merge, parse_overrides, to_dict
+    from duetwm.errors import ConfigError
+    from duetwm.plan.config import PlanConfig
+
+    over = parse_overrides(items)
+    other = sorted(set(over) - {"plan"})
+    if other:
+        raise ConfigError(f"duet eval --set takes plan.* keys only (got {other}; the model comes from --checkpoint)")
+    return from_dict(PlanConfig, merge(to_dict(cfg), over["plan"]), "plan") if over else cfg
 
 
 def build_entries(args) -> list:
@@ -282,6 +300,7 @@ def _check_device(device: str) -> None:
 
 
 def _study_main(args) -> int:
+    from duetwm.config import parse_overrides
     from duetwm.eval.runner import parse_shard
     from duetwm.eval.study import run_study
 
@@ -294,6 +313,7 @@ def _study_main(args) -> int:
         smoke=args.quick,
         force=args.force,
         as_json=args.json,
+        overrides=parse_overrides(args.overrides),
     )
     return 0
 

@@ -174,27 +174,33 @@ def evenly_spaced(items: list, n: int | None) -> list:
 # --------------------------------------------------------------------------------------------- stages
 
 
-def model_config(preset: str, data_dir: Path, steps: int):
-    """A model preset pointed at the study's data, trained for ``steps`` (schedule scaled to them)."""
-    from duetwm.config import load_config
+def model_config(preset: str, data_dir: Path, steps: int, overrides: dict | None = None):
+    """A model preset pointed at the study's data, trained for ``steps`` (schedule scaled to them), then the
+    user's ``overrides`` (``duet study --set``) on top."""
+    from duetwm.config import load_config, merge
 
     return load_config(
         preset,
-        overrides={
-            "data": {"sources": [{"format": "lerobot", "root": str(data_dir)}]},
-            "train": {
-                "steps": steps,
-                "warmup_steps": max(1, steps // 20),
-                "anneal_steps": max(1, steps // 4),
-                "val_every": max(10, steps // 4),
-                "ckpt_every": max(10, steps // 4),
-                "log_every": max(5, steps // 20),
+        overrides=merge(
+            {
+                "data": {"sources": [{"format": "lerobot", "root": str(data_dir)}]},
+                "train": {
+                    "steps": steps,
+                    "warmup_steps": max(1, steps // 20),
+                    "anneal_steps": max(1, steps // 4),
+                    "val_every": max(10, steps // 4),
+                    "ckpt_every": max(10, steps // 4),
+                    "log_every": max(5, steps // 20),
+                },
             },
-        },
+            overrides or {},
+        ),
     )
 
 
-def train_stage(preset: str, data_dir: Path, cache_dir: Path, run_dir: Path, steps: int) -> dict:
+def train_stage(
+    preset: str, data_dir: Path, cache_dir: Path, run_dir: Path, steps: int, overrides: dict | None = None
+) -> dict:
     """Train (or resume, or skip when its ``summary.json`` has ``steps``) one entry; returns its summary."""
     from duetwm.train.checkpoint import latest_checkpoint
     from duetwm.train.trainer import train
@@ -204,7 +210,7 @@ def train_stage(preset: str, data_dir: Path, cache_dir: Path, run_dir: Path, ste
         s = json.loads(summary_path.read_text())
         if int(s.get("steps", -1)) >= steps:
             return {**s, "skipped": True}
-    cfg = model_config(preset, data_dir, steps)
+    cfg = model_config(preset, data_dir, steps, overrides)
     s = train(
         cfg, run_dir, cache_dir=cache_dir, resume=latest_checkpoint(run_dir) is not None, device="cpu", progress=False
     )
@@ -415,8 +421,11 @@ def run_study(
     smoke: bool = False,
     force: bool = False,
     as_json: bool = False,
+    overrides: dict | None = None,
 ) -> dict:
-    """Run (or resume) a study; writes ``OUT/study.{json,md}`` and returns the study record."""
+    """Run (or resume) a study; writes ``OUT/study.{json,md}`` and returns the study record.
+
+    ``overrides`` (a nested mapping, ``duet study --set``) go on top of every entry's model config."""
     from duetwm.core import write_json, write_text
     from duetwm.eval.goal_free import collect_goal_free
     from duetwm.eval.runner import suite_tasks
@@ -471,14 +480,18 @@ def run_study(
         timed(
             "encode",
             lambda: encode_dataset(
-                model_config(preset.models[0].config, data_dir, 100), cache_dir, device="cpu", progress=progress
+                model_config(preset.models[0].config, data_dir, 100, overrides),
+                cache_dir,
+                device="cpu",
+                progress=progress,
             ),
         )
         summaries = {}
         for m in preset.models:
             log(f"[study {preset.name}] 3 train {m.name} ({m.config}, {m.steps} steps) -> {train_dir / m.name}")
             summaries[m.name] = timed(
-                f"train_{m.name}", lambda m=m: train_stage(m.config, data_dir, cache_dir, train_dir / m.name, m.steps)
+                f"train_{m.name}",
+                lambda m=m: train_stage(m.config, data_dir, cache_dir, train_dir / m.name, m.steps, overrides),
             )
     else:  # an evaluation shard: the data and models are finished and shared
         data = dict(old.get("data") or {"episodes": None, "frames": None, "failed": []})

@@ -20,11 +20,13 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+from duetwm.config import add_set_argument
 
-def _serve_config(path: str | None, action_space: str | None, no_safety: bool):
+
+def _serve_config(path: str | None, action_space: str | None, no_safety: bool, overrides: tuple[str, ...] = ()):
     import yaml
 
-    from duetwm.config import from_dict
+    from duetwm.config import from_dict, merge, parse_overrides
     from duetwm.errors import ConfigError
     from duetwm.serve.config import ServeConfig
 
@@ -34,7 +36,7 @@ def _serve_config(path: str | None, action_space: str | None, no_safety: bool):
             data = yaml.safe_load(Path(path).read_text()) or {}
         except (OSError, yaml.YAMLError) as e:
             raise ConfigError(f"serve config {path}: {e}") from None
-    cfg = from_dict(ServeConfig, data, "serve")
+    cfg = from_dict(ServeConfig, merge(data, parse_overrides(overrides)), "serve")
     if action_space is not None:
         cfg = replace(cfg, action_space=action_space)
     if no_safety:
@@ -55,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
             "never drive a real robot with it",
             file=sys.stderr,
         )
-    serve_cfg = _serve_config(args.config, args.action_space, args.no_safety)
+    serve_cfg = _serve_config(args.config, args.action_space, args.no_safety, args.overrides)
     api_key = args.api_key or os.environ.get("DUET_API_KEY") or None
     if args.host not in ("127.0.0.1", "localhost", "::1") and api_key is None and args.protocol == "openpi":
         print(f"duet serve: warning: listening on {args.host} without an API key", file=sys.stderr)
@@ -140,6 +142,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--iterations", type=int, default=None, help="CEM iterations (paper hardware: 1)")
     p.add_argument("--horizon", type=int, default=None, help="planning horizon H")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1)")
+    add_set_argument(p)  # ServeConfig fields, e.g. --set safety.max_step_m=0.03
     p.add_argument(
         "--log",
         default="duet-serve-decisions.jsonl",

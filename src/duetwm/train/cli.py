@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 
+from duetwm.config import add_set_argument
+
 
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", required=True, help="YAML file or preset name (e.g. cpu-duet, paper-duet-dino)")
@@ -18,6 +20,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--device", default=None, help="auto (default: CUDA if available), cpu, cuda, cuda:1")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_set_argument(p)
 
 
 def add_train_arguments(p: argparse.ArgumentParser) -> None:
@@ -62,9 +65,10 @@ def add_parser(subparsers) -> None:
 
 
 def _config(args):
-    from duetwm.config import load_config
+    """The config of ``--config`` with the ``--set`` overrides applied (validated by the strict loader)."""
+    from duetwm.config import load_config, parse_overrides
 
-    return load_config(args.config)
+    return load_config(args.config, overrides=parse_overrides(args.overrides))
 
 
 def run_train(args) -> int:
@@ -102,9 +106,14 @@ def run_train(args) -> int:
 
 
 def run_encode(args) -> int:
+    from pathlib import Path
+
+    from duetwm.core import write_text
     from duetwm.train.cache import encode_dataset
 
-    m = encode_dataset(_config(args), args.out, sources=args.data, device=args.device, progress=not args.no_progress)
+    cfg = _config(args)
+    m = encode_dataset(cfg, args.out, sources=args.data, device=args.device, progress=not args.no_progress)
+    write_text(Path(args.out) / "config.yaml", cfg.to_yaml())  # the resolved config, --set overrides included
     if args.json:
         print(json.dumps(m, indent=2))
     else:
