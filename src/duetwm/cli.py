@@ -24,6 +24,7 @@ COMMAND_MODULES = (
     "duetwm.eval.cli",  # duet eval, duet demo
     "duetwm.analysis.cli",  # duet analyze latents|patches
     "duetwm.serve.cli",  # duet serve
+    "duetwm.hub",  # duet push
 )
 
 

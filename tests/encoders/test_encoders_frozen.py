@@ -229,3 +229,72 @@ def test_unavailable_or_malformed_device_is_a_config_error():
             build_encoder(EncoderConfig(image_size=64), device="cuda")
     with pytest.raises(ConfigError, match="not available on this machine"):
         build_encoder(EncoderConfig(image_size=64), device=f"cuda:{torch.cuda.device_count() + 3}")
+
+
+SAT_MEAN, SAT_STD = (0.430, 0.411, 0.296), (0.213, 0.156, 0.143)  # DINOv3's satellite (SAT-493M) statistics
+
+
+def _with_preprocessor(src, dst, **fields):
+    import json
+    import shutil
+
+    shutil.copytree(src, dst)
+    (dst / "preprocessor_config.json").write_text(
+        json.dumps({"image_processor_type": "DINOv3ViTImageProcessorFast", "do_normalize": True} | fields)
+    )
+    return dst
+
+
+def test_dinov3_normalises_with_its_preprocessor_config(tiny_dinov3_dir, tmp_path):
+    from transformers import DINOv3ViTModel
+
+    d = _with_preprocessor(tiny_dinov3_dir, tmp_path / "sat", image_mean=list(SAT_MEAN), image_std=list(SAT_STD))
+    enc = build_encoder(EncoderConfig(name="dinov3", path=str(d), image_size=64))
+    imagenet = build_encoder(EncoderConfig(name="dinov3", path=str(tiny_dinov3_dir), image_size=64))
+    assert (enc.image_mean, enc.image_std) == (SAT_MEAN, SAT_STD)
+    assert (imagenet.image_mean, imagenet.image_std) == (IMAGENET_MEAN, IMAGENET_STD)
+    imgs = _images(2)
+    x = F.interpolate(imgs.float() / 255.0, size=(64, 64), mode="bilinear", antialias=True, align_corners=False)
+    x = (x - torch.tensor(SAT_MEAN).view(1, 3, 1, 1)) / torch.tensor(SAT_STD).view(1, 3, 1, 1)
+    with torch.no_grad():
+        ref = DINOv3ViTModel.from_pretrained(d).eval()(pixel_values=x).last_hidden_state[:, 1 + 3 :]
+    torch.testing.assert_close(enc.encode(imgs), ref, atol=1e-5, rtol=1e-5)
+    assert enc.fingerprint() != imagenet.fingerprint()  # other statistics, other features
+    bad = _with_preprocessor(tiny_dinov3_dir, tmp_path / "bad", image_mean=[0.5, 0.5], image_std=[0.2, 0.2, 0.2])
+    with pytest.raises(CheckpointError, match="image_mean / image_std must be 3 numbers"):
+        build_encoder(EncoderConfig(name="dinov3", path=str(bad), image_size=64))
+
+
+@pytest.mark.slow
+def test_dinov3_from_a_hub_id_at_a_revision_offline(tiny_dinov3_dir, tmp_path):
+    """A hub id and ``encoder.revision`` resolve through a test-written Hugging Face cache, offline."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from duetwm.data.testing import write_hub_snapshot
+
+    files = _with_preprocessor(tiny_dinov3_dir, tmp_path / "f", image_mean=list(SAT_MEAN), image_std=list(SAT_STD))
+    write_hub_snapshot(tmp_path / "cache", "someone/tiny-dinov3", files, revisions=("main", "v1"), commit="c" * 40)
+    code = (
+        "import json; from duetwm.encoders.build import build_encoder; from duetwm.encoders.config import EncoderConfig\n"
+        "for rev in ('v1', None):\n"
+        "    e = build_encoder(EncoderConfig(name='dinov3', path='someone/tiny-dinov3', revision=rev, image_size=64))\n"
+        "    print(json.dumps([e._weights_identity(), e.image_mean, list(e.encode(__import__('torch').zeros(1, 3, 8, 8,"
+        " dtype=__import__('torch').uint8)).shape)]))\n"
+        "try:\n"
+        "    build_encoder(EncoderConfig(name='dinov3', path='someone/tiny-dinov3', revision='v2', image_size=64))\n"
+        "except Exception as err:\n"
+        "    print(type(err).__name__)\n"
+    )
+    src = str(Path(__file__).resolve().parents[2] / "src")
+    env = os.environ | {"HF_HUB_CACHE": str(tmp_path / "cache"), "HF_HUB_OFFLINE": "1", "PYTHONPATH": src}
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert p.returncode == 0, p.stderr
+    lines = p.stdout.strip().splitlines()
+    for line in lines[:2]:
+        ident, mean, shape = json.loads(line)
+        assert ident == "someone/tiny-dinov3@" + "c" * 40 and tuple(mean) == SAT_MEAN and shape == [1, 16, 32]
+    assert lines[2] == "CheckpointError"

@@ -26,7 +26,7 @@ import numpy as np
 
 from duetwm import geometry
 from duetwm.core import atomic_path, write_json
-from duetwm.data.episode import Episode, MissingCameraError, VideoFrames, check_frame_count
+from duetwm.data.episode import Episode, JpegFrames, MissingCameraError, VideoFrames, check_frame_count
 from duetwm.data.video import encode_video
 from duetwm.errors import DataError
 
@@ -398,6 +398,56 @@ class LeRobotWriter:
 
 
 # ---------------------------------------------------------------------------------------------
+# Hub repo ids
+# ---------------------------------------------------------------------------------------------
+def lerobot_home() -> Path:
+    """Where LeRobot keeps datasets by repo id: ``$HF_LEROBOT_HOME``, else ``$HF_HOME/lerobot``
+    (``~/.cache/huggingface/lerobot``)."""
+    if os.environ.get("HF_LEROBOT_HOME"):
+        return Path(os.environ["HF_LEROBOT_HOME"]).expanduser()
+    return Path(os.environ.get("HF_HOME", "~/.cache/huggingface")).expanduser() / "lerobot"
+
+
+def resolve_dataset_root(root: str, revision: str | None = None) -> str:
+    """A LeRobot dataset root: ``root`` itself when it exists on disk, else, for a hub repo id ``user/name``,
+    LeRobot's local copy ``lerobot_home()/user/name``, downloaded there first (as LeRobot does, at the
+    codebase-version tag ``v3.0`` unless ``revision`` is given) when it is missing. Offline
+    (``HF_HUB_OFFLINE=1``) a missing copy is a :class:`DataError`."""
+    from duetwm.hub import HUB_ID
+
+    if Path(root).exists() or not HUB_ID.match(root):
+        return root
+    local = lerobot_home() / root
+    if (local / "meta" / "info.json").is_file():
+        return str(local)
+    from huggingface_hub import snapshot_download
+    from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError
+
+    try:
+        snapshot_download(root, repo_type="dataset", revision=revision or CODEBASE_VERSION, local_dir=local)
+    except LocalEntryNotFoundError:
+        raise DataError(
+            f"{root}: not a local dataset, not in {local} and the hub is offline (HF_HUB_OFFLINE=1 or no network)"
+        ) from None
+    except (HfHubHTTPError, OSError) as e:
+        raise DataError(f"{root}: not a local dataset, and downloading hub dataset {root!r} failed ({e})") from None
+    return str(local)
+
+
+def push_dataset(root: str | os.PathLike, repo_id: str, private: bool = False) -> str:
+    """Upload a dataset to hub dataset repo ``repo_id`` and tag the commit ``v3.0`` (the codebase version
+    LeRobot resolves a dataset's revision by); returns the commit URL."""
+    from huggingface_hub import HfApi
+
+    LeRobotDataset(root)  # refuse to upload something that does not read back
+    api = HfApi()
+    api.create_repo(repo_id, repo_type="dataset", private=private, exist_ok=True)
+    info = api.upload_folder(repo_id=repo_id, repo_type="dataset", folder_path=str(root), commit_message="duet collect")
+    api.create_tag(repo_id, tag=CODEBASE_VERSION, repo_type="dataset", revision=info.oid, exist_ok=True)
+    return str(info)
+
+
+# ---------------------------------------------------------------------------------------------
 # Reading
 # ---------------------------------------------------------------------------------------------
 class LeRobotDataset:
@@ -438,9 +488,9 @@ class LeRobotDataset:
             if key not in feats:
                 raise DataError(f"{info_path}: {what} feature {key!r} not found (features: {sorted(feats)})")
         for key in (side_key, wrist_key):
-            if feats[key].get("dtype") != "video":
+            if feats[key].get("dtype") not in ("video", "image"):
                 raise DataError(
-                    f"{info_path}: {key!r} has dtype {feats[key].get('dtype')!r}; only video cameras are read"
+                    f"{info_path}: camera {key!r} has dtype {feats[key].get('dtype')!r}; expected video or image"
                 )
         width = int(np.prod(feats[state_key].get("shape", [0])))
         if gripper_key is None and width != 7:
@@ -487,6 +537,23 @@ class LeRobotDataset:
         path = self.root / template.format(video_key=key, chunk_index=chunk, file_index=file)
         return path, float(r.get(f"videos/{key}/from_timestamp") or 0.0)
 
+    def _image_bytes(self, cells: list, order: np.ndarray, key: str, where: Path) -> list[bytes]:
+        """The encoded frames of an ``image`` feature: ``{"bytes", "path"}`` structs (the bytes, or a file
+        relative to the dataset root), in frame order."""
+        out = []
+        for r in order.tolist():
+            cell = cells[r] or {}
+            if cell.get("bytes"):
+                out.append(cell["bytes"])
+            elif cell.get("path"):
+                f = self.root / cell["path"]
+                if not f.is_file():
+                    raise MissingCameraError(f"{f}: image of camera {key!r} is missing")
+                out.append(f.read_bytes())
+            else:
+                raise DataError(f"{where}: camera {key!r} has an empty image cell (frame row {r})")
+        return out
+
     def episode(self, i: int) -> Episode:
         _, pq = _pa()
         r = self._row(i)
@@ -495,6 +562,9 @@ class LeRobotDataset:
             chunk_index=r["data/chunk_index"], file_index=r["data/file_index"]
         )
         cols = [self.state_key] + ([self.gripper_key] if self.gripper_key else [])
+        feats = self.info["features"]
+        image_keys = [k for k in (self.side_key, self.wrist_key) if feats[k]["dtype"] == "image"]
+        cols += list(dict.fromkeys(image_keys))
         try:
             table = pq.read_table(
                 path, columns=cols + ["episode_index", "frame_index"], filters=[("episode_index", "=", i)]
@@ -514,6 +584,9 @@ class LeRobotDataset:
         states[:, 6] = np.clip(states[:, 6], 0.0, 1.0)
         cams = {}
         for view, key in (("side", self.side_key), ("wrist", self.wrist_key)):
+            if key in image_keys:  # one encoded image (PNG / JPEG) per frame in the data file
+                cams[view] = JpegFrames(self._image_bytes(table.column(key).to_pylist(), order, key, path), key)
+                continue
             vpath, t0 = self.video_path(i, key)
             if not vpath.exists():
                 raise MissingCameraError(f"{vpath}: video of camera {key!r} for episode {i} is missing")

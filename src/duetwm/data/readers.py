@@ -21,7 +21,7 @@ from duetwm.data.droid import (
     read_droid_rlds,
 )
 from duetwm.data.episode import Episode
-from duetwm.data.lerobot import LeRobotDataset
+from duetwm.data.lerobot import LeRobotDataset, resolve_dataset_root
 from duetwm.data.roboarena import find_roboarena, read_roboarena
 from duetwm.errors import DataError
 
@@ -48,6 +48,12 @@ def _lerobot(root: str, side_key: str, wrist_key: str, state_key: str, gripper_k
     files = [Path(root, "meta", "info.json"), *sorted(Path(root, "meta", "episodes").glob("chunk-*/file-*.parquet"))]
     stamp = tuple((str(p), p.stat().st_mtime_ns, p.stat().st_size) for p in files if p.exists())
     return _lerobot_cached(root, side_key, wrist_key, state_key, gripper_key, stamp)
+
+
+@functools.lru_cache(maxsize=64)
+def _resolved(root: str) -> str:
+    """A LeRobot root or hub repo id -> a local root (``resolve_dataset_root``, once per process)."""
+    return resolve_dataset_root(root)
 
 
 def lerobot_options(side_camera: str = "right", **format_options) -> dict:
@@ -98,6 +104,7 @@ def read_episode(
         num, _, off = key.partition(":")
         return read_droid_rlds(path, episode=int(num), side_camera=side_camera, offset=int(off) if off else None)
     opts = lerobot_options(side_camera, **format_options)
+    path = _resolved(path)
     if not Path(path, "meta", "info.json").exists():
         raise DataError(f"{path}: not a LeRobot dataset (meta/info.json is missing)")
     ds = _lerobot(
@@ -110,6 +117,8 @@ def list_episodes(root: str | os.PathLike, format: str, **format_options) -> lis
     """Every episode ``(path, key)`` under ``root`` without reading frames (RLDS shards are walked once)."""
     _check_format(format)
     root = str(root)
+    if format == "lerobot":
+        root = _resolved(root)
     if not os.path.exists(root):
         raise DataError(f"{root}: dataset root not found")
     if format == "droid-raw":

@@ -227,3 +227,26 @@ def write_lerobot(
             )
             out.append(s)
     return out
+
+
+def write_hub_snapshot(
+    cache_dir: str | os.PathLike,
+    repo_id: str,
+    files: str | os.PathLike,
+    repo_type: str = "model",
+    revisions: tuple[str, ...] = ("main",),
+    commit: str = "0123456789abcdef0123456789abcdef01234567",
+) -> Path:
+    """Lay the folder ``files`` out in a Hugging Face cache as repo ``repo_id`` at ``commit``, with each of
+    ``revisions`` (branches / tags) pointing at it, as ``huggingface_hub`` downloads leave it; returns
+    the snapshot folder. With ``HF_HUB_OFFLINE=1`` the hub client then resolves the repo from here alone."""
+    import shutil
+
+    root = Path(cache_dir) / f"{repo_type}s--{repo_id.replace('/', '--')}"
+    snap = root / "snapshots" / commit
+    shutil.copytree(files, snap, dirs_exist_ok=True)
+    (root / "refs").mkdir(parents=True, exist_ok=True)
+    for rev in revisions:
+        (root / "refs" / rev).parent.mkdir(parents=True, exist_ok=True)
+        (root / "refs" / rev).write_text(commit)
+    return snap

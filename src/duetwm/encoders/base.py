@@ -90,8 +90,17 @@ class FrozenEncoder(nn.Module):
         self.batch_size = cfg.batch_size
         self.dim: int = 0
         self.patch_grid: tuple[int, int] = (0, 0)
-        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("mean", torch.empty(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.empty(1, 3, 1, 1), persistent=False)
+        self.set_normalization(IMAGENET_MEAN, IMAGENET_STD)
+
+    def set_normalization(self, mean, std) -> None:
+        """The per-channel mean / std images are normalised with (ImageNet's unless the checkpoint says
+        otherwise); part of the :meth:`fingerprint`."""
+        self.image_mean = tuple(float(m) for m in mean)
+        self.image_std = tuple(float(s) for s in std)
+        self.mean.copy_(torch.tensor(self.image_mean).view(1, 3, 1, 1))
+        self.std.copy_(torch.tensor(self.image_std).view(1, 3, 1, 1))
 
     # -- subclasses -------------------------------------------------------------------------
     def _forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -134,8 +143,8 @@ class FrozenEncoder(nn.Module):
         preprocess = {
             "resize": "squash-bilinear-antialias",
             "size": self.image_size,
-            "mean": list(IMAGENET_MEAN),
-            "std": list(IMAGENET_STD),
+            "mean": list(self.image_mean),
+            "std": list(self.image_std),
         }
         return {
             "name": self.name,

@@ -19,6 +19,8 @@ class EncoderConfig:
             (Hugging Face transformers).  ``describe_encoder`` / ``build_encoder`` accept these only.
         path: hub id or local directory of the transformers checkpoint (``dinov3``/``vjepa2``);
             ``None`` uses the paper's checkpoint id. Ignored by ``efficientnet-lite0``.
+        revision: hub revision (branch, tag or commit hash) of ``path``; ``None`` is the hub's default
+            branch. Only for hub ids (a local directory has no revisions).
         image_size: square input side in pixels (224 for DINOv3, 256 for V-JEPA 2, 128 for the CPU presets).
         batch_size: images per forward chunk, bounds peak memory for large batches.
         dtype: ``auto`` (bf16 on CUDA, fp32 on CPU), ``float32``, ``bfloat16`` or ``float16``.
@@ -27,6 +29,7 @@ class EncoderConfig:
 
     name: Literal["efficientnet-lite0", "dinov3", "vjepa2"] = "efficientnet-lite0"
     path: str | None = None
+    revision: str | None = None
     image_size: int = 224
     batch_size: int = 64
     dtype: Literal["auto", "float32", "bfloat16", "float16"] = "auto"

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import re
 from pathlib import Path
@@ -67,6 +68,7 @@ KNOWN_CONFIGS = {
     ),
 }
 
+log = logging.getLogger(__name__)
 _HUB_ID = re.compile(r"^[A-Za-z0-9][\w.\-]*/[\w.\-]+$")
 
 
@@ -129,7 +131,7 @@ def load_config(cfg: EncoderConfig):
         config = config_cls(**KNOWN_CONFIGS[path])
     else:
         try:
-            config = config_cls.from_pretrained(path)
+            config = config_cls.from_pretrained(path, revision=cfg.revision)
         except OSError as e:
             raise CheckpointError(
                 f"cannot fetch the config of hub checkpoint {path!r} ({e}); "
@@ -139,6 +141,51 @@ def load_config(cfg: EncoderConfig):
         config.crop_size = cfg.image_size  # the RoPE grid follows crop_size
     _check_size(cfg, config)
     return config
+
+
+def _hub_commit(cfg: EncoderConfig) -> str | None:
+    """The commit hash a hub checkpoint's ``revision`` resolves to (from the cached snapshot's folder name)."""
+    from huggingface_hub import hf_hub_download
+
+    path = Path(hf_hub_download(cfg.path or DEFAULT_PATHS[cfg.name], "config.json", revision=cfg.revision))
+    return path.parent.name if path.parent.parent.name == "snapshots" else cfg.revision
+
+
+def image_statistics(cfg: EncoderConfig) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """``(mean, std)`` from the checkpoint's ``preprocessor_config.json`` (``image_mean`` / ``image_std``),
+    ImageNet's where it has none. (DINOv3's satellite checkpoints, ``*-sat493m``, use other statistics.)"""
+    from duetwm.encoders.base import IMAGENET_MEAN, IMAGENET_STD
+
+    path, local = resolve_path(cfg)
+    if local:
+        file = Path(path) / "preprocessor_config.json"
+        if not file.is_file():
+            return IMAGENET_MEAN, IMAGENET_STD
+    else:
+        from huggingface_hub import hf_hub_download
+        from huggingface_hub.errors import EntryNotFoundError, LocalEntryNotFoundError
+
+        try:
+            file = Path(hf_hub_download(path, "preprocessor_config.json", revision=cfg.revision))
+        except LocalEntryNotFoundError:  # offline and not cached (a subclass: first): what earlier versions used
+            log.warning("%s: preprocessor_config.json is not cached; normalising with ImageNet statistics", path)
+            return IMAGENET_MEAN, IMAGENET_STD
+        except EntryNotFoundError:  # the repo has none
+            return IMAGENET_MEAN, IMAGENET_STD
+    try:
+        data = json.loads(file.read_text())
+    except (OSError, ValueError) as e:
+        raise CheckpointError(f"{file}: unreadable preprocessor config ({e})") from None
+    if data.get("do_normalize") is False:
+        return (0.0, 0.0, 0.0), (1.0, 1.0, 1.0)
+    mean, std = data.get("image_mean", IMAGENET_MEAN), data.get("image_std", IMAGENET_STD)
+    ok = all(
+        isinstance(v, (list, tuple)) and len(v) == 3 and all(isinstance(x, (int, float)) for x in v)
+        for v in (mean, std)
+    )
+    if not ok or min(std) <= 0:
+        raise CheckpointError(f"{file}: image_mean / image_std must be 3 numbers each, std > 0 (got {mean}, {std})")
+    return tuple(float(m) for m in mean), tuple(float(s) for s in std)
 
 
 def _check_size(cfg: EncoderConfig, config) -> None:
@@ -193,7 +240,7 @@ class _HFEncoder(FrozenEncoder):
         from safetensors import SafetensorError
 
         try:
-            model = model_cls.from_pretrained(self.source, config=config, dtype=self.dtype)
+            model = model_cls.from_pretrained(self.source, config=config, dtype=self.dtype, revision=cfg.revision)
         except (OSError, SafetensorError, RuntimeError, ValueError) as e:  # missing, corrupt or mismatched weights
             hint = (
                 " — the DINOv3 checkpoints are gated: accept the licence on huggingface.co and run "
@@ -206,9 +253,10 @@ class _HFEncoder(FrozenEncoder):
         self.patch_size = ps
         self.patch_grid = (cfg.image_size // ps, cfg.image_size // ps)
         self.dim = int(config.hidden_size)
-        self._revision = getattr(config, "_commit_hash", None)
+        self._revision = getattr(config, "_commit_hash", None) or (None if self.local else _hub_commit(cfg))
         self.model = model
         self._freeze()
+        self.set_normalization(*image_statistics(cfg))
 
     def _weights_identity(self) -> str:
         if self.local:

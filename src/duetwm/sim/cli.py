@@ -27,6 +27,13 @@ def add_parser(subparsers) -> None:
     p.add_argument("--steps", type=int, default=60, help="4 FPS steps per episode (0.25 s each)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode (episode i: seed + i)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--push",
+        default=None,
+        metavar="USER/DATASET",
+        help="then upload the dataset to this Hugging Face Hub dataset repo, tagged v3.0 (log in first)",
+    )
+    p.add_argument("--private", action="store_true", help="with --push: create the repo private")
     p.set_defaults(func=_run)
 
 
@@ -44,7 +51,16 @@ def _run(args: argparse.Namespace) -> int:
         seed=args.seed,
         workers=args.workers,
     )
+    from duetwm.errors import ConfigError
+    from duetwm.hub import HUB_ID
+
+    if args.push is not None and not HUB_ID.match(args.push):
+        raise ConfigError(f"--push {args.push!r}: expected a hub dataset repo id USER/DATASET")
     summary = collect(cfg, args.out, progress=not args.no_progress)
     short = {k: v for k, v in summary.items() if k != "episodes"}
+    if args.push is not None:
+        from duetwm.data.lerobot import push_dataset
+
+        short["pushed"] = push_dataset(args.out, args.push, private=args.private)
     print(json.dumps(short, indent=2))
     return 0

@@ -89,8 +89,13 @@ def latest_checkpoint(run_dir: str | Path) -> Path | None:
 
 
 def resolve_checkpoint(path: str | Path) -> Path:
-    """A checkpoint directory, given itself or a run directory (its newest checkpoint)."""
+    """A checkpoint directory, given itself or a run directory (its newest checkpoint), or a hub model repo
+    id ``user/repo[@revision]`` that is not a local path (its cached snapshot, see ``duetwm.hub``)."""
+    from duetwm.hub import HUB_ID, resolve_run, split_revision
+
     p = Path(path)
+    if not p.exists() and HUB_ID.match(split_revision(str(path))[0]):
+        p = resolve_run(str(path))
     if (p / "meta.json").is_file() and (p / "model.safetensors").is_file():
         return p
     if p.is_dir():
