@@ -1,8 +1,14 @@
-"""Clips per second decoded by ClipDataset with 0 and 2 DataLoader workers (prints the ratio).
+"""Clips per second decoded by ClipDataset with 0 and 2 DataLoader workers (prints the ratio), and the
+rate of listing a DROID RLDS dataset's episodes before and after listing by record headers.
 
-Writes a DROID-raw-format dataset of synthetic trajectories (H.264 MP4s at the chosen size, 15 Hz)
-into a temporary folder, indexes it, then times random 8-frame 4-FPS clips resized to the encoder
-input. Usage: ``python benchmarks/data_speed.py [--width 640 --height 360 --clips 96 --json out.json]``.
+Clips: writes a DROID-raw-format dataset of synthetic trajectories (H.264 MP4s at the chosen size, 15 Hz)
+into a temporary folder, indexes it, then times random 8-frame 4-FPS clips resized to the encoder input.
+RLDS listing: writes a multi-shard DROID RLDS dataset (three 180x320 JPEG cameras per step, textured so
+the JPEGs have DROID-like sizes) and lists it as ``duet data inspect`` does, once reading and CRC-checking
+every record (before) and once reading only the record headers and seeking past the payloads (after);
+prints episodes/s and the bytes read from the files (``/proc/self/io`` ``rchar``), each after a warm-up
+pass (page cache warm for both).
+Usage: ``python benchmarks/data_speed.py [--only clips|rlds] [--width 640 --height 360 --clips 96 --json out.json]``.
 """
 
 from __future__ import annotations
@@ -48,6 +54,65 @@ def time_loader(ds: ClipDataset, workers: int) -> float:
     return n / wall, 1000 * cpu / n  # clips/s, main-process CPU ms per clip (all the work when workers=0)
 
 
+def make_rlds(root: Path, shards: int, episodes: int, steps: int) -> int:
+    """``shards`` TFRecord shards of ``episodes`` DROID RLDS episodes each; returns the bytes written."""
+    from duetwm.data.video import encode_jpeg
+
+    rng = np.random.default_rng(0)
+    base = rng.integers(0, 255, (180 // 4, 320 // 4, 3), dtype=np.uint8).repeat(4, 0).repeat(4, 1)
+    jpegs = [encode_jpeg(np.roll(base, 3 * i, axis=1)) for i in range(steps)]
+    feats, _ = T.rlds_example(n=steps, h=180, w=320)
+    for key in ("exterior_image_1_left", "exterior_image_2_left", "wrist_image_left"):
+        feats[f"steps/observation/{key}"] = (jpegs, "byte")
+    for s in range(shards):
+        T.write_rlds_shard(root / f"droid_101-train.tfrecord-{s:05d}-of-{shards:05d}", [feats] * episodes)
+    return sum(p.stat().st_size for p in root.iterdir())
+
+
+def _bytes_read() -> int:
+    with open("/proc/self/io") as f:
+        return int(next(line for line in f if line.startswith("rchar:")).split()[1])
+
+
+def time_listing(root: Path, method) -> tuple[float, int, int]:
+    """Episodes/s and bytes read by one listing pass with ``method(shard)`` (after a warm-up pass)."""
+    from duetwm.data.droid import find_rlds_shards
+
+    shards = find_rlds_shards(root)
+    for shard in shards:
+        sum(1 for _ in method(shard))
+    b0, t0 = _bytes_read(), time.perf_counter()
+    n = sum(sum(1 for _ in method(shard)) for shard in shards)
+    return n / (time.perf_counter() - t0), _bytes_read() - b0, n
+
+
+def rlds_listing(args) -> dict:
+    from duetwm.data.droid import iter_tfrecord, scan_tfrecord
+
+    with tempfile.TemporaryDirectory() as tmp:
+        size = make_rlds(Path(tmp), args.shards, args.shard_episodes, args.rlds_steps)
+        before = time_listing(Path(tmp), iter_tfrecord)  # every record read and CRC-checked (the old listing)
+        after = time_listing(Path(tmp), scan_tfrecord)  # headers only, payloads seeked past
+    out = {
+        "rlds": f"{args.shards} shards x {args.shard_episodes} episodes x {args.rlds_steps} steps, "
+        f"3 JPEG cameras 320x180; {size / 1e6:.1f} MB",
+        "episodes": before[2],
+        "episodes_per_s_before": before[0],
+        "episodes_per_s_after": after[0],
+        "bytes_read_before": before[1],
+        "bytes_read_after": after[1],
+        "speedup": after[0] / before[0],
+        "bytes_ratio": before[1] / max(after[1], 1),
+    }
+    print(out["rlds"])
+    print(
+        f"listing {out['episodes']} episodes: before {before[0]:.0f} episodes/s, {before[1] / 1e6:.1f} MB read; "
+        f"after {after[0]:.0f} episodes/s, {after[1] / 1e3:.1f} kB read; {out['speedup']:.0f}x faster, "
+        f"{out['bytes_ratio']:.0f}x fewer bytes"
+    )
+    return out
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--episodes", type=int, default=4)
@@ -57,8 +122,22 @@ def main() -> None:
     p.add_argument("--image-size", type=int, default=224)
     p.add_argument("--clips", type=int, default=48)
     p.add_argument("--json", default=None, help="also write the numbers here")
+    p.add_argument("--only", choices=("clips", "rlds"), default=None, help="run one of the two benchmarks")
+    p.add_argument("--shards", type=int, default=4, help="RLDS listing: shards")
+    p.add_argument("--shard-episodes", type=int, default=8, help="RLDS listing: episodes per shard")
+    p.add_argument("--rlds-steps", type=int, default=60, help="RLDS listing: steps per episode")
     args = p.parse_args()
     torch.set_num_threads(1)
+    out = {}
+    if args.only != "clips":
+        out["rlds_listing"] = rlds_listing(args)
+    if args.only != "rlds":
+        out.update(clip_speed(args))
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=2))
+
+
+def clip_speed(args) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         make_dataset(root / "droid", args.episodes, args.rows, args.height, args.width)
@@ -84,8 +163,7 @@ def main() -> None:
         f"CPU per clip (0 workers): {cpu_ms[0]:.0f} ms; machine load average {out['load_average_1min']:.1f} "
         f"on {os.cpu_count()} cores (the ratio needs idle cores to mean anything)"
     )
-    if args.json:
-        Path(args.json).write_text(json.dumps(out, indent=2))
+    return out
 
 
 if __name__ == "__main__":

@@ -128,6 +128,29 @@ def test_truncated_and_corrupt_tfrecord(good, tmp_path):
         read_episode(shard, "droid-rlds", episode=3)
 
 
+def test_listing_rlds_reads_headers_and_checks_data_crcs_only_of_records_read(good, tmp_path):
+    from duetwm.data.droid import scan_tfrecord
+    from duetwm.data.readers import list_episodes
+
+    shard = copy(good, "rlds", tmp_path) / "droid-train.tfrecord-00000-of-00001"
+    data = bytearray(shard.read_bytes())
+    (first, n0), (second, n1) = list(scan_tfrecord(shard))[:2]
+    assert second == first + 16 + n0
+    data[second + 12 + n1 // 2] ^= 0xFF  # corrupt the payload of record 1 only
+    shard.write_bytes(bytes(data))
+    refs = list_episodes(shard, "droid-rlds")  # listing does not read payloads, so it still sees every record
+    assert [k for _, k in refs][:2] == [f"0:{first}", f"1:{second}"]
+    assert read_episode(shard, "droid-rlds", episode=refs[0][1]).length == 10
+    with pytest.raises(DataError, match=f"corrupt TFRecord at byte {second} .data CRC mismatch"):
+        read_episode(shard, "droid-rlds", episode=refs[1][1])
+    with pytest.raises(DataError, match="length CRC mismatch"):  # an offset that is not a record start
+        read_episode(shard, "droid-rlds", episode=f"1:{second + 1}")
+    data[second + 3] ^= 0xFF  # a corrupt header is still found when listing
+    shard.write_bytes(bytes(data))
+    with pytest.raises(DataError, match=f"corrupt TFRecord at byte {second} .length CRC mismatch"):
+        list_episodes(shard, "droid-rlds")
+
+
 def test_rlds_corrupt_jpeg_missing_keys_and_lengths(tmp_path):
     ex, _ = T.rlds_example(n=6)
     imgs = list(ex["steps/observation/wrist_image_left"][0])

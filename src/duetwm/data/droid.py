@@ -170,29 +170,67 @@ def find_rlds_shards(root: str | os.PathLike) -> list[str]:
     return sorted(str(p) for p in root.rglob("*.tfrecord*") if p.is_file() and not p.name.endswith(".tmp"))
 
 
+def _masked_crc():
+    return require("tfrecord.writer", "droid", "the DROID RLDS reader").TFRecordWriter.masked_crc
+
+
+def _record_length(f, offset: int, size: int, path: str, crc) -> int:
+    """The payload length of the record at ``offset`` from its 12-byte header (length + its masked CRC32C);
+    :class:`DataError` if the header is cut short or corrupt, or the record runs past the end of the file."""
+    f.seek(offset)
+    head = f.read(12)
+    if len(head) < 12:
+        raise DataError(f"{path}: truncated TFRecord at byte {offset} (incomplete record header)")
+    if crc(head[:8]) != head[8:12]:
+        raise DataError(f"{path}: corrupt TFRecord at byte {offset} (length CRC mismatch)")
+    (length,) = struct.unpack("<Q", head[:8])
+    if offset + 16 + length > size:
+        raise DataError(f"{path}: truncated TFRecord at byte {offset} (record of {length} bytes cut short)")
+    return length
+
+
+def scan_tfrecord(path: str | os.PathLike, start: int = 0) -> Iterator[tuple[int, int]]:
+    """``(byte offset, payload length)`` of every record of a TFRecord file, without reading the payloads:
+    each 12-byte header is read (its length CRC checked) and the payload and its CRC are seeked past.
+    Listing a shard so costs one small read per record; :func:`read_tfrecord` checks the data CRC of the
+    records that are actually read."""
+    crc, path = _masked_crc(), str(path)
+    size = os.path.getsize(path)
+    with open(path, "rb") as f:
+        offset = start
+        while offset < size:
+            length = _record_length(f, offset, size, path, crc)
+            yield offset, length
+            offset += 16 + length
+
+
+def read_tfrecord(path: str | os.PathLike, offset: int) -> bytes:
+    """The payload of the record at byte ``offset``, CRC-checked (length and data)."""
+    crc, path = _masked_crc(), str(path)
+    size = os.path.getsize(path)
+    with open(path, "rb") as f:
+        length = _record_length(f, int(offset), size, path, crc)
+        data, tail = f.read(length), f.read(4)
+    if crc(data) != tail:
+        raise DataError(f"{path}: corrupt TFRecord at byte {offset} (data CRC mismatch)")
+    return data
+
+
 def iter_tfrecord(path: str | os.PathLike, start: int = 0) -> Iterator[tuple[int, bytes]]:
-    """``(byte offset, record)`` of every record in a TFRecord file, CRC-checked.
+    """``(byte offset, record)`` of every record in a TFRecord file, CRC-checked, in one sequential pass
+    (indexing reads every episode anyway).
 
     The framing (length, masked CRC32C of the length, data, masked CRC32C of the data) is read
     here so that truncation and corruption become a :class:`DataError` naming the file and offset;
     the CRC is the ``tfrecord`` package's.
     """
-    crc = require("tfrecord.writer", "droid", "the DROID RLDS reader").TFRecordWriter.masked_crc
+    crc, path = _masked_crc(), str(path)
     size = os.path.getsize(path)
     with open(path, "rb") as f:
-        f.seek(start)
         offset = start
         while offset < size:
-            head = f.read(12)
-            if len(head) < 12:
-                raise DataError(f"{path}: truncated TFRecord at byte {offset} (incomplete record header)")
-            if crc(head[:8]) != head[8:12]:
-                raise DataError(f"{path}: corrupt TFRecord at byte {offset} (length CRC mismatch)")
-            (length,) = struct.unpack("<Q", head[:8])
-            data = f.read(length)
-            tail = f.read(4)
-            if len(data) < length or len(tail) < 4:
-                raise DataError(f"{path}: truncated TFRecord at byte {offset} (record of {length} bytes cut short)")
+            length = _record_length(f, offset, size, path, crc)
+            data, tail = f.read(length), f.read(4)
             if crc(data) != tail:
                 raise DataError(f"{path}: corrupt TFRecord at byte {offset} (data CRC mismatch)")
             yield offset, data
@@ -279,11 +317,14 @@ def read_droid_rlds(
     path = str(path)
     if not os.path.isfile(path):
         raise DataError(f"{path}: TFRecord shard not found")
-    if offset is not None:
-        for off, rec in iter_tfrecord(path, start=int(offset)):
-            return rlds_episode_from_example(parse_example(rec, f"{path}@{off}"), f"{path}#{episode}", side_camera)
+    if offset is None:
+        for i, (off, _) in enumerate(scan_tfrecord(path)):
+            if i == int(episode):
+                offset = off
+                break
+        else:
+            raise DataError(f"{path}: shard has fewer than {int(episode) + 1} episodes")
+    elif not 0 <= int(offset) < os.path.getsize(path):
         raise DataError(f"{path}: no record at byte {offset}")
-    for i, (off, rec) in enumerate(iter_tfrecord(path)):
-        if i == int(episode):
-            return rlds_episode_from_example(parse_example(rec, f"{path}@{off}"), f"{path}#{episode}", side_camera)
-    raise DataError(f"{path}: shard has fewer than {int(episode) + 1} episodes")
+    rec = read_tfrecord(path, int(offset))
+    return rlds_episode_from_example(parse_example(rec, f"{path}@{offset}"), f"{path}#{episode}", side_camera)

@@ -16,9 +16,9 @@ from duetwm.data.droid import (
     SIDE_CAMERAS,
     find_droid_raw,
     find_rlds_shards,
-    iter_tfrecord,
     read_droid_raw,
     read_droid_rlds,
+    scan_tfrecord,
 )
 from duetwm.data.episode import Episode
 from duetwm.data.lerobot import LeRobotDataset, resolve_dataset_root
@@ -128,7 +128,7 @@ def list_episodes(root: str | os.PathLike, format: str, **format_options) -> lis
     if format == "droid-rlds":
         out = []
         for shard in find_rlds_shards(root):
-            out += [(shard, f"{i}:{off}") for i, (off, _) in enumerate(iter_tfrecord(shard))]
+            out += [(shard, f"{i}:{off}") for i, (off, _) in enumerate(scan_tfrecord(shard))]  # headers only
         return out
     opts = lerobot_options(**format_options)
     ds = _lerobot(
