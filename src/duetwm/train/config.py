@@ -9,6 +9,25 @@ from duetwm.errors import check
 
 
 @dataclass
+class WandbConfig:
+    """Weights & Biases logging of the same scalars as TensorBoard (needs ``pip install 'duetwm[wandb]'``).
+
+    Attributes:
+        project: W&B project.
+        entity: W&B team or user (``None``: the logged-in account's default).
+        mode: ``online``, ``offline`` (written under ``RUN_DIR/wandb``; upload later with ``wandb sync``)
+            or ``disabled``.
+    """
+
+    project: str = "duetwm"
+    entity: str | None = None
+    mode: Literal["online", "offline", "disabled"] = "online"
+
+    def __post_init__(self):
+        check(bool(self.project), "train.wandb.project", self.project, "must be a non-empty name")
+
+
+@dataclass
 class TrainConfig:
     """Training settings. Defaults are the paper's (AdamW, 120k steps, batch 256) where it gives them;
     gradient clipping is ours.
@@ -40,6 +59,8 @@ class TrainConfig:
             run loads its own checkpoint over it. ``None``: random init.
         cache_dtype: storage dtype of the frozen-feature cache written by ``duet encode``.
         cache_shard_frames: frames (per view) per cache shard file.
+        wandb: also log to Weights & Biases (:class:`WandbConfig`); ``None``: TensorBoard and
+            ``metrics.jsonl`` only.
 
     The schedule always follows ``steps``; ``duet train --max-steps`` stops early on the same schedule,
     so a short run is an exact prefix of the full one.
@@ -67,6 +88,7 @@ class TrainConfig:
     init_heads_from: str | None = None
     cache_dtype: Literal["float16", "bfloat16", "float32"] = "float16"
     cache_shard_frames: int = 2048
+    wandb: WandbConfig | None = None
 
     def __post_init__(self):
         self.betas = tuple(self.betas)

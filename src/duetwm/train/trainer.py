@@ -19,6 +19,7 @@ import contextlib
 import json
 import random
 import resource
+import secrets
 import time
 from pathlib import Path
 
@@ -101,14 +102,18 @@ def encoder_flops_per_image(encoder) -> int:
 
 
 class RunLogger:
-    """Rank-0 logging: TensorBoard scalars plus the same values as JSON lines in ``metrics.jsonl``."""
+    """Rank-0 logging: TensorBoard scalars plus the same values as JSON lines in ``metrics.jsonl``, and
+    to Weights & Biases when ``cfg.train.wandb`` is set (one W&B run per run directory, resumed with it)."""
 
-    def __init__(self, run_dir: Path, enabled: bool):
+    def __init__(self, run_dir: Path, enabled: bool, cfg=None):
         self.enabled = enabled
-        self.tb = None
+        self.tb = self.wandb = None
         if enabled:
             from torch.utils.tensorboard import SummaryWriter
 
+            wb = cfg.train.wandb if cfg is not None else None
+            if wb is not None:
+                self.wandb = _wandb_run(run_dir, wb, cfg)
             self.tb = SummaryWriter(log_dir=str(run_dir / "tb"))
             self.jsonl = open(run_dir / "metrics.jsonl", "a")
 
@@ -117,6 +122,8 @@ class RunLogger:
             return
         for k, v in values.items():
             self.tb.add_scalar(f"{kind}/{k}", v, step)
+        if self.wandb is not None:
+            self.wandb.log({f"{kind}/{k}": v for k, v in values.items()}, step=step)
         self.jsonl.write(json.dumps({"kind": kind, "step": step, **values}) + "\n")
         self.jsonl.flush()
 
@@ -124,6 +131,28 @@ class RunLogger:
         if self.enabled:
             self.tb.close()
             self.jsonl.close()
+            if self.wandb is not None:
+                self.wandb.finish()
+
+
+def _wandb_run(run_dir: Path, wb, cfg):
+    """A W&B run for ``run_dir``: its id is kept in ``RUN_DIR/wandb_id.txt`` so that ``--resume`` continues it."""
+    from duetwm.errors import require
+
+    wandb = require("wandb", "wandb", "train.wandb (Weights & Biases logging)")
+    id_file = run_dir / "wandb_id.txt"
+    run_id = id_file.read_text().strip() if id_file.is_file() else secrets.token_hex(6)
+    write_text(id_file, run_id + "\n")
+    return wandb.init(
+        project=wb.project,
+        entity=wb.entity,
+        mode=wb.mode,
+        dir=str(run_dir),
+        id=run_id,
+        resume="allow",
+        name=cfg.name,
+        config=cfg.to_dict(),
+    )
 
 
 @torch.no_grad()
@@ -422,7 +451,7 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
     )
 
     # --- logging --------------------------------------------------------------------------------------
-    logger = RunLogger(run_dir, enabled=env.is_main)
+    logger = RunLogger(run_dir, enabled=env.is_main, cfg=cfg)
     if env.is_main:
         write_text(run_dir / "config.yaml", cfg.to_yaml())
         if env.device.type == "cuda":
