@@ -189,31 +189,37 @@ def _record_length(f, offset: int, size: int, path: str, crc) -> int:
     return length
 
 
-def scan_tfrecord(path: str | os.PathLike, start: int = 0) -> Iterator[tuple[int, int]]:
-    """``(byte offset, payload length)`` of every record of a TFRecord file, without reading the payloads:
-    each 12-byte header is read (its length CRC checked) and the payload and its CRC are seeked past.
-    Listing a shard so costs one small read per record; :func:`read_tfrecord` checks the data CRC of the
-    records that are actually read."""
-    crc, path = _masked_crc(), str(path)
+def _records(path: str, start: int, with_data: bool) -> Iterator[tuple[int, int, bytes | None]]:
+    """``(offset, length, payload)`` of every record from ``start``: payloads read and CRC-checked with
+    ``with_data``, else seeked past (``None``)."""
+    crc = _masked_crc()
     size = os.path.getsize(path)
     with open(path, "rb") as f:
         offset = start
         while offset < size:
             length = _record_length(f, offset, size, path, crc)
-            yield offset, length
+            data = None
+            if with_data:
+                data, tail = f.read(length), f.read(4)
+                if crc(data) != tail:
+                    raise DataError(f"{path}: corrupt TFRecord at byte {offset} (data CRC mismatch)")
+            yield offset, length, data
             offset += 16 + length
+
+
+def scan_tfrecord(path: str | os.PathLike, start: int = 0) -> Iterator[tuple[int, int]]:
+    """``(byte offset, payload length)`` of every record of a TFRecord file, without reading the payloads:
+    each 12-byte header is read (its length CRC checked) and the payload and its CRC are seeked past.
+    Listing a shard so costs one small read per record; :func:`read_tfrecord` checks the data CRC of the
+    records that are actually read."""
+    return ((offset, length) for offset, length, _ in _records(str(path), start, with_data=False))
 
 
 def read_tfrecord(path: str | os.PathLike, offset: int) -> bytes:
     """The payload of the record at byte ``offset``, CRC-checked (length and data)."""
-    crc, path = _masked_crc(), str(path)
-    size = os.path.getsize(path)
-    with open(path, "rb") as f:
-        length = _record_length(f, int(offset), size, path, crc)
-        data, tail = f.read(length), f.read(4)
-    if crc(data) != tail:
-        raise DataError(f"{path}: corrupt TFRecord at byte {offset} (data CRC mismatch)")
-    return data
+    for _, _, data in _records(str(path), int(offset), with_data=True):
+        return data
+    raise DataError(f"{path}: no record at byte {offset}")
 
 
 def iter_tfrecord(path: str | os.PathLike, start: int = 0) -> Iterator[tuple[int, bytes]]:
@@ -224,17 +230,7 @@ def iter_tfrecord(path: str | os.PathLike, start: int = 0) -> Iterator[tuple[int
     here so that truncation and corruption become a :class:`DataError` naming the file and offset;
     the CRC is the ``tfrecord`` package's.
     """
-    crc, path = _masked_crc(), str(path)
-    size = os.path.getsize(path)
-    with open(path, "rb") as f:
-        offset = start
-        while offset < size:
-            length = _record_length(f, offset, size, path, crc)
-            data, tail = f.read(length), f.read(4)
-            if crc(data) != tail:
-                raise DataError(f"{path}: corrupt TFRecord at byte {offset} (data CRC mismatch)")
-            yield offset, data
-            offset += 16 + length
+    return ((offset, data) for offset, _, data in _records(str(path), start, with_data=True))
 
 
 def parse_example(record: bytes, where: str) -> dict[str, Any]:
