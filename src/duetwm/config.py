@@ -187,7 +187,7 @@ def load_config(name_or_path: str | Path | dict, overrides: dict | None = None) 
 _EXPONENT_FLOAT = re.compile(r"^[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+$")  # 1e-3: YAML 1.1 reads it as a string
 
 
-def add_set_argument(parser) -> None:
+def add_set_argument(parser, example: str = "train.lr=3e-4 --set model.depth=12") -> None:
     """The ``--set KEY.PATH=VALUE`` option (repeatable) of the commands that load a config."""
     parser.add_argument(
         "--set",
@@ -195,8 +195,8 @@ def add_set_argument(parser) -> None:
         default=[],
         metavar="KEY.PATH=VALUE",
         dest="overrides",
-        help="override one config field, e.g. --set train.lr=3e-4 --set encoder.path=facebook/dinov3-vitl16-pretrain-lvd1689m "
-        "(VALUE is YAML: 5, true, null, [1, 2]; unknown keys and wrong types are errors; repeatable)",
+        help=f"override one config field, e.g. --set {example} (VALUE is YAML: 5, true, null, [1, 2]; "
+        "unknown keys and wrong types are errors; repeatable)",
     )
 
 

@@ -67,7 +67,7 @@ def add_parser(subparsers) -> None:
     ):
         p.add_argument(f"--{name}", type=tp, default=None, help=f"override plan.{name}")
     p.add_argument("--optimizer", choices=("cem", "mppi"), default=None, help="override plan.optimizer")
-    add_set_argument(p)
+    add_set_argument(p, "plan.samples=64 --set plan.warm_start=false")
     p.add_argument(
         "--max-steps",
         type=int,

@@ -142,7 +142,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--iterations", type=int, default=None, help="CEM iterations (paper hardware: 1)")
     p.add_argument("--horizon", type=int, default=None, help="planning horizon H")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1)")
-    add_set_argument(p)  # ServeConfig fields, e.g. --set safety.max_step_m=0.03
+    add_set_argument(p, "safety.max_translation_per_step=0.03")  # ServeConfig fields
     p.add_argument(
         "--log",
         default="duet-serve-decisions.jsonl",
