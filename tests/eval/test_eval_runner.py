@@ -150,3 +150,27 @@ def test_joining_two_models_of_one_view_is_refused(monkeypatch):
     monkeypatch.setattr(duetwm.train.checkpoint, "load_world_model", lambda *a, **k: (Wrist(), None))
     with pytest.raises(ConfigError, match="two 'wrist' models"):
         runner.load_entry_model(Entry("w+w", "cem", checkpoints=["a", "b"]))
+
+
+@pytest.mark.parametrize(
+    "mode, expected", [("none", []), ("first", ["run0000.mp4"]), ("all", ["run0000.mp4", "run0001.mp4"])]
+)
+def test_video_mode_picks_the_runs_that_get_an_mp4(point_env, tmp_path, mode, expected):
+    evaluate([Entry("oracle", "oracle")], ["t0"], runs=2, seed=0, out=tmp_path, progress=False, video=mode, max_steps=3)
+    folder = run_path(tmp_path, "oracle", "t0", 0).parent
+    assert sorted(p.name for p in folder.glob("*.mp4")) == expected
+    for name in expected:
+        assert (folder / name).stat().st_size > 0
+    with pytest.raises(ConfigError, match="video 'some'"):
+        evaluate([Entry("oracle", "oracle")], ["t0"], runs=1, seed=0, out=tmp_path, progress=False, video="some")
+
+
+def test_video_flag_parses_as_a_mode():
+    from duetwm.cli import build_parser
+
+    base = ["eval", "--suite", "reach", "--out", "x", "--planner", "zero"]
+    assert build_parser().parse_args(base).video == "none"
+    assert build_parser().parse_args([*base, "--video"]).video == "first"  # the earlier plain flag
+    assert build_parser().parse_args([*base, "--video", "all"]).video == "all"
+    with pytest.raises(SystemExit):
+        build_parser().parse_args([*base, "--video", "some"])

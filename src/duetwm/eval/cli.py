@@ -85,7 +85,15 @@ def add_parser(subparsers) -> None:
     p.add_argument("--image-size", type=int, default=None, help="render size for model-free baselines")
     p.add_argument("--shard", default=None, help="i/n: run only every n-th job starting at i (job arrays)")
     p.add_argument("--workers", type=int, default=1, help="parallel episode processes on this machine")
-    p.add_argument("--video", action="store_true", help="write an MP4 (side | wrist | goal) of run 0 of each task")
+    p.add_argument(
+        "--video",
+        nargs="?",
+        const="first",
+        default="none",
+        choices=("all", "first", "none"),
+        help="write MP4s (side | wrist | goal) of every run (all), of run 0 of each task (first; also plain "
+        "--video) or of none (default)",
+    )
     p.add_argument("--json", action="store_true", help="print results.json's entries to stdout")
     p.set_defaults(func=_eval_main)
 

@@ -32,6 +32,9 @@ ENV_CACHE_SIZE = 4  # environments kept per process
 SEED_STRIDE = 1000
 
 
+VIDEO_MODES = ("none", "first", "all")  # which runs of each task get an MP4 (`duet eval --video`)
+
+
 @dataclass
 class Entry:
     """One row of the results: ``planner`` ``cem`` with ``checkpoints``, ``cem-sim``, or a baseline.
@@ -242,21 +245,23 @@ def run_job(
     entry: Entry,
     job: dict,
     out: Path,
-    video: bool = False,
+    video: str = "none",
     max_steps: int | None = None,
     stop_on_success: bool = False,
     device: str = "cpu",
 ) -> dict:
-    """Run one episode and write its per-run JSON; returns the record (without the per-step log)."""
+    """Run one episode and write its per-run JSON (and, per ``video``, its MP4); returns the record (without
+    the per-step log)."""
     import torch
 
     from duetwm.plan.mpc import run_episode
 
     torch.set_num_threads(max(1, torch.get_num_threads()))
-    env = get_env(job["case"], entry.image_size, render=entry.planner in ("cem", "cem-sim") or video)
+    record = video == "all" or (video == "first" and job["run"] == 0)
+    env = get_env(job["case"], entry.image_size, render=entry.planner in ("cem", "cem-sim") or record)
     policy = make_policy(entry, job["seed"], env, device)
     path = run_path(out, entry.name, job["task"], job["run"])
-    vid = path.with_suffix(".mp4") if video and job["run"] == 0 else None
+    vid = path.with_suffix(".mp4") if record else None
     rec = run_episode(env, policy, job["seed"], max_steps=max_steps, video=vid, stop_on_success=stop_on_success)
     rec.update({"entry": entry.name, "task": job["task"], "run": job["run"], "views": entry.views})
     write_json(path, rec, indent=1)
@@ -279,7 +284,7 @@ def evaluate(
     out: str | Path,
     shard: tuple[int, int] = (0, 1),
     workers: int = 1,
-    video: bool = False,
+    video: str = "none",
     title: str = "",
     progress: bool = True,
     max_steps: int | None = None,
@@ -289,8 +294,11 @@ def evaluate(
     """Run the (remaining) jobs of this shard, then aggregate everything finished into results files.
 
     ``device`` is where world models and encoders run (``cuda``, ``cuda:1``, ``cpu``); results do not
-    depend on it beyond rounding (CEM samples are drawn on the CPU from the per-run seed).
+    depend on it beyond rounding (CEM samples are drawn on the CPU from the per-run seed). ``video``:
+    ``none``, ``first`` (an MP4 of run 0 of each task and entry) or ``all`` (of every run).
     """
+    if video not in VIDEO_MODES:
+        raise ConfigError(f"video {video!r}: must be one of {list(VIDEO_MODES)}")
     from tqdm import tqdm
 
     out = Path(out)
