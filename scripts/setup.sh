@@ -5,8 +5,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-# Offscreen MuJoCo rendering on the CPU needs Mesa's EGL; OpenCV (pulled in by robosuite) needs libGL + glib.
-pkgs=(libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libglib2.0-0 libgles2)
+# Offscreen MuJoCo rendering on the CPU needs Mesa's EGL; OpenCV (pulled in by robosuite) needs libGL + glib;
+# the report.html test opens the page in headless Chromium.
+pkgs=(libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libglib2.0-0 libgles2 chromium)
 missing=()
 for p in "${pkgs[@]}"; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done
 if [ ${#missing[@]} -gt 0 ]; then

@@ -174,3 +174,53 @@ def test_video_flag_parses_as_a_mode():
     assert build_parser().parse_args([*base, "--video", "all"]).video == "all"
     with pytest.raises(SystemExit):
         build_parser().parse_args([*base, "--video", "some"])
+
+
+class _Page:
+    """Ids, links, videos and curves of an HTML page (``html.parser``)."""
+
+    def __init__(self, text):
+        from html.parser import HTMLParser
+
+        self.ids, self.links, self.videos, self.curves, self.imgs = set(), [], [], [], []
+        page = self
+
+        class P(HTMLParser):
+            def handle_starttag(self, tag, attrs):
+                a = dict(attrs)
+                if "id" in a:
+                    page.ids.add(a["id"])
+                if tag == "a" and a.get("href", "").startswith("#"):
+                    page.links.append(a["href"][1:])
+                if tag == "video":
+                    page.videos.append(a["src"])
+                if tag == "polyline":
+                    page.curves.append(a["data-series"])
+                if tag == "img":
+                    page.imgs.append(a["src"])
+
+        P().feed(text)
+
+
+def test_report_links_every_row_to_its_episodes_with_videos_and_curves(point_env, tmp_path):
+    evaluate(_entries(), ["t0", "t1"], runs=2, seed=0, out=tmp_path, progress=False, video="all", max_steps=3)
+    page = _Page((tmp_path / "report.html").read_text())
+    assert page.links and all(link in page.ids for link in page.links)  # no dangling anchors
+    assert len(page.links) == 3 + 3 * 2  # overall rows + per-task rows
+    assert len(page.videos) == 3 * 2 * 2 and all((tmp_path / v).is_file() for v in page.videos)
+    assert page.imgs == ["results.png"]
+    assert page.curves == ["position error (cm)"] * 12  # the baselines plan nothing: no cost curve
+    evaluate(_entries(), ["t0"], runs=1, seed=0, out=tmp_path / "b", progress=False, max_steps=3)
+    assert _Page((tmp_path / "b" / "report.html").read_text()).videos == []  # --video none (default)
+
+
+def test_cost_curve_scales_each_series_to_the_plot():
+    from duetwm.eval.report import _curve_svg
+
+    log = [{"cost": c, "position_error": e} for c, e in ((1.0, 0.10), (0.5, 0.06), (0.25, 0.02))]
+    svg = _curve_svg(log, width=124, height=124)
+    page = _Page(svg)
+    assert page.curves == ["cost", "position error (cm)"]
+    cost_pts = svg.split('data-series="cost"')[1].split('points="')[1].split('"')[0].split()
+    assert cost_pts == ["24.0,4.0", "72.0,68.0", "120.0,100.0"]  # highest cost at the top, lowest at the bottom
+    assert "position error (cm): 2 .. 10" in svg

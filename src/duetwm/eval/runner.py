@@ -24,6 +24,7 @@ from duetwm.core import write_json, write_text
 from duetwm.encoders.config import EncoderConfig
 from duetwm.errors import ConfigError, DataError
 from duetwm.eval import tables
+from duetwm.eval.report import write_report
 from duetwm.plan.config import PlanConfig
 
 BASELINES = ("oracle", "random", "zero")
@@ -427,4 +428,5 @@ def write_results(
         md = f"_Incomplete: {sum(len(r) for r in recs.values())} of {sum(expected.values())} runs finished._\n\n" + md
     write_text(out / "results.md", md)
     tables.plot(results, out / "results.png", title=title)
+    write_report(out, results, title=title)
     return results
