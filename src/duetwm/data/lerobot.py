@@ -443,7 +443,13 @@ def push_dataset(root: str | os.PathLike, repo_id: str, private: bool = False) -
     api = HfApi()
     api.create_repo(repo_id, repo_type="dataset", private=private, exist_ok=True)
     info = api.upload_folder(repo_id=repo_id, repo_type="dataset", folder_path=str(root), commit_message="duet collect")
-    api.create_tag(repo_id, tag=CODEBASE_VERSION, repo_type="dataset", revision=info.oid, exist_ok=True)
+    from huggingface_hub.errors import HfHubHTTPError
+
+    try:  # move the tag to this commit (a tag left on an older upload would keep serving the old data)
+        api.delete_tag(repo_id, tag=CODEBASE_VERSION, repo_type="dataset")
+    except HfHubHTTPError:  # no such tag yet
+        pass
+    api.create_tag(repo_id, tag=CODEBASE_VERSION, repo_type="dataset", revision=info.oid)
     return str(info)
 
 
