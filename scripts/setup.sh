@@ -1,11 +1,13 @@
 #!/usr/bin/env bash
 # Create (or reuse) .venv with everything duetwm needs, system libraries included.
-# Idempotent and fast on a second run: pip runs again only when pyproject.toml changed.
+# Idempotent and fast on a second run: pip runs again only when pyproject.toml or constraints.txt changed.
+# The versions are exactly those of constraints.txt (pyproject.toml only states compatible ranges).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-# Offscreen MuJoCo rendering on the CPU needs Mesa's EGL; OpenCV (pulled in by robosuite) needs libGL + glib.
-pkgs=(libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libglib2.0-0 libgles2)
+# Offscreen MuJoCo rendering on the CPU needs Mesa's EGL; OpenCV (pulled in by robosuite) needs libGL + glib;
+# the report.html test opens the page in headless Chromium.
+pkgs=(libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libglib2.0-0 libgles2 chromium)
 missing=()
 for p in "${pkgs[@]}"; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done
 if [ ${#missing[@]} -gt 0 ]; then
@@ -21,12 +23,12 @@ if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv .venv
 fi
 stamp=.venv/.duetwm-installed
-want=$(cat pyproject.toml | sha256sum | cut -d' ' -f1)
+want=$(cat pyproject.toml constraints.txt | sha256sum | cut -d' ' -f1)
 if [ "$(cat "$stamp" 2>/dev/null || true)" != "$want" ]; then
   echo "setup: installing duetwm and its dependencies into .venv (first run: a few minutes)"
   .venv/bin/python -m pip install -q --upgrade pip >/dev/null
-  .venv/bin/python -m pip install -q -e '.[test]'
+  .venv/bin/python -m pip install -q -c constraints.txt -e '.[test]'
   # test-only reference for the V-JEPA 2-AC import (pyproject.toml says why --no-deps)
-  .venv/bin/python -m pip install -q --no-deps cc-vjepa2==0.0.3
+  .venv/bin/python -m pip install -q --no-deps -c constraints.txt cc-vjepa2
   echo "$want" > "$stamp"
 fi

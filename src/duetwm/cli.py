@@ -25,6 +25,7 @@ COMMAND_MODULES = (
     "duetwm.analysis.cli",  # duet analyze latents|patches
     "duetwm.serve.cli",  # duet serve
     "duetwm.doctor",  # duet doctor
+    "duetwm.hub",  # duet push
 )
 
 

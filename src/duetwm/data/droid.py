@@ -16,7 +16,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from duetwm.data.episode import Episode, JpegFrames, MissingCameraError, VideoFrames, check_frame_count
-from duetwm.errors import DataError
+from duetwm.errors import DataError, require
 
 DROID_RATE = 15.0
 SIDE_CAMERAS = ("right", "left", "ext1", "ext2")
@@ -78,8 +78,7 @@ def read_droid_raw(path: str | os.PathLike, side_camera: str = "right", frame_sl
     The episode is indexed by h5 rows (15 Hz). A video with up to ``frame_slack`` frames fewer than
     the h5 shortens the episode to the video; a larger mismatch is a :class:`DataError`.
     """
-    import h5py
-
+    h5py = require("h5py", "droid", "the DROID raw reader")
     folder = Path(path)
     if folder.name == "trajectory.h5":
         folder = folder.parent
@@ -171,41 +170,74 @@ def find_rlds_shards(root: str | os.PathLike) -> list[str]:
     return sorted(str(p) for p in root.rglob("*.tfrecord*") if p.is_file() and not p.name.endswith(".tmp"))
 
 
+def _masked_crc():
+    return require("tfrecord.writer", "droid", "the DROID RLDS reader").TFRecordWriter.masked_crc
+
+
+def _record_length(f, offset: int, size: int, path: str, crc) -> int:
+    """The payload length of the record at ``offset`` from its 12-byte header (length + its masked CRC32C);
+    :class:`DataError` if the header is cut short or corrupt, or the record runs past the end of the file."""
+    f.seek(offset)
+    head = f.read(12)
+    if len(head) < 12:
+        raise DataError(f"{path}: truncated TFRecord at byte {offset} (incomplete record header)")
+    if crc(head[:8]) != head[8:12]:
+        raise DataError(f"{path}: corrupt TFRecord at byte {offset} (length CRC mismatch)")
+    (length,) = struct.unpack("<Q", head[:8])
+    if offset + 16 + length > size:
+        raise DataError(f"{path}: truncated TFRecord at byte {offset} (record of {length} bytes cut short)")
+    return length
+
+
+def _records(path: str, start: int, with_data: bool) -> Iterator[tuple[int, int, bytes | None]]:
+    """``(offset, length, payload)`` of every record from ``start``: payloads read and CRC-checked with
+    ``with_data``, else seeked past (``None``)."""
+    crc = _masked_crc()
+    size = os.path.getsize(path)
+    with open(path, "rb") as f:
+        offset = start
+        while offset < size:
+            length = _record_length(f, offset, size, path, crc)
+            data = None
+            if with_data:
+                data, tail = f.read(length), f.read(4)
+                if crc(data) != tail:
+                    raise DataError(f"{path}: corrupt TFRecord at byte {offset} (data CRC mismatch)")
+            yield offset, length, data
+            offset += 16 + length
+
+
+def scan_tfrecord(path: str | os.PathLike, start: int = 0) -> Iterator[tuple[int, int]]:
+    """``(byte offset, payload length)`` of every record of a TFRecord file, without reading the payloads:
+    each 12-byte header is read (its length CRC checked) and the payload and its CRC are seeked past.
+    Listing a shard so costs one small read per record; :func:`read_tfrecord` checks the data CRC of the
+    records that are actually read."""
+    return ((offset, length) for offset, length, _ in _records(str(path), start, with_data=False))
+
+
+def read_tfrecord(path: str | os.PathLike, offset: int) -> bytes:
+    """The payload of the record at byte ``offset``, CRC-checked (length and data)."""
+    for _, _, data in _records(str(path), int(offset), with_data=True):
+        return data
+    raise DataError(f"{path}: no record at byte {offset}")
+
+
 def iter_tfrecord(path: str | os.PathLike, start: int = 0) -> Iterator[tuple[int, bytes]]:
-    """``(byte offset, record)`` of every record in a TFRecord file, CRC-checked.
+    """``(byte offset, record)`` of every record in a TFRecord file, CRC-checked, in one sequential pass
+    (indexing reads every episode anyway).
 
     The framing (length, masked CRC32C of the length, data, masked CRC32C of the data) is read
     here so that truncation and corruption become a :class:`DataError` naming the file and offset;
     the CRC is the ``tfrecord`` package's.
     """
-    from tfrecord.writer import TFRecordWriter
-
-    crc = TFRecordWriter.masked_crc
-    size = os.path.getsize(path)
-    with open(path, "rb") as f:
-        f.seek(start)
-        offset = start
-        while offset < size:
-            head = f.read(12)
-            if len(head) < 12:
-                raise DataError(f"{path}: truncated TFRecord at byte {offset} (incomplete record header)")
-            if crc(head[:8]) != head[8:12]:
-                raise DataError(f"{path}: corrupt TFRecord at byte {offset} (length CRC mismatch)")
-            (length,) = struct.unpack("<Q", head[:8])
-            data = f.read(length)
-            tail = f.read(4)
-            if len(data) < length or len(tail) < 4:
-                raise DataError(f"{path}: truncated TFRecord at byte {offset} (record of {length} bytes cut short)")
-            if crc(data) != tail:
-                raise DataError(f"{path}: corrupt TFRecord at byte {offset} (data CRC mismatch)")
-            yield offset, data
-            offset += 16 + length
+    return ((offset, data) for offset, _, data in _records(str(path), start, with_data=True))
 
 
 def parse_example(record: bytes, where: str) -> dict[str, Any]:
     """A serialised ``tf.train.Example`` -> ``{key: list of bytes | float32 array | int64 array}``."""
     from google.protobuf.message import DecodeError
-    from tfrecord import example_pb2
+
+    example_pb2 = require("tfrecord.example_pb2", "droid", "the DROID RLDS reader")
 
     ex = example_pb2.Example()
     try:
@@ -281,11 +313,14 @@ def read_droid_rlds(
     path = str(path)
     if not os.path.isfile(path):
         raise DataError(f"{path}: TFRecord shard not found")
-    if offset is not None:
-        for off, rec in iter_tfrecord(path, start=int(offset)):
-            return rlds_episode_from_example(parse_example(rec, f"{path}@{off}"), f"{path}#{episode}", side_camera)
+    if offset is None:
+        for i, (off, _) in enumerate(scan_tfrecord(path)):
+            if i == int(episode):
+                offset = off
+                break
+        else:
+            raise DataError(f"{path}: shard has fewer than {int(episode) + 1} episodes")
+    elif not 0 <= int(offset) < os.path.getsize(path):
         raise DataError(f"{path}: no record at byte {offset}")
-    for i, (off, rec) in enumerate(iter_tfrecord(path)):
-        if i == int(episode):
-            return rlds_episode_from_example(parse_example(rec, f"{path}@{off}"), f"{path}#{episode}", side_camera)
-    raise DataError(f"{path}: shard has fewer than {int(episode) + 1} episodes")
+    rec = read_tfrecord(path, int(offset))
+    return rlds_episode_from_example(parse_example(rec, f"{path}@{offset}"), f"{path}#{episode}", side_camera)

@@ -20,12 +20,16 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+from duetwm.config import add_set_argument
 
-def _serve_config(path: str | None, action_space: str | None, no_safety: bool, **fields):
-    """``ServeConfig`` from ``--config`` YAML, then the command-line fields that were given (not None)."""
+
+def _serve_config(
+    path: str | None, action_space: str | None, no_safety: bool, overrides: tuple[str, ...] = (), **fields
+):
+    """``ServeConfig`` from ``--config`` YAML and ``--set`` overrides, then the command-line fields that were given (not None)."""
     import yaml
 
-    from duetwm.config import from_dict
+    from duetwm.config import from_dict, merge, parse_overrides
     from duetwm.errors import ConfigError
     from duetwm.serve.config import ServeConfig
 
@@ -35,7 +39,7 @@ def _serve_config(path: str | None, action_space: str | None, no_safety: bool, *
             data = yaml.safe_load(Path(path).read_text()) or {}
         except (OSError, yaml.YAMLError) as e:
             raise ConfigError(f"serve config {path}: {e}") from None
-    cfg = from_dict(ServeConfig, data, "serve")
+    cfg = from_dict(ServeConfig, merge(data, parse_overrides(overrides)), "serve")
     given = {k: v for k, v in {"action_space": action_space, **fields}.items() if v is not None}
     if given:
         cfg = replace(cfg, **given)
@@ -58,7 +62,12 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
     serve_cfg = _serve_config(
-        args.config, args.action_space, args.no_safety, chunk=args.chunk, client_resize=args.client_resize
+        args.config,
+        args.action_space,
+        args.no_safety,
+        args.overrides,
+        chunk=args.chunk,
+        client_resize=args.client_resize,
     )
     api_key = args.api_key or os.environ.get("DUET_API_KEY") or None
     if args.host not in ("127.0.0.1", "localhost", "::1") and api_key is None and args.protocol == "openpi":
@@ -162,6 +171,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--iterations", type=int, default=None, help="CEM iterations (paper hardware: 1)")
     p.add_argument("--horizon", type=int, default=None, help="planning horizon H")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1)")
+    add_set_argument(p, "safety.max_translation_per_step=0.03")  # ServeConfig fields
     p.add_argument(
         "--log",
         default="duet-serve-decisions.jsonl",

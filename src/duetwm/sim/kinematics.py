@@ -17,7 +17,7 @@ import threading
 import numpy as np
 
 from duetwm import geometry as G
-from duetwm.errors import check
+from duetwm.errors import check, require
 from duetwm.sim.rendering import mujoco
 
 ARM_JOINTS = tuple(f"robot0_joint{i}" for i in range(1, 8))
@@ -38,6 +38,7 @@ def panda_robotiq_model() -> mujoco.MjModel:
     """The compiled MuJoCo model of robosuite's Panda with the Robotiq 2F-85 (cached per process)."""
     with _MODEL_LOCK:
         if "panda" not in _MODEL_CACHE:
+            require("robosuite", "sim", "the robot model")
             from robosuite.models.grippers import Robotiq85Gripper
             from robosuite.models.robots import Panda
 

@@ -12,7 +12,7 @@ import gc
 import os
 import sys
 
-from duetwm.errors import RenderingError
+from duetwm.errors import RenderingError, require
 
 # Mesa's EGL (libEGL dispatcher, its Mesa vendor, the DRI drivers incl. llvmpipe, GLES). scripts/setup.sh
 # installs these (a test checks that it lists them).
@@ -54,6 +54,10 @@ def rendering_error(cause: BaseException | str) -> RenderingError:
 
 try:
     import mujoco  # noqa: E402  (imports the GL backend named by MUJOCO_GL)
+except ModuleNotFoundError as e:
+    if e.name != "mujoco":
+        raise rendering_error(e) from None
+    require("mujoco", "sim", "the simulator")  # not installed: MissingExtra naming the extra
 except (ImportError, OSError, AttributeError, RuntimeError) as e:
     raise rendering_error(e) from None
 

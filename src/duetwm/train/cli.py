@@ -6,6 +6,8 @@ import argparse
 import json
 import sys
 
+from duetwm.config import add_set_argument
+
 
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", required=True, help="YAML file or preset name (e.g. cpu-duet, paper-duet-dino)")
@@ -19,6 +21,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--device", default=None, help="auto (default: CUDA if available), cpu, cuda, cuda:1")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_set_argument(p)
 
 
 def add_train_arguments(p: argparse.ArgumentParser) -> None:
@@ -63,9 +66,10 @@ def add_parser(subparsers) -> None:
 
 
 def _config(args):
-    from duetwm.config import load_config
+    """The config of ``--config`` with the ``--set`` overrides applied (validated by the strict loader)."""
+    from duetwm.config import load_config, parse_overrides
 
-    return load_config(args.config)
+    return load_config(args.config, overrides=parse_overrides(args.overrides))
 
 
 def run_train(args) -> int:
@@ -113,9 +117,14 @@ def run_train(args) -> int:
 
 
 def run_encode(args) -> int:
+    from pathlib import Path
+
+    from duetwm.core import write_text
     from duetwm.train.cache import encode_dataset
 
-    m = encode_dataset(_config(args), args.out, sources=args.data, device=args.device, progress=not args.no_progress)
+    cfg = _config(args)
+    m = encode_dataset(cfg, args.out, sources=args.data, device=args.device, progress=not args.no_progress)
+    write_text(Path(args.out) / "config.yaml", cfg.to_yaml())  # the resolved config, --set overrides included
     if args.json:
         print(json.dumps(m, indent=2))
     else:

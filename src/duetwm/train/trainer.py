@@ -20,6 +20,7 @@ import contextlib
 import json
 import random
 import resource
+import secrets
 import sys
 import time
 from pathlib import Path
@@ -126,18 +127,22 @@ def _logged_step(line: str) -> float:
 
 
 class RunLogger:
-    """Rank-0 logging: TensorBoard scalars plus the same values as JSON lines in ``metrics.jsonl``.
+    """Rank-0 logging: TensorBoard scalars plus the same values as JSON lines in ``metrics.jsonl``, and
+    to Weights & Biases when ``cfg.train.wandb`` is set (one W&B run per run directory, resumed with it).
 
     ``resume_step``: a resumed run first cuts both logs back to the checkpoint's step (TensorBoard's
     ``purge_step``, :func:`truncate_metrics`), so the steps it repeats appear once.
     """
 
-    def __init__(self, run_dir: Path, enabled: bool, resume_step: int | None = None):
+    def __init__(self, run_dir: Path, enabled: bool, resume_step: int | None = None, cfg=None):
         self.enabled = enabled
-        self.tb = None
+        self.tb = self.wandb = None
         if enabled:
             from torch.utils.tensorboard import SummaryWriter
 
+            wb = cfg.train.wandb if cfg is not None else None
+            if wb is not None:
+                self.wandb = _wandb_run(run_dir, wb, cfg)
             purge = None if resume_step is None else resume_step + 1
             self.tb = SummaryWriter(log_dir=str(run_dir / "tb"), purge_step=purge)
             if resume_step is not None:
@@ -149,6 +154,8 @@ class RunLogger:
             return
         for k, v in values.items():
             self.tb.add_scalar(f"{kind}/{k}", v, step)
+        if self.wandb is not None:
+            self.wandb.log({f"{kind}/{k}": v for k, v in values.items()}, step=step)
         self.jsonl.write(json.dumps({"kind": kind, "step": step, **values}) + "\n")
         self.jsonl.flush()
 
@@ -156,6 +163,28 @@ class RunLogger:
         if self.enabled:
             self.tb.close()
             self.jsonl.close()
+            if self.wandb is not None:
+                self.wandb.finish()
+
+
+def _wandb_run(run_dir: Path, wb, cfg):
+    """A W&B run for ``run_dir``: its id is kept in ``RUN_DIR/wandb_id.txt`` so that ``--resume`` continues it."""
+    from duetwm.errors import require
+
+    wandb = require("wandb", "wandb", "train.wandb (Weights & Biases logging)")
+    id_file = run_dir / "wandb_id.txt"
+    run_id = id_file.read_text().strip() if id_file.is_file() else secrets.token_hex(6)
+    write_text(id_file, run_id + "\n")
+    return wandb.init(
+        project=wb.project,
+        entity=wb.entity,
+        mode=wb.mode,
+        dir=str(run_dir),
+        id=run_id,
+        resume="allow",
+        name=cfg.name,
+        config=cfg.to_dict(),
+    )
 
 
 @torch.no_grad()
@@ -462,7 +491,7 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
     )
 
     # --- logging --------------------------------------------------------------------------------------
-    logger = RunLogger(run_dir, enabled=env.is_main, resume_step=start_step if resume else None)
+    logger = RunLogger(run_dir, enabled=env.is_main, resume_step=start_step if resume else None, cfg=cfg)
     if env.is_main:
         write_text(run_dir / "config.yaml", cfg.to_yaml())
         if env.device.type == "cuda":
