@@ -7,13 +7,15 @@ atomic writer).
 - :data:`VIEWS`: the camera views, in the order dual-view code loops over them.
 - :class:`WorldModel`: what the planner, the MPC loop and the policy server call.
 - :class:`Environment`: what the MPC loop drives (the simulator, or a test double).
-- :func:`atomic_path`, :func:`write_text`, :func:`write_json`: files appear whole or not at all.
+- :func:`atomic_path`, :func:`write_text`, :func:`write_json`: files appear whole or not at all;
+  :func:`file_sha256` names a file by its bytes.
 - :func:`pose_errors`: position error in metres and orientation error in the unit asked for.
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import shutil
@@ -138,6 +140,15 @@ def write_text(path: str | os.PathLike, text: str) -> None:
 def write_json(path: str | os.PathLike, obj: Any, *, indent: int | None = 2, default=None) -> None:
     """Write ``obj`` as JSON (and a final newline) to ``path`` atomically; ``default`` as in ``json.dumps``."""
     write_text(path, json.dumps(obj, indent=indent, default=default) + "\n")
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """Hex SHA-256 of the bytes of the file at ``path`` (read in 4 MiB chunks)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 22), b""):
+            h.update(chunk)
+    return h.hexdigest()
 
 
 # ----------------------------------------------------------------------------------------- pose errors

@@ -33,6 +33,8 @@ DEFAULT_PATHS = {
 MODEL_TYPES = {"dinov3": "dinov3_vit", "vjepa2": "vjepa2"}
 
 # Architectures of known hub checkpoints (only the fields that differ from the class defaults).
+# The V-JEPA 2 checkpoints share their tokenizer: 16 px patches, 2-frame tubelets, 256 px crops, 64-frame clips.
+_VJEPA2_FPC64_256 = dict(patch_size=16, tubelet_size=2, crop_size=256, frames_per_clip=64)
 KNOWN_CONFIGS = {
     "facebook/dinov3-vith16plus-pretrain-lvd1689m": dict(
         hidden_size=1280,
@@ -45,25 +47,12 @@ KNOWN_CONFIGS = {
         patch_size=16,
         layerscale_value=1e-5,
     ),
+    # ViT-g/16: MLP width 6144 = 1408 * 48 / 11
     "facebook/vjepa2-vitg-fpc64-256": dict(
-        hidden_size=1408,
-        num_hidden_layers=40,
-        num_attention_heads=22,
-        mlp_ratio=48 / 11,  # MLP 6144
-        patch_size=16,
-        tubelet_size=2,
-        crop_size=256,
-        frames_per_clip=64,
+        _VJEPA2_FPC64_256, hidden_size=1408, num_hidden_layers=40, num_attention_heads=22, mlp_ratio=48 / 11
     ),
     "facebook/vjepa2-vitl-fpc64-256": dict(
-        hidden_size=1024,
-        num_hidden_layers=24,
-        num_attention_heads=16,
-        mlp_ratio=4.0,
-        patch_size=16,
-        tubelet_size=2,
-        crop_size=256,
-        frames_per_clip=64,
+        _VJEPA2_FPC64_256, hidden_size=1024, num_hidden_layers=24, num_attention_heads=16, mlp_ratio=4.0
     ),
 }
 

@@ -95,6 +95,29 @@ class StudyPreset:
     reference: str = "DUET"
 
 
+def _full_models(steps: int, *configs: str) -> tuple[ModelEntry, ...]:
+    """The learned entries of a full study, DUET, noxattn, side and wrist, from these ``configs`` in that
+    order, each trained for ``steps`` steps."""
+    names = ("DUET", "noxattn", "side", "wrist")
+    return tuple(ModelEntry(name, config, steps) for name, config in zip(names, configs, strict=True))
+
+
+def _full_suites(
+    runs: tuple[int, int, int, int, int], max_steps: int | None = None, cases: int | None = None
+) -> tuple[SuiteRun, ...]:
+    """All five suites with ``runs`` per case (reach, angled_reach, lift, shifts, camera): ``cem-sim`` on
+    the two reach suites, ``max_steps`` on all but lift (which keeps its staged budget), ``cases`` on the
+    two shift suites."""
+    reach, angled_reach, lift, shifts, camera = runs
+    return (
+        SuiteRun("reach", reach, max_steps=max_steps, sim_runs=1),
+        SuiteRun("angled_reach", angled_reach, max_steps=max_steps, sim_runs=1),
+        SuiteRun("lift", lift),
+        SuiteRun("shifts", shifts, cases=cases, max_steps=max_steps),
+        SuiteRun("camera", camera, cases=cases, max_steps=max_steps),
+    )
+
+
 PRESETS: dict[str, StudyPreset] = {
     "demo": StudyPreset(
         name="demo",
@@ -111,19 +134,8 @@ PRESETS: dict[str, StudyPreset] = {
         episodes=300,
         steps=40,
         image_size=128,
-        models=(
-            ModelEntry("DUET", "study-duet", 1000),
-            ModelEntry("noxattn", "study-noxattn", 1000),
-            ModelEntry("side", "study-single-side", 1000),
-            ModelEntry("wrist", "study-single-wrist", 1000),
-        ),
-        suites=(
-            SuiteRun("reach", runs=3, max_steps=40, sim_runs=1),
-            SuiteRun("angled_reach", runs=5, max_steps=40, sim_runs=1),
-            SuiteRun("lift", runs=1),
-            SuiteRun("shifts", runs=1, cases=10, max_steps=40),
-            SuiteRun("camera", runs=1, cases=10, max_steps=40),
-        ),
+        models=_full_models(1000, "study-duet", "study-noxattn", "study-single-side", "study-single-wrist"),
+        suites=_full_suites((3, 5, 1, 1, 1), max_steps=40, cases=10),
         sim_plan={"samples": 8, "topk": 2, "iterations": 2},
     ),
     "paper": StudyPreset(
@@ -131,19 +143,10 @@ PRESETS: dict[str, StudyPreset] = {
         episodes=3000,
         steps=60,
         image_size=224,
-        models=(
-            ModelEntry("DUET", "paper-duet-dino", 120_000),
-            ModelEntry("noxattn", "paper-duet-dino-noxattn", 120_000),
-            ModelEntry("side", "paper-single-side-dino", 120_000),
-            ModelEntry("wrist", "paper-single-wrist-dino", 120_000),
+        models=_full_models(
+            120_000, "paper-duet-dino", "paper-duet-dino-noxattn", "paper-single-side-dino", "paper-single-wrist-dino"
         ),
-        suites=(
-            SuiteRun("reach", runs=10, sim_runs=1),
-            SuiteRun("angled_reach", runs=10, sim_runs=1),
-            SuiteRun("lift", runs=5),
-            SuiteRun("shifts", runs=1),
-            SuiteRun("camera", runs=1),
-        ),
+        suites=_full_suites((10, 10, 5, 1, 1)),
         sim_plan={"samples": 64, "topk": 8, "iterations": 2},
     ),
 }

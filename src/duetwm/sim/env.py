@@ -630,24 +630,8 @@ def _close_if_alive(ref) -> None:
         env.close()
 
 
-def make_env(
-    task_name: str,
-    image_size: int = 224,
-    background: str | int | None = None,
-    layout: str | None = None,
-    camera_seed: int | None = None,
-    render: bool = True,
-    record: bool = False,
-    sim_seed: int = 0,
-) -> DuetEnv:
-    """Build the environment of task ``task_name`` (``tasks.TASKS``) under the given shifts."""
-    return DuetEnv(
-        T.get_task(task_name),
-        image_size=image_size,
-        background=background,
-        layout=layout,
-        camera_seed=camera_seed,
-        render=render,
-        record=record,
-        sim_seed=sim_seed,
-    )
+def make_env(task_name: str, **options) -> DuetEnv:
+    """Build the environment of task ``task_name`` (``tasks.TASKS``); ``options`` are the keyword arguments
+    of :class:`DuetEnv` (``image_size``, the shifts ``background`` / ``layout`` / ``camera_seed``, ``render``,
+    ``record``, ``sim_seed``)."""
+    return DuetEnv(T.get_task(task_name), **options)

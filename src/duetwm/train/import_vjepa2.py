@@ -22,21 +22,13 @@ expects, and their count and parameter total are recorded in ``meta.json`` (``so
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 
+from duetwm.core import file_sha256
 from duetwm.errors import CheckpointError
 
 DEFAULT_ENCODER = "facebook/vjepa2-vitg-fpc64-256"
 IMAGE_SIZE = 256
-
-
-def _file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def read_official_checkpoint(path: str | Path) -> tuple[dict, dict]:
@@ -127,7 +119,7 @@ def import_vjepa2_ac(
     source = {
         "format": "vjepa2-ac",
         "file": checkpoint.name,
-        "sha256": _file_sha256(checkpoint),
+        "sha256": file_sha256(checkpoint),
         "encoder_tensors": len(enc_sd),
         "encoder_params": int(sum(t.numel() for t in enc_sd.values() if hasattr(t, "numel"))),
     }

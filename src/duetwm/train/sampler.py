@@ -16,52 +16,60 @@ Yielded values are *stream ids* ``epoch * num_items + item`` (``item = id % num_
 from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
+from dataclasses import KW_ONLY, dataclass
 
 import numpy as np
 
 from duetwm.errors import ConfigError
 
 
+def micro_batch_size(batch_size: int, grad_accum: int, world_size: int) -> int:
+    """Clips per micro-batch on each rank: ``batch_size / (grad_accum * world_size)``, which must be whole."""
+    if batch_size % (grad_accum * world_size) != 0:
+        raise ConfigError(
+            f"config field 'train.batch_size' = {batch_size}: must be divisible by "
+            f"train.grad_accum ({grad_accum}) x number of processes ({world_size})"
+        )
+    return batch_size // (grad_accum * world_size)
+
+
+@dataclass(eq=False)
 class StepBatchSampler:
     """Yields this rank's micro-batches (lists of dataset indices), step after step, from ``start_step``.
 
     Usable as a ``torch.utils.data.DataLoader(batch_sampler=...)``: iteration is infinite; the trainer
     stops after the steps it needs. ``len(micro-batch) == batch_size // (grad_accum * world_size)``.
+
+    Attributes:
+        num_items: items (clips) of the dataset.
+        batch_size: global batch of one optimiser step (all ranks and micro-batches together).
+        grad_accum: micro-batches per optimiser step.
+        rank / world_size: this process and the number of processes.
+        seed: seed of the stream.
+        weights: per-item sampling weights of a mixture (``None``: every epoch a permutation).
+        start_step: the optimiser step iteration starts at.
     """
 
-    def __init__(
-        self,
-        num_items: int,
-        batch_size: int,
-        grad_accum: int = 1,
-        *,
-        rank: int = 0,
-        world_size: int = 1,
-        seed: int = 0,
-        weights: Sequence[float] | np.ndarray | None = None,
-        start_step: int = 0,
-    ):
-        if num_items < 1:
+    num_items: int
+    batch_size: int
+    grad_accum: int = 1
+    _: KW_ONLY
+    rank: int = 0
+    world_size: int = 1
+    seed: int = 0
+    weights: Sequence[float] | np.ndarray | None = None
+    start_step: int = 0
+
+    def __post_init__(self):
+        if self.num_items < 1:
             raise ConfigError("the training set has no clips: check data.sources, data.frames and data.fps")
-        if batch_size % (grad_accum * world_size) != 0:
-            raise ConfigError(
-                f"config field 'train.batch_size' = {batch_size}: must be divisible by "
-                f"train.grad_accum ({grad_accum}) x number of processes ({world_size})"
-            )
-        self.num_items = num_items
-        self.batch_size = batch_size
-        self.grad_accum = grad_accum
-        self.rank = rank
-        self.world_size = world_size
-        self.seed = seed
-        self.micro_batch = batch_size // (grad_accum * world_size)
+        self.micro_batch = micro_batch_size(self.batch_size, self.grad_accum, self.world_size)
         self.probs = None
-        if weights is not None:
-            w = np.asarray(weights, dtype=np.float64)
-            if w.shape != (num_items,) or not np.all(np.isfinite(w)) or np.any(w < 0) or w.sum() <= 0:
-                raise ConfigError(f"sampling weights must be {num_items} finite non-negative numbers, not all 0")
+        if self.weights is not None:
+            w = np.asarray(self.weights, dtype=np.float64)
+            if w.shape != (self.num_items,) or not np.all(np.isfinite(w)) or np.any(w < 0) or w.sum() <= 0:
+                raise ConfigError(f"sampling weights must be {self.num_items} finite non-negative numbers, not all 0")
             self.probs = w / w.sum()
-        self.start_step = start_step
         self._epoch_cache: tuple[int, np.ndarray] | None = None
 
     def _epoch(self, epoch: int) -> np.ndarray:

@@ -21,13 +21,7 @@ def lr_at(
     step: int, *, lr: float, warmup_start_lr: float, warmup_steps: int, anneal_steps: int, total_steps: int
 ) -> float:
     """Learning rate of optimiser step ``step`` (see the module docstring)."""
-    check(step >= 0, "step", step, "must be >= 0")
-    anneal_start = total_steps - anneal_steps
-    if step < warmup_steps:
-        return warmup_start_lr + (lr - warmup_start_lr) * step / warmup_steps
-    if anneal_steps > 0 and step >= anneal_start:
-        return lr * max(0.0, (total_steps - step) / anneal_steps)
-    return lr
+    return Schedule(lr, warmup_start_lr, warmup_steps, anneal_steps, total_steps).lr_at(step)
 
 
 @dataclass
@@ -55,14 +49,13 @@ class Schedule:
         )
 
     def lr_at(self, step: int) -> float:
-        return lr_at(
-            step,
-            lr=self.lr,
-            warmup_start_lr=self.warmup_start_lr,
-            warmup_steps=self.warmup_steps,
-            anneal_steps=self.anneal_steps,
-            total_steps=self.total_steps,
-        )
+        """Learning rate of optimiser step ``step`` (see the module docstring)."""
+        check(step >= 0, "step", step, "must be >= 0")
+        if step < self.warmup_steps:
+            return self.warmup_start_lr + (self.lr - self.warmup_start_lr) * step / self.warmup_steps
+        if self.anneal_steps > 0 and step >= self.total_steps - self.anneal_steps:
+            return self.lr * max(0.0, (self.total_steps - step) / self.anneal_steps)
+        return self.lr
 
     def __call__(self, step: int) -> float:
         return self.lr_at(step) / self.lr

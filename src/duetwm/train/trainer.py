@@ -34,7 +34,7 @@ from duetwm.train import dist
 from duetwm.train.batches import CachedClips, EpochItems, build_clip_datasets, clip_features, collate_clips, val_indices
 from duetwm.train.checkpoint import latest_checkpoint, save_checkpoint, trainable_state_dict
 from duetwm.train.checkpoint import resume as resume_checkpoint
-from duetwm.train.sampler import StepBatchSampler
+from duetwm.train.sampler import StepBatchSampler, micro_batch_size
 from duetwm.train.schedule import Schedule
 
 PAPER_TRAIN_FLOPS = 5e20  # DUET-DINO, 120k steps at batch 256 (paper, Sec. "Implementation and Training Details")
@@ -353,12 +353,7 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
 
     tcfg, world, accum = cfg.train, env.world_size, cfg.train.grad_accum
     last_step = tcfg.steps if max_steps is None else min(max_steps, tcfg.steps)
-    if tcfg.batch_size % (accum * world) != 0:
-        raise ConfigError(
-            f"config field 'train.batch_size' = {tcfg.batch_size}: must be divisible by "
-            f"train.grad_accum ({accum}) x number of processes ({world})"
-        )
-    micro_batch = tcfg.batch_size // (accum * world)
+    micro_batch = micro_batch_size(tcfg.batch_size, accum, world)
     if env.is_main:
         run_dir.mkdir(parents=True, exist_ok=True)
     seed_everything(tcfg.seed)
