@@ -126,6 +126,15 @@ def to_dict(obj: Any) -> Any:
     return obj
 
 
+def from_args(cls: type, args: Any, **values: Any) -> Any:
+    """Build dataclass ``cls`` from the command-line options named like its fields (``--image-size`` sets
+    ``image_size``), then ``values``: the fields whose option has another name or form (``--exclude-failures``
+    for ``include_failures``, a comma-separated list)."""
+    given = vars(args)
+    named = {f.name: given[f.name] for f in dataclasses.fields(cls) if f.init and f.name in given}
+    return cls(**{**named, **values})
+
+
 @dataclasses.dataclass
 class Config:
     """A whole experiment.

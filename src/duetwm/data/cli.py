@@ -108,17 +108,15 @@ def add_parser(subparsers) -> None:
 
 
 def _index(args) -> int:
+    from duetwm.config import from_args
     from duetwm.data.config import IndexConfig
     from duetwm.data.index import build_index, summary
     from duetwm.errors import ConfigError, DataError
 
     try:
-        cfg = IndexConfig(
-            frames=args.frames,
-            fps=args.fps,
-            min_motion=args.min_motion,
-            min_rotation=args.min_rotation,
-            min_gripper=args.min_gripper,
+        cfg = from_args(
+            IndexConfig,
+            args,
             include_failures=not args.exclude_failures,
             check_decode=not args.no_check_decode,
             filters=tuple(f for f in args.filters.split(",") if f),

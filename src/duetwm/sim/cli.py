@@ -34,17 +34,10 @@ def _run(args: argparse.Namespace) -> int:
     import os
 
     os.environ.setdefault("MUJOCO_GL", "egl")
+    from duetwm.config import from_args
     from duetwm.sim.collect import CollectConfig, collect
 
-    cfg = CollectConfig(
-        scene=args.scene,
-        episodes=args.episodes,
-        steps=args.steps,
-        image_size=args.image_size,
-        seed=args.seed,
-        workers=args.workers,
-    )
-    summary = collect(cfg, args.out, progress=not args.no_progress)
+    summary = collect(from_args(CollectConfig, args), args.out, progress=not args.no_progress)
     short = {k: v for k, v in summary.items() if k != "episodes"}
     print(json.dumps(short, indent=2))
     return 0
