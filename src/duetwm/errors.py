@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable
 from typing import Any
 
 
@@ -44,3 +45,20 @@ def check(cond: bool, field: str, value: Any, why: str) -> None:
     """Raise :class:`ConfigError` naming ``field`` and ``value`` unless ``cond`` holds."""
     if not cond:
         raise ConfigError(f"config field '{field}' = {value!r}: {why}")
+
+
+def check_each(obj: Any, section: str, names: Iterable[str], cond: Callable[[Any], bool], why: str) -> None:
+    """:func:`check` ``cond(value)`` for each field ``names`` of config ``obj``; errors name ``section.name``."""
+    for name in names:
+        value = getattr(obj, name)
+        check(cond(value), f"{section}.{name}", value, why)
+
+
+def check_positive(obj: Any, section: str, *names: str) -> None:
+    """Each field ``names`` of config ``obj`` must be > 0."""
+    check_each(obj, section, names, lambda v: v > 0, "must be > 0")
+
+
+def check_at_least(obj: Any, section: str, bound: int, *names: str) -> None:
+    """Each field ``names`` of config ``obj`` must be >= ``bound``."""
+    check_each(obj, section, names, lambda v: v >= bound, f"must be >= {bound}")

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
-from duetwm.errors import check
+from duetwm.errors import check, check_at_least, check_positive
 
 FORMATS = ("droid-raw", "droid-rlds", "lerobot", "roboarena")
 RESIZE_MODES = ("squash", "crop")
@@ -116,10 +116,8 @@ class IndexConfig:
 
     def __post_init__(self):
         check(self.frames >= 2, "index.frames", self.frames, "a clip needs at least 2 frames")
-        check(self.fps > 0, "index.fps", self.fps, "must be > 0")
-        check(self.min_motion >= 0, "index.min_motion", self.min_motion, "must be >= 0")
-        check(self.min_rotation >= 0, "index.min_rotation", self.min_rotation, "must be >= 0")
-        check(self.min_gripper >= 0, "index.min_gripper", self.min_gripper, "must be >= 0")
+        check_positive(self, "index", "fps")
+        check_at_least(self, "index", 0, "min_motion", "min_rotation", "min_gripper")
         self.filters = tuple(self.filters)
         for f in self.filters:
             check(f in FILTERS, "index.filters", list(self.filters), f"unknown filter {f!r} (known: {list(FILTERS)})")

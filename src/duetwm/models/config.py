@@ -6,7 +6,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from duetwm.core import VIEWS
-from duetwm.errors import check
+from duetwm.errors import check, check_at_least, check_positive
 
 VARIANTS = ("duet", "single", "noxattn", "independent")
 
@@ -99,8 +99,10 @@ class ModelConfig:
             check(len(self.views) == 1, "model.views", self.views, "a single-view model has exactly one view")
         else:
             check(self.views == VIEWS, "model.views", self.views, f"variant {self.variant!r} needs both views {VIEWS}")
-        check(self.depth >= 1, "model.depth", self.depth, "must be >= 1")
-        check(self.heads >= 1, "model.heads", self.heads, "must be >= 1")
+        check_at_least(self, "model", 1, "depth", "heads", "xattn_heads", "ar_steps", "action_dim", "state_dim")
+        check_at_least(self, "model", 2, "max_frames")
+        check_at_least(self, "model", 0, "xattn_depth")
+        check_positive(self, "model", "mlp_ratio", "xattn_mlp_ratio", "rope_theta")
         check(
             self.width >= 8 and self.width % self.heads == 0,
             "model.width",
@@ -114,8 +116,6 @@ class ModelConfig:
             self.heads,
             f"head dim width/heads={head_dim} must be even and >= 6 for 3-D RoPE (time, row, column)",
         )
-        check(self.mlp_ratio > 0, "model.mlp_ratio", self.mlp_ratio, "must be > 0")
-        check(self.xattn_depth >= 0, "model.xattn_depth", self.xattn_depth, "must be >= 0")
         if self.variant == "duet":
             check(
                 self.xattn_depth >= 1,
@@ -123,14 +123,7 @@ class ModelConfig:
                 self.xattn_depth,
                 "duet needs at least one cross-view block (use variant 'noxattn' for none)",
             )
-        check(self.xattn_heads >= 1, "model.xattn_heads", self.xattn_heads, "must be >= 1")
-        check(self.xattn_mlp_ratio > 0, "model.xattn_mlp_ratio", self.xattn_mlp_ratio, "must be > 0")
         check(self.rope in ("duet", "vjepa2"), "model.rope", self.rope, "must be 'duet' or 'vjepa2'")
-        check(self.rope_theta > 0, "model.rope_theta", self.rope_theta, "must be > 0")
-        check(self.ar_steps >= 1, "model.ar_steps", self.ar_steps, "must be >= 1")
-        check(self.max_frames >= 2, "model.max_frames", self.max_frames, "must be >= 2")
-        check(self.action_dim >= 1, "model.action_dim", self.action_dim, "must be >= 1")
-        check(self.state_dim >= 1, "model.state_dim", self.state_dim, "must be >= 1")
         if self.action_scale is not None:
             check(
                 isinstance(self.action_scale, (list, tuple)),

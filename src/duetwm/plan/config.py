@@ -6,7 +6,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal
 
-from duetwm.errors import ConfigError, check
+from duetwm.errors import ConfigError, check, check_at_least, check_positive
 
 
 @dataclass
@@ -60,16 +60,14 @@ class PlanConfig:
         self.init_std = tuple(float(v) for v in self.init_std)
         self.max_action = tuple(float(v) for v in self.max_action)
         check(self.optimizer in ("cem", "mppi"), "plan.optimizer", self.optimizer, "must be 'cem' or 'mppi'")
-        check(self.samples >= 1, "plan.samples", self.samples, "must be >= 1")
+        check_at_least(self, "plan", 1, "samples", "iterations", "horizon", "chunk_size")
+        check_at_least(self, "plan", 0, "min_std")
+        check_positive(self, "plan", "temperature")
         check(1 <= self.topk <= self.samples, "plan.topk", self.topk, f"must be in [1, plan.samples={self.samples}]")
-        check(self.iterations >= 1, "plan.iterations", self.iterations, "must be >= 1")
-        check(self.horizon >= 1, "plan.horizon", self.horizon, "must be >= 1")
-        check(self.temperature > 0, "plan.temperature", self.temperature, "must be > 0")
         check(len(self.init_std) == 7, "plan.init_std", self.init_std, "needs 7 values")
         check(all(v >= 0 for v in self.init_std), "plan.init_std", self.init_std, "must be >= 0")
         check(len(self.max_action) == 7, "plan.max_action", self.max_action, "needs 7 values")
         check(all(v > 0 for v in self.max_action), "plan.max_action", self.max_action, "must be > 0")
-        check(self.min_std >= 0, "plan.min_std", self.min_std, "must be >= 0")
         check(0 <= self.momentum < 1, "plan.momentum", self.momentum, "must be in [0, 1)")
         check(
             1 <= self.execute <= self.horizon,
@@ -77,7 +75,6 @@ class PlanConfig:
             self.execute,
             f"must be in [1, plan.horizon={self.horizon}]",
         )
-        check(self.chunk_size >= 1, "plan.chunk_size", self.chunk_size, "must be >= 1")
         check(self.dtype in ("float32", "bfloat16"), "plan.dtype", self.dtype, "must be 'float32' or 'bfloat16'")
 
 

@@ -7,10 +7,10 @@ planner's own settings stay in ``PlanConfig`` (taken from the checkpoint, option
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Literal
 
-from duetwm.errors import check
+from duetwm.errors import check, check_at_least, check_each, check_positive
 
 
 @dataclass
@@ -64,38 +64,12 @@ class SafetyConfig:
             self.workspace_max,
             f"must be above safety.workspace_min={self.workspace_min} on every axis",
         )
-        for name in (
-            "table_height",
-            "table_margin",
-            "max_translation_per_step",
-            "max_rotation_per_step",
-            "max_joint_step",
-            "joint_limit_margin",
-            "min_manipulability",
-            "ik_tolerance_pos",
-            "ik_tolerance_rot",
-        ):
-            check(math.isfinite(getattr(self, name)), f"safety.{name}", getattr(self, name), "must be finite")
-        check(self.table_margin >= 0, "safety.table_margin", self.table_margin, "must be >= 0")
-        check(
-            self.max_translation_per_step > 0,
-            "safety.max_translation_per_step",
-            self.max_translation_per_step,
-            "must be > 0",
-        )
-        check(self.max_rotation_per_step > 0, "safety.max_rotation_per_step", self.max_rotation_per_step, "must be > 0")
-        check(self.max_joint_step > 0, "safety.max_joint_step", self.max_joint_step, "must be > 0")
-        check(self.joint_limit_margin >= 0, "safety.joint_limit_margin", self.joint_limit_margin, "must be >= 0")
-        check(self.min_manipulability >= 0, "safety.min_manipulability", self.min_manipulability, "must be >= 0")
-        check(self.ik_tolerance_pos > 0, "safety.ik_tolerance_pos", self.ik_tolerance_pos, "must be > 0")
-        check(self.ik_tolerance_rot > 0, "safety.ik_tolerance_rot", self.ik_tolerance_rot, "must be > 0")
-        check(self.replan_attempts >= 0, "safety.replan_attempts", self.replan_attempts, "must be >= 0")
-        check(
-            self.max_consecutive_unsafe >= 1,
-            "safety.max_consecutive_unsafe",
-            self.max_consecutive_unsafe,
-            "must be >= 1",
-        )
+        floats = [f.name for f in fields(self) if f.type == "float"]  # lengths and angles
+        check_each(self, "safety", floats, math.isfinite, "must be finite")
+        check_positive(self, "safety", "max_translation_per_step", "max_rotation_per_step", "max_joint_step")
+        check_positive(self, "safety", "ik_tolerance_pos", "ik_tolerance_rot")
+        check_at_least(self, "safety", 0, "table_margin", "joint_limit_margin", "min_manipulability", "replan_attempts")
+        check_at_least(self, "safety", 1, "max_consecutive_unsafe")
 
 
 @dataclass

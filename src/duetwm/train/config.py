@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from duetwm.errors import check
+from duetwm.errors import check, check_at_least, check_positive
 
 
 @dataclass
@@ -70,27 +70,21 @@ class TrainConfig:
 
     def __post_init__(self):
         self.betas = tuple(self.betas)
-        check(self.steps >= 1, "train.steps", self.steps, "must be >= 1")
-        check(self.batch_size >= 1, "train.batch_size", self.batch_size, "must be >= 1")
-        check(self.grad_accum >= 1, "train.grad_accum", self.grad_accum, "must be >= 1")
-        check(self.lr > 0, "train.lr", self.lr, "must be > 0")
+        check_at_least(self, "train", 1, "steps", "batch_size", "grad_accum", "keep_last", "max_nonfinite")
+        check_positive(self, "train", "lr")
         check(
             self.warmup_steps + self.anneal_steps <= self.steps,
             "train.warmup_steps",
             self.warmup_steps,
             f"warmup_steps + anneal_steps must be <= steps ({self.steps})",
         )
-        check(self.weight_decay >= 0, "train.weight_decay", self.weight_decay, "must be >= 0")
-        check(self.keep_last >= 1, "train.keep_last", self.keep_last, "must be >= 1")
-        check(self.max_nonfinite >= 1, "train.max_nonfinite", self.max_nonfinite, "must be >= 1")
+        check_at_least(self, "train", 0, "weight_decay", "warmup_steps", "anneal_steps")
         check(
             0 < self.warmup_start_lr <= self.lr or self.warmup_steps == 0,
             "train.warmup_start_lr",
             self.warmup_start_lr,
             f"must be in (0, train.lr={self.lr}]",
         )
-        check(self.warmup_steps >= 0, "train.warmup_steps", self.warmup_steps, "must be >= 0")
-        check(self.anneal_steps >= 0, "train.anneal_steps", self.anneal_steps, "must be >= 0")
         check(
             len(self.betas) == 2 and all(0 <= b < 1 for b in self.betas),
             "train.betas",
@@ -104,8 +98,7 @@ class TrainConfig:
             self.grad_accum,
             f"must divide train.batch_size={self.batch_size}",
         )
-        for name in ("val_every", "log_every", "ckpt_every"):
-            check(getattr(self, name) >= 1, f"train.{name}", getattr(self, name), "must be >= 1")
+        check_at_least(self, "train", 1, "val_every", "log_every", "ckpt_every", "cache_shard_frames")
         check(self.val_clips >= 0, "train.val_clips", self.val_clips, "must be >= 0 (0 disables validation)")
         check(
             self.val_rollout_steps is None or self.val_rollout_steps >= 1,
@@ -113,4 +106,3 @@ class TrainConfig:
             self.val_rollout_steps,
             "must be >= 1 or null",
         )
-        check(self.cache_shard_frames >= 1, "train.cache_shard_frames", self.cache_shard_frames, "must be >= 1")
