@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from duetwm import core
-from duetwm.core import atomic_path, pose_errors, write_json, write_text
+from duetwm.core import atomic_path, file_sha256, pose_errors, write_json, write_text
 
 SRC = Path(core.__file__).resolve().parent
 CORE = Path(core.__file__).resolve()
@@ -61,6 +61,15 @@ def test_write_json_and_text(tmp_path):
     assert (tmp_path / "a.json").read_text() == '{\n  "x": 1.5\n}\n'
     write_text(tmp_path / "b.md", "# hi\n")
     assert (tmp_path / "b.md").read_text() == "# hi\n"
+
+
+def test_file_sha256_hashes_the_whole_file(tmp_path):
+    import hashlib
+
+    data = os.urandom((1 << 22) + 12345)  # more than one 4 MiB chunk
+    (tmp_path / "w.bin").write_bytes(data)
+    assert file_sha256(tmp_path / "w.bin") == hashlib.sha256(data).hexdigest()
+    assert file_sha256(str(tmp_path / "w.bin")) == file_sha256(tmp_path / "w.bin")
 
 
 def test_pose_errors_units():
