@@ -38,19 +38,12 @@ def add_parser(subparsers) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from duetwm.sim.collect import CollectConfig, collect
-
-    cfg = CollectConfig(
-        scene=args.scene,
-        episodes=args.episodes,
-        steps=args.steps,
-        image_size=args.image_size,
-        seed=args.seed,
-        workers=args.workers,
-    )
+    from duetwm.config import from_args
     from duetwm.errors import ConfigError
     from duetwm.hub import HUB_ID
+    from duetwm.sim.collect import CollectConfig, collect
 
+    cfg = from_args(CollectConfig, args)
     if args.push is not None and not HUB_ID.match(args.push):
         raise ConfigError(f"--push {args.push!r}: expected a hub dataset repo id USER/DATASET")
     summary = collect(cfg, args.out, progress=not args.no_progress)
