@@ -66,13 +66,42 @@ def test_the_presets_shared_plan_reaches_every_entry(tmp_path, monkeypatch):
 def test_evenly_spaced_subsets():
     items = list(range(10))
     assert S.evenly_spaced(items, None) == items and S.evenly_spaced(items, 20) == items
-    assert S.evenly_spaced(items, 5) == [0, 2, 4, 6, 8]
-    assert S.evenly_spaced(list(range(100)), 10) == list(range(0, 100, 10))
+    assert S.evenly_spaced(items, 5) == [0, 2, 4, 7, 9] and S.evenly_spaced(items, 1) == [0]
+    assert S.evenly_spaced(list(range(100)), 10) == list(range(0, 100, 11))
+
+
+def test_the_cpu_shift_subset_meets_every_task_background_and_layout():
+    from duetwm.sim.tasks import get_suite
+
+    shifts = next(s for s in S.PRESETS["cpu"].suites if s.suite == "shifts")
+    picked = S.evenly_spaced(get_suite("shifts"), shifts.cases)
+    every = get_suite("shifts")
+    for field in ("task", "background", "layout"):
+        assert {getattr(c, field) for c in picked} == {getattr(c, field) for c in every}, field
 
 
 def test_unknown_preset_is_a_clear_error(tmp_path):
     with pytest.raises(ConfigError, match="unknown study preset"):
         S.run_study("huge", tmp_path / "s")
+
+
+def test_default_workers_follow_the_cores_this_process_may_use():
+    # one core allowed (as a CI runner pinned to one CPU): one worker, whatever the machine has
+    code = "import os; os.sched_setaffinity(0, {0}); from duetwm.eval.study import default_workers; print(default_workers())"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "1"
+    assert S.default_workers(cap=1) == 1
+    assert 1 <= S.default_workers() <= min(8, len(os.sched_getaffinity(0)))
+
+
+def test_asking_for_a_gpu_that_is_not_there_fails_before_any_stage(tmp_path):
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    with pytest.raises(ConfigError, match="cuda"):
+        S.run_study("demo", tmp_path / "s", device="cuda")
+    assert not (tmp_path / "s" / "data").exists()
 
 
 def test_paired_tables_read_the_per_run_files(tmp_path):

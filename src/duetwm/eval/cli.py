@@ -138,7 +138,18 @@ def _study_args(p, default_out: str | None) -> None:
         help="moves every evaluation seed (seed + 1000 t + r); seeds at least the run count apart meet disjoint "
         "scenes; data and models are reused and another seed writes OUT/seed-S/",
     )
-    p.add_argument("--workers", type=int, default=1, help="parallel processes for collection and evaluation")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="parallel processes for collection and evaluation (default: the usable CPU cores, at most 8)",
+    )
+    p.add_argument(
+        "--device",
+        default=None,
+        help="where encoding, training and the learned models' planning run: cpu, cuda, cuda:N "
+        "(default: cuda where available, else cpu)",
+    )
     p.add_argument("--json", action="store_true", help="print only the final tables as one JSON object")
     p.add_argument("--force", action="store_true", help="delete --out and redo every stage")
     add_set_argument(p)  # applied to every entry's model config (the trained runs' config.yaml records it)
@@ -328,6 +339,7 @@ def _study_main(args) -> int:
         force=args.force,
         as_json=args.json,
         overrides=parse_overrides(args.overrides),
+        device=args.device,
     )
     return 0
 

@@ -171,11 +171,17 @@ def quick(preset: StudyPreset) -> StudyPreset:
 
 
 def evenly_spaced(items: list, n: int | None) -> list:
-    """``n`` items spread over ``items`` (all of them for ``None`` or ``n >= len``)."""
+    """``n`` items spread evenly from the first of ``items`` to the last (all of them for ``None`` or
+    ``n >= len``).
+
+    First-to-last spacing matters for the shift suites, whose cases are nested (task, background, layout):
+    a stride of ``len / n`` = 10 over the 100 shift cases is a multiple of the 5 layouts and picked one
+    layout only; ``(len - 1) / (n - 1)`` = 11 meets every task, background and layout."""
     if n is None or n >= len(items):
         return list(items)
-    step = len(items) / n
-    return [items[int(i * step)] for i in range(n)]
+    if n == 1:
+        return [items[0]]
+    return [items[round(i * (len(items) - 1) / (n - 1))] for i in range(n)]
 
 
 # --------------------------------------------------------------------------------------------- stages
@@ -206,9 +212,16 @@ def model_config(preset: str, data_dir: Path, steps: int, overrides: dict | None
 
 
 def train_stage(
-    preset: str, data_dir: Path, cache_dir: Path, run_dir: Path, steps: int, overrides: dict | None = None
+    preset: str,
+    data_dir: Path,
+    cache_dir: Path,
+    run_dir: Path,
+    steps: int,
+    overrides: dict | None = None,
+    device: str = "cpu",
 ) -> dict:
-    """Train (or resume, or skip when its ``summary.json`` has ``steps``) one entry; returns its summary."""
+    """Train (or resume, or skip when its ``summary.json`` has ``steps``) one entry on ``device``; returns its
+    summary."""
     from duetwm.train.checkpoint import latest_checkpoint
     from duetwm.train.trainer import train
 
@@ -219,7 +232,7 @@ def train_stage(
             return {**s, "skipped": True}
     cfg = model_config(preset, data_dir, steps, overrides)
     s = train(
-        cfg, run_dir, cache_dir=cache_dir, resume=latest_checkpoint(run_dir) is not None, device="cpu", progress=False
+        cfg, run_dir, cache_dir=cache_dir, resume=latest_checkpoint(run_dir) is not None, device=device, progress=False
     )
     return {**s, "skipped": False}
 
@@ -284,6 +297,7 @@ def eval_stage(
     workers: int,
     shard: tuple[int, int],
     progress: bool,
+    device: str = "cpu",
 ) -> dict:
     """Evaluate every entry on one suite (cem-sim on its own, smaller run count); returns results.json."""
     from duetwm.eval.runner import evaluate, suite_tasks, write_results
@@ -292,7 +306,7 @@ def eval_stage(
     entries = study_entries(preset, train_dir, suite)
     main = [e for e in entries if e.planner != "cem-sim"]
     sim = [e for e in entries if e.planner == "cem-sim"]
-    kw = dict(shard=shard, workers=workers, progress=progress, max_steps=suite.max_steps)
+    kw = dict(shard=shard, workers=workers, progress=progress, max_steps=suite.max_steps, device=device)
     evaluate(main, cases, suite.runs, seed, out, title=f"{suite.suite} ({preset.name} study)", **kw)
     if sim:
         evaluate(sim, cases, min(suite.sim_runs, suite.runs), seed, out, title=f"{suite.suite} (cem-sim)", **kw)
@@ -421,17 +435,31 @@ def plot_study(study: dict, path: Path) -> None:
 # ----------------------------------------------------------------------------------------------- run
 
 
+def default_workers(cap: int = 8) -> int:
+    """Collection / evaluation processes when none are asked for: the CPU cores this process may use, at
+    most ``cap``. Simulation and rendering are single-threaded per episode, so on the 2-core machine two
+    processes collect 2.3x faster than one (6.1 vs 2.6 s per episode, docs/results.md)."""
+    import os
+
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # macOS and Windows have no affinity masks
+        cores = os.cpu_count() or 1
+    return max(1, min(cap, cores))
+
+
 def run_study(
     preset: str | StudyPreset,
     out: str | Path,
     *,
     seed: int = 0,
-    workers: int = 1,
+    workers: int | None = None,
     shard: tuple[int, int] = (0, 1),
     smoke: bool = False,
     force: bool = False,
     as_json: bool = False,
     overrides: dict | None = None,
+    device: str | None = None,
 ) -> dict:
     """Run (or resume) a study; writes ``OUT/study.{json,md}`` and returns the study record.
 
@@ -439,11 +467,14 @@ def run_study(
     another seed reuses them and writes its evaluation and tables under ``OUT/seed-S/``, next to seed
     0's, so that the spread over seeds is a few more evaluations, not a new study.
 
-    ``overrides`` (a nested mapping, ``duet study --set``) go on top of every entry's model config."""
+    ``overrides`` (a nested mapping, ``duet study --set``) go on top of every entry's model config.
+    ``workers`` (collection and evaluation processes): ``None`` is :func:`default_workers`. ``device``
+    (encoding, training, the learned models' planning): ``None`` is CUDA where available, else the CPU."""
     from duetwm.core import write_json, write_text
     from duetwm.eval.goal_free import collect_goal_free
     from duetwm.eval.runner import suite_tasks
     from duetwm.train.cache import encode_dataset
+    from duetwm.train.dist import resolve_device
 
     if isinstance(preset, str):
         if preset not in PRESETS:
@@ -451,6 +482,8 @@ def run_study(
         preset = PRESETS[preset]
     if smoke:
         preset = quick(preset)
+    workers = default_workers() if workers is None else workers
+    device = str(resolve_device(device))
     if workers < 1:
         raise ConfigError(f"--workers {workers}: must be >= 1")
     out = Path(out)
@@ -498,7 +531,7 @@ def run_study(
             lambda: encode_dataset(
                 model_config(preset.models[0].config, data_dir, 100, overrides),
                 cache_dir,
-                device="cpu",
+                device=device,
                 progress=progress,
             ),
         )
@@ -507,7 +540,9 @@ def run_study(
             log(f"[study {preset.name}] 3 train {m.name} ({m.config}, {m.steps} steps) -> {train_dir / m.name}")
             summaries[m.name] = timed(
                 f"train_{m.name}",
-                lambda m=m: train_stage(m.config, data_dir, cache_dir, train_dir / m.name, m.steps, overrides),
+                lambda m=m: train_stage(
+                    m.config, data_dir, cache_dir, train_dir / m.name, m.steps, overrides, device
+                ),
             )
     else:  # an evaluation shard: the data and models are finished and shared
         data = dict(old.get("data") or {"episodes": None, "frames": None, "failed": []})
@@ -523,7 +558,9 @@ def run_study(
         )
         res = timed(
             f"eval_{s.suite}",
-            lambda s=s: eval_stage(preset, s, train_dir, results / "eval" / s.suite, seed, workers, shard, progress),
+            lambda s=s: eval_stage(
+                preset, s, train_dir, results / "eval" / s.suite, seed, workers, shard, progress, device
+            ),
         )
         cases = evenly_spaced(suite_tasks(s.suite), s.cases)
         names = list(res["entries"])
