@@ -540,9 +540,7 @@ def run_study(
             log(f"[study {preset.name}] 3 train {m.name} ({m.config}, {m.steps} steps) -> {train_dir / m.name}")
             summaries[m.name] = timed(
                 f"train_{m.name}",
-                lambda m=m: train_stage(
-                    m.config, data_dir, cache_dir, train_dir / m.name, m.steps, overrides, device
-                ),
+                lambda m=m: train_stage(m.config, data_dir, cache_dir, train_dir / m.name, m.steps, overrides, device),
             )
     else:  # an evaluation shard: the data and models are finished and shared
         data = dict(old.get("data") or {"episodes": None, "frames": None, "failed": []})
