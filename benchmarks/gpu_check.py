@@ -210,9 +210,9 @@ def main(argv=None) -> int:
     ap.add_argument("--dry-run", action="store_true", help="tiny sizes on the CPU: checks every stage runs")
     args = ap.parse_args(argv)
 
-    from duetwm.config import load_config
+    from duetwm.config import load_config, plan_preset
     from duetwm.models.world_model import build_world_model
-    from duetwm.plan.config import PlanConfig, plan_preset
+    from duetwm.plan.config import PlanConfig
 
     t_start = time.perf_counter()
     device = torch.device("cuda" if torch.cuda.is_available() and not args.dry_run else "cpu")

@@ -1,5 +1,6 @@
 """The shared vocabulary: defined once (checked over ``src/``), atomic writes, pose-error units."""
 
+import ast
 import math
 import os
 import re
@@ -28,6 +29,57 @@ def test_files_are_renamed_into_place_in_one_module():
     renames = re.compile(r"\bos\.(replace|rename)\(|\.rename\(|\bshutil\.move\(")
     writers = [p for p in _sources() if p != CORE and renames.search(p.read_text())]
     assert not writers, f"atomic writers outside duetwm/core.py (use core.atomic_path): {[str(p) for p in writers]}"
+
+
+def test_interfaces_are_declared_not_discovered():
+    found = [
+        f"{p}:{i}" for p in _sources() for i, line in enumerate(p.read_text().splitlines(), 1) if "hasattr(" in line
+    ]
+    assert not found, f"hasattr dispatch (declare a Protocol or base class instead): {found}"
+
+
+def _imports(path: Path, modules: set[str]) -> set[str]:
+    """The package modules that ``path`` imports anywhere in it (top level or inside a function)."""
+
+    def module_of(name: str) -> str | None:
+        while name and name not in modules:
+            name = name.rpartition(".")[0]
+        return name or None
+
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            names = [f"{node.module}.{a.name}" for a in node.names]
+        else:
+            continue
+        out |= {m for n in names if n.startswith("duetwm") and (m := module_of(n)) is not None}
+    return out
+
+
+def test_no_import_cycles_between_files():
+    def name(p: Path) -> str:
+        parts = p.relative_to(SRC.parent).with_suffix("").parts
+        return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+    files = {name(p): p for p in _sources()}
+    graph = {m: _imports(p, set(files)) - {m} for m, p in files.items()}
+
+    def reaches(start: str, goal: str) -> list[str] | None:  # a path start -> ... -> goal, depth first
+        stack, seen = [(start, [start])], set()
+        while stack:
+            m, path = stack.pop()
+            for n in sorted(graph[m]):
+                if n == goal:
+                    return path + [n]
+                if n not in seen:
+                    seen.add(n)
+                    stack.append((n, path + [n]))
+        return None
+
+    cycles = [c for m in sorted(graph) if (c := reaches(m, m))]
+    assert not cycles, f"import cycles (also through imports inside functions): {cycles[:3]}"
 
 
 def test_atomic_path_replaces_whole_or_not_at_all(tmp_path):

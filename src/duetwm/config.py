@@ -9,6 +9,7 @@ value of the wrong type.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import re
 import types
@@ -175,6 +176,28 @@ def resolve_config_path(name_or_path: str | Path) -> Path:
     raise ConfigError(f"config {str(name_or_path)!r} is neither a file nor a preset (presets: {presets})")
 
 
+# Named planner settings, one YAML file each (``configs/plan/NAME.yaml``, PlanConfig fields): ``paper-sim``
+# (the PlanConfig defaults), ``paper-hardware`` (the paper's real-robot budget) and ``cpu`` (the CPU demo).
+PLAN_PRESET_DIR = CONFIG_DIR / "plan"
+
+# Planning steps per episode that go with a planner preset (``duet eval --plan NAME`` uses it unless
+# --max-steps is given): the paper's hardware runs had a budget of 15 planning steps.
+PLAN_PRESET_EPISODE_STEPS: dict[str, int] = {"paper-hardware": 15}
+
+
+def plan_presets() -> list[str]:
+    """Names of the planner presets."""
+    return sorted(p.stem for p in PLAN_PRESET_DIR.glob("*.yaml"))
+
+
+def plan_preset(name: str, **overrides) -> PlanConfig:
+    """A :class:`PlanConfig` from the preset ``configs/plan/NAME.yaml``, with field overrides."""
+    if name not in plan_presets():
+        raise ConfigError(f"config field 'plan' = {name!r}: unknown planner preset (known: {plan_presets()})")
+    data = yaml.safe_load((PLAN_PRESET_DIR / f"{name}.yaml").read_text()) or {}
+    return dataclasses.replace(from_dict(PlanConfig, data, "plan"), **overrides)
+
+
 def load_config(name_or_path: str | Path | dict, overrides: dict | None = None) -> Config:
     """Load and validate a :class:`Config` from a YAML file, preset name or mapping.
 
@@ -194,6 +217,16 @@ def load_config(name_or_path: str | Path | dict, overrides: dict | None = None) 
 
 
 _EXPONENT_FLOAT = re.compile(r"^[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+$")  # 1e-3: YAML 1.1 reads it as a string
+
+
+def add_command(subparsers, name: str, func=None, *, help: str, description: str | None = None, raw: bool = False):
+    """Add the sub-command ``name`` (``func(args)`` runs it) and return its parser; ``--help`` shows
+    ``description`` wrapped, or as written with ``raw`` (a module docstring)."""
+    fmt = argparse.RawDescriptionHelpFormatter if raw else argparse.HelpFormatter
+    p = subparsers.add_parser(name, help=help, description=description, formatter_class=fmt)
+    if func is not None:
+        p.set_defaults(func=func)
+    return p
 
 
 def add_set_argument(parser, example: str = "train.lr=3e-4 --set model.depth=12") -> None:

@@ -10,6 +10,7 @@ atomic writer).
 - :func:`atomic_path`, :func:`write_text`, :func:`write_json`: files appear whole or not at all;
   :func:`file_sha256` names a file by its bytes.
 - :func:`pose_errors`: position error in metres and orientation error in the unit asked for.
+- :data:`HUB_ID`: the form of a Hugging Face Hub repo id, ``user/name`` (models, datasets, encoders).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import contextlib
 import hashlib
 import json
 import os
+import re
 import shutil
 import tempfile
 from collections.abc import Iterator, Mapping
@@ -32,6 +34,7 @@ if TYPE_CHECKING:
     import torch
 
 VIEWS = ("side", "wrist")
+HUB_ID = re.compile(r"^[A-Za-z0-9][\w.\-]*/[\w.\-]+$")
 
 
 # ------------------------------------------------------------------------------------------ the seams

@@ -9,7 +9,6 @@ needed item is missing; ``--json`` prints one object and nothing else on stdout.
 
 from __future__ import annotations
 
-import argparse
 import importlib.metadata
 import importlib.util
 import json
@@ -20,6 +19,7 @@ import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from duetwm.config import add_command
 from duetwm.errors import ConfigError, DuetError, RenderingError
 
 PYTHON = (3, 11)  # pyproject.toml: requires-python >=3.11,<3.12
@@ -235,12 +235,8 @@ def format_table(checks: dict[str, Check], need: list[str]) -> str:
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser(
-        "doctor",
-        help="check this machine: Python/torch, CUDA, rendering, encoders, disk, robot-client packages",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    summary = "check this machine: Python/torch, CUDA, rendering, encoders, disk, robot-client packages"
+    p = add_command(subparsers, "doctor", run, help=summary, description=__doc__, raw=True)
     p.add_argument("--out", default=".", help="where runs will be written: its free disk space is checked")
     p.add_argument(
         "--need", default=None, metavar="ITEMS", help="comma-separated items that must be ok: " + ", ".join(ITEMS)
@@ -255,7 +251,6 @@ def add_parser(subparsers) -> None:
         "--min-free-gb", type=float, default=MIN_FREE_GB, help=f"disk is ok from this much (default {MIN_FREE_GB:g})"
     )
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
-    p.set_defaults(func=run)
 
 
 def run(args) -> int:

@@ -1,5 +1,4 @@
-"""Trained world models on the Hugging Face Hub: ``duet push RUN --repo user/repo`` and
-:func:`load_world_model` from a hub repo id or a local run, through ``huggingface_hub``.
+"""Trained world models to the Hugging Face Hub: ``duet push RUN --repo user/repo``, through ``huggingface_hub``.
 
 A pushed repo is a checkpoint directory (``duetwm.train.checkpoint``) plus what a reader of the hub page
 needs::
@@ -10,77 +9,26 @@ needs::
     duetwm.json         duetwm version, encoder name / checkpoint / revision, training summary, eval metrics
     README.md           the model card: citation, training data, metrics, the command that plans with it
 
-Downloading goes through the local Hugging Face cache (``HF_HUB_OFFLINE=1`` reads only the cache), like
-every other hub model. A source is a local path when it exists, else a hub id ``user/repo``, optionally
-``user/repo@revision``.
+``duetwm.load_world_model("user/repo")`` (``duetwm.train.checkpoint.load_world_model``) plans with it again.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import re
 import shutil
 from pathlib import Path
 
-from duetwm.errors import CheckpointError, ConfigError
+from duetwm.config import add_command
+from duetwm.core import HUB_ID
+from duetwm.errors import ConfigError
 
-HUB_ID = re.compile(r"^[A-Za-z0-9][\w.\-]*/[\w.\-]+$")
-CARD_FILES = ("model.safetensors", "config.yaml", "meta.json")
 CITATION = """@misc{nilavadi2025duetdino,
   title  = {{DUET-DINO}: Simultaneous Cross-View World Modeling for Latent Planning in Robot Manipulation},
   author = {Nilavadi, Nisarga and R{\\"o}mer, Ralf and Reuss, Moritz and Krawez, Michael and J{\\"u}lg, Tobias and
             Schoellig, Angela P. and Lioutikov, Rudolf and Burgard, Wolfram},
   year   = {2025}
 }"""
-
-
-def split_revision(source: str, revision: str | None = None) -> tuple[str, str | None]:
-    """``"user/repo@v1"`` -> ``("user/repo", "v1")``; an explicit ``revision`` wins."""
-    if revision is None and "@" in source and not Path(source).exists():
-        source, _, revision = source.rpartition("@")
-    return source, revision
-
-
-def resolve_run(source: str | Path, revision: str | None = None, cache_dir: str | Path | None = None) -> Path:
-    """A local run / checkpoint directory, or the cached snapshot of hub repo ``source`` (downloaded unless
-    ``HF_HUB_OFFLINE=1``)."""
-    source, revision = split_revision(str(source), revision)
-    if Path(source).exists():
-        if revision is not None:
-            raise ConfigError(f"{source}: a local run has no revisions (revision {revision!r})")
-        return Path(source)
-    if not HUB_ID.match(source):
-        raise CheckpointError(f"{source}: no such run directory or checkpoint (nor a hub id user/repo)")
-    from huggingface_hub import snapshot_download
-    from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError, RepositoryNotFoundError
-
-    try:
-        path = snapshot_download(source, revision=revision, cache_dir=cache_dir, allow_patterns=[*CARD_FILES, "*.json"])
-    except LocalEntryNotFoundError as e:
-        raise CheckpointError(
-            f"{source}: not a local run, and hub repo {source!r}"
-            f"{'@' + revision if revision else ''} is not in the Hugging Face cache "
-            f"(offline: HF_HUB_OFFLINE=1, or no network): {e}"
-        ) from None
-    except (RepositoryNotFoundError, HfHubHTTPError) as e:
-        raise CheckpointError(f"{source}: cannot download hub repo {source!r} ({e})") from None
-    return Path(path)
-
-
-def load_world_model(
-    source: str | Path,
-    revision: str | None = None,
-    *,
-    device: str = "cpu",
-    with_encoder: bool = True,
-    cache_dir: str | Path | None = None,
-):
-    """``(model, cfg)`` from a local run / checkpoint directory or a hub repo id (``"user/repo"``, at
-    ``revision``); see :func:`duetwm.train.checkpoint.load_world_model`."""
-    from duetwm.train.checkpoint import load_world_model as load_local
-
-    return load_local(resolve_run(source, revision, cache_dir), device=device, with_encoder=with_encoder)
 
 
 # ------------------------------------------------------------------------------------------------ push
@@ -169,7 +117,7 @@ def export_run(
     """Write the folder that ``duet push`` uploads: the run's newest checkpoint, ``duetwm.json`` and the card."""
     import duetwm
     from duetwm.core import atomic_path, write_json, write_text
-    from duetwm.train.checkpoint import read_checkpoint
+    from duetwm.train.checkpoint import PORTABLE_FILES, read_checkpoint
 
     ck = read_checkpoint(run, with_state=False)
     cfg, meta = ck["config"], ck["meta"]
@@ -178,7 +126,7 @@ def export_run(
     metrics = _eval_metrics(list(eval_dirs), eval_name or cfg.name)
     out = Path(out)
     with atomic_path(out, directory=True) as tmp:
-        for name in CARD_FILES:
+        for name in PORTABLE_FILES:
             shutil.copy2(ck["dir"] / name, tmp / name)
         enc = cfg.encoder
         write_json(
@@ -222,8 +170,10 @@ def push_run(
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser(
+    p = add_command(
+        subparsers,
         "push",
+        _push_main,
         help="upload a trained world model to the Hugging Face Hub (weights, config, model card)",
         description="Upload RUN's newest checkpoint as safetensors with its config, encoder, training data, "
         "`duet eval` metrics and a model card to the hub model repo --repo (log in first: `hf auth login`). "
@@ -238,7 +188,6 @@ def add_parser(subparsers) -> None:
     p.add_argument("--revision", default=None, help="branch to push to (created if missing; default main)")
     p.add_argument("--private", action="store_true", help="create the repo private")
     p.add_argument("--out", default=None, metavar="DIR", help="write the repo folder here instead of uploading")
-    p.set_defaults(func=_push_main)
 
 
 def _push_main(args: argparse.Namespace) -> int:

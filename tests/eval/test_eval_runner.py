@@ -11,7 +11,8 @@ import pytest
 from duetwm import geometry
 from duetwm.errors import ConfigError, DataError
 from duetwm.eval import runner
-from duetwm.eval.runner import Entry, build_jobs, evaluate, parse_shard, run_path
+from duetwm.eval.runner import Entry, build_jobs, evaluate, parse_shard
+from duetwm.eval.tables import run_path
 from duetwm.plan.config import PlanConfig
 
 

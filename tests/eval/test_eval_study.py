@@ -77,7 +77,7 @@ def test_unknown_preset_is_a_clear_error(tmp_path):
 
 def test_paired_tables_read_the_per_run_files(tmp_path):
     from duetwm.core import write_json
-    from duetwm.eval.runner import run_path
+    from duetwm.eval.tables import run_path
 
     def put(entry, run, ok, fpe):
         write_json(

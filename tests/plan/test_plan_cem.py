@@ -4,10 +4,11 @@ import pytest
 import torch
 
 from duetwm import geometry
+from duetwm.config import plan_preset
 from duetwm.errors import ConfigError
 from duetwm.plan.analytic import AnalyticWorldModel
 from duetwm.plan.cem import CEMPlanner, shift_plan, topk_weights
-from duetwm.plan.config import PlanConfig, plan_preset
+from duetwm.plan.config import PlanConfig
 from duetwm.plan.costs import PlanningCost
 
 

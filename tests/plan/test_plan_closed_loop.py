@@ -9,8 +9,8 @@ import json
 import numpy as np
 import pytest
 
+from duetwm.config import plan_preset
 from duetwm.plan.analytic import AnalyticWorldModel
-from duetwm.plan.config import plan_preset
 from duetwm.plan.mpc import PlannerPolicy, ZeroPolicy, run_episode
 
 pytestmark = pytest.mark.slow

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
+from duetwm.config import add_command
 from duetwm.errors import DataError
 
 EPISODE_HELP = (
@@ -53,14 +54,16 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser(
-        "analyze", help="embedding analyses: latent-change curves, patch-wise L1 maps", description=__doc__
+    p = add_command(
+        subparsers, "analyze", help="embedding analyses: latent-change curves, patch-wise L1 maps", description=__doc__
     )
     sub = p.add_subparsers(dest="analysis", metavar="ANALYSIS")
     sub.required = True
 
-    lat = sub.add_parser(
+    lat = add_command(
+        sub,
         "latents",
+        run_latents_cmd,
         help="mean L1 latent change per action step: encoders vs. predictors",
         description="Per view: L1 between consecutive encoded feature maps (frozen encoders) and "
         "between encoded inputs and predicted next features (world models); "
@@ -75,10 +78,11 @@ def add_parser(subparsers) -> None:
         help=EPISODE_HELP + " (repeatable: curves are aggregated)",
     )
     _common(lat)
-    lat.set_defaults(func=run_latents_cmd)
 
-    pat = sub.add_parser(
+    pat = add_command(
+        sub,
         "patches",
+        run_patches_cmd,
         help="patch-wise L1 distance maps from a reference patch",
         description="L1 distance of a reference patch at t to every patch at t, t+1 and the "
         "predicted t+1. Writes patches.{png,pdf,npz,json}.",
@@ -90,7 +94,6 @@ def add_parser(subparsers) -> None:
     where.add_argument("--patch", metavar="ROW,COL", help="reference patch in each encoder's grid")
     where.add_argument("--pixel", metavar="X,Y", help="reference pixel of the original frame (mapped to each grid)")
     _common(pat)
-    pat.set_defaults(func=run_patches_cmd)
 
 
 def _pair(text: str, flag: str, cast) -> tuple:

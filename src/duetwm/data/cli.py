@@ -6,6 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
+from duetwm.config import add_command
 from duetwm.core import atomic_path, write_json
 from duetwm.data.config import FORMATS
 from duetwm.data.sources import parse_source
@@ -45,11 +46,11 @@ def _reader_options(args, format: str) -> dict:
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser("data", help="index, inspect and cut clips from datasets (DROID, RoboArena, LeRobot)")
+    p = add_command(subparsers, "data", help="index, inspect and cut clips from datasets (DROID, RoboArena, LeRobot)")
     sub = p.add_subparsers(dest="data_command", metavar="ACTION")
     sub.required = True
 
-    q = sub.add_parser("index", help="scan a dataset once and write a parquet index of usable episodes")
+    q = add_command(sub, "index", _index, help="scan a dataset once and write a parquet index of usable episodes")
     q.add_argument("root", metavar="SOURCE", help=SOURCE_HELP)
     q.add_argument("--format", choices=FORMATS, default=None, help="the format, if SOURCE has no FORMAT: prefix")
     q.add_argument("--out", required=True, help="index file (.parquet); a summary .json is written next to it")
@@ -63,17 +64,15 @@ def add_parser(subparsers) -> None:
     q.add_argument("--filters", default="length,motion,success", help="comma-separated filters to run")
     q.add_argument("--quiet", action="store_true", help="no progress bar")
     _reader_args(q)
-    q.set_defaults(func=_index)
 
-    q = sub.add_parser("inspect", help="episodes, cameras, lengths and rates of a dataset or one episode")
+    q = add_command(sub, "inspect", _inspect, help="episodes, cameras, lengths and rates of a dataset or one episode")
     q.add_argument("path", metavar="SOURCE", help=SOURCE_HELP)
     q.add_argument("--format", choices=FORMATS, default=None, help="the format, if SOURCE has no FORMAT: prefix")
     q.add_argument("--json", action="store_true", help="print JSON instead of a table")
     q.add_argument("--limit", type=int, default=20, help="read at most this many episodes (default 20)")
     _reader_args(q)
-    q.set_defaults(func=_inspect)
 
-    q = sub.add_parser("clip", help="write one clip (side, wrist, states, actions) to an npz")
+    q = add_command(sub, "clip", _clip, help="write one clip (side, wrist, states, actions) to an npz")
     q.add_argument("path", metavar="SOURCE", help=SOURCE_HELP)
     q.add_argument("--format", choices=FORMATS, default=None, help="the format, if SOURCE has no FORMAT: prefix")
     q.add_argument("--episode", type=int, default=0, help="episode number under PATH (order of `inspect`)")
@@ -82,7 +81,6 @@ def add_parser(subparsers) -> None:
     q.add_argument("--fps", type=float, default=4.0)
     q.add_argument("--out", required=True)
     _reader_args(q)
-    q.set_defaults(func=_clip)
 
 
 def _index(args) -> int:

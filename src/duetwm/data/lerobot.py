@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from duetwm import geometry
-from duetwm.core import atomic_path, write_json
+from duetwm.core import HUB_ID, atomic_path, write_json
 from duetwm.data.episode import Episode, JpegFrames, MissingCameraError, VideoFrames, check_frame_count
 from duetwm.data.video import encode_video
 from duetwm.errors import DataError
@@ -413,8 +413,6 @@ def resolve_dataset_root(root: str, revision: str | None = None) -> str:
     LeRobot's local copy ``lerobot_home()/user/name``, downloaded there first (as LeRobot does, at the
     codebase-version tag ``v3.0`` unless ``revision`` is given) when it is missing. Offline
     (``HF_HUB_OFFLINE=1``) a missing copy is a :class:`DataError`."""
-    from duetwm.hub import HUB_ID
-
     if Path(root).exists() or not HUB_ID.match(root):
         return root
     local = lerobot_home() / root

@@ -36,9 +36,8 @@ _weights_sha256 = functools.lru_cache(maxsize=None)(file_sha256)  # the wheel's 
 def _truncate(net: nn.Module, block: int) -> nn.Module:
     """Keep the stem and blocks 0..block; drop the rest (head, pooling, classifier)."""
     net._blocks = net._blocks[: block + 1]
-    for name in ("_conv_head", "_bn1", "_avg_pooling", "_dropout", "_fc"):
-        if hasattr(net, name):
-            delattr(net, name)
+    for name in ("_conv_head", "_bn1", "_avg_pooling", "_dropout", "_fc"):  # the package's EfficientNet has each
+        delattr(net, name)
     return net
 
 

@@ -17,11 +17,11 @@ import hashlib
 import json
 import logging
 import os
-import re
 from pathlib import Path
 
 import torch
 
+from duetwm.core import HUB_ID
 from duetwm.encoders.base import FrozenEncoder
 from duetwm.encoders.config import EncoderConfig
 from duetwm.errors import CheckpointError
@@ -58,7 +58,6 @@ KNOWN_CONFIGS = {
 }
 
 log = logging.getLogger(__name__)
-_HUB_ID = re.compile(r"^[A-Za-z0-9][\w.\-]*/[\w.\-]+$")
 
 
 def _classes(kind: str):
@@ -89,7 +88,7 @@ def resolve_path(cfg: EncoderConfig) -> tuple[str, bool]:
         raise CheckpointError(
             f"encoder.path {path!r} is a file; expected a hub id or a directory " "written by save_pretrained"
         )
-    looks_local = path.startswith((".", "/", "~")) or os.sep in path.replace("/", "", 1) or not _HUB_ID.match(path)
+    looks_local = path.startswith((".", "/", "~")) or os.sep in path.replace("/", "", 1) or not HUB_ID.match(path)
     if looks_local:
         raise CheckpointError(
             f"encoder checkpoint directory {path!r} does not exist "
@@ -229,6 +228,7 @@ class _HFEncoder(FrozenEncoder):
         config = load_config(cfg)
         _, model_cls = _classes(cfg.name)
         self.source, self.local = resolve_path(cfg)
+        self._hash: str | None = None  # of a local checkpoint's files, computed on first use
         from safetensors import SafetensorError
 
         try:
@@ -251,7 +251,7 @@ class _HFEncoder(FrozenEncoder):
 
     def _weights_identity(self) -> str:
         if self.local:
-            if not hasattr(self, "_hash"):
+            if self._hash is None:
                 self._hash = _weights_hash(self.source)
             return self._hash
         return f"{self.source}@{self._revision}"

@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from duetwm.config import add_set_argument
+from duetwm.config import add_command, add_set_argument
 
 SUITES = ("reach", "angled_reach", "lift", "shifts", "camera")
 # The paper's runs per case: reach 10 tasks x 10, angled reach 4 x 10, lift 4 x 10, shifts 100 cases x 1,
@@ -15,8 +15,10 @@ PAPER_RUNS = {"reach": 10, "angled_reach": 10, "lift": 10, "shifts": 1, "camera"
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser(
+    p = add_command(
+        subparsers,
         "eval",
+        _eval_main,
         help="evaluate world models / baselines on a simulated task suite",
         description="Run every entry (model or baseline) on every task of a suite with shared per-run seeds; "
         "writes per-run JSON, results.json, results.md (paper-style tables) and results.png. "
@@ -95,10 +97,11 @@ def add_parser(subparsers) -> None:
         "--video) or of none (default)",
     )
     p.add_argument("--json", action="store_true", help="print results.json's entries to stdout")
-    p.set_defaults(func=_eval_main)
 
-    st = subparsers.add_parser(
+    st = add_command(
+        subparsers,
         "study",
+        _study_main,
         help="the paper's comparison as one resumable job: collect, encode, train, evaluate, tables",
         description="Collect goal-free data, cache features, train every entry of the preset (DUET, no "
         "cross-attention, single side, single wrist; the independent dual-view baseline joins the "
@@ -109,10 +112,11 @@ def add_parser(subparsers) -> None:
     st.add_argument("--preset", required=True, help="demo, cpu or paper (duetwm.eval.study.PRESETS)")
     _study_args(st, default_out=None)
     st.add_argument("--shard", default=None, help="i/n: evaluate only every n-th job starting at i (job arrays)")
-    st.set_defaults(func=_study_main)
 
-    d = subparsers.add_parser(
+    d = add_command(
+        subparsers,
         "demo",
+        _demo_main,
         help="end-to-end CPU demo: the `demo` study preset (collect, encode, train DUET + wrist, evaluate)",
         description="On a fresh machine without a GPU: `duet study --preset demo`. Collect goal-free simulated "
         "data, cache features, train a small DUET model and a single-view wrist baseline, evaluate "
@@ -120,7 +124,7 @@ def add_parser(subparsers) -> None:
         "Stages resume.",
     )
     _study_args(d, default_out="runs/demo")
-    d.set_defaults(func=_demo_main, preset="demo", shard=None)
+    d.set_defaults(preset="demo", shard=None)
 
 
 def _study_args(p, default_out: str | None) -> None:
@@ -148,8 +152,8 @@ def _plan_config(args, base):
     """The planner config: ``--plan`` preset/YAML (or ``base``), then the command-line overrides."""
     from dataclasses import replace
 
-    from duetwm.config import load_config
-    from duetwm.plan.config import PlanConfig, plan_preset, plan_presets
+    from duetwm.config import load_config, plan_preset, plan_presets
+    from duetwm.plan.config import PlanConfig
 
     if args.plan is None:
         cfg = base if base is not None else PlanConfig()
@@ -251,16 +255,16 @@ def build_entries(args) -> list:
 
 
 def _eval_main(args) -> int:
+    from duetwm.config import PLAN_PRESET_EPISODE_STEPS
     from duetwm.errors import ConfigError
     from duetwm.eval.runner import evaluate, parse_shard, suite_tasks
-    from duetwm.plan.config import PRESET_EPISODE_STEPS
 
     if args.runs is None:
         args.runs = PAPER_RUNS[args.suite]
     if args.runs < 1:
         raise ConfigError(f"--runs {args.runs}: must be >= 1")
-    if args.max_steps is None and args.plan in PRESET_EPISODE_STEPS:
-        args.max_steps = PRESET_EPISODE_STEPS[args.plan]
+    if args.max_steps is None and args.plan in PLAN_PRESET_EPISODE_STEPS:
+        args.max_steps = PLAN_PRESET_EPISODE_STEPS[args.plan]
     _check_device(args.device)
     if args.workers < 1:
         raise ConfigError(f"--workers {args.workers}: must be >= 1")

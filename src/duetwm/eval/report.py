@@ -11,7 +11,7 @@ import math
 from pathlib import Path
 
 from duetwm.core import write_text
-from duetwm.eval.tables import _pm, _sr_ci
+from duetwm.eval.tables import _pm, _sr_ci, run_path
 
 _STYLE = """
 body { font-family: system-ui, sans-serif; margin: 1.5em; color: #222; }
@@ -69,8 +69,6 @@ def _metric_cells(m: dict) -> str:
 
 def write_report(out: Path, results: dict, title: str = "") -> Path:
     """Write ``OUT/report.html`` from ``results`` (what ``results.json`` holds) and the per-run files."""
-    from duetwm.eval.runner import run_path
-
     out = Path(out)
     e = html.escape
     head = "<th>entry</th><th>runs</th><th>SR [95% CI]</th><th>FPE (cm)</th><th>FAE (deg)</th>"

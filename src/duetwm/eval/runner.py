@@ -25,6 +25,7 @@ from duetwm.encoders.config import EncoderConfig
 from duetwm.errors import ConfigError, DataError
 from duetwm.eval import tables
 from duetwm.eval.report import write_report
+from duetwm.eval.tables import run_path
 from duetwm.plan.config import PlanConfig
 
 BASELINES = ("oracle", "random", "zero")
@@ -84,15 +85,6 @@ def parse_shard(text: str | None) -> tuple[int, int]:
 def run_seed(seed: int, task_index: int, run: int) -> int:
     """The shared seed of run ``run`` of the ``task_index``-th task of a suite."""
     return int(seed) + SEED_STRIDE * int(task_index) + int(run)
-
-
-def case_dir(task: str) -> str:
-    """File-system name of a suite case (``reach_milk/bg=wood/layout=L2`` -> ``reach_milk__bg=wood__layout=L2``)."""
-    return str(task).replace("/", "__")
-
-
-def run_path(out: Path, entry: str, task: str, run: int) -> Path:
-    return Path(out) / "runs" / entry / case_dir(task) / f"run{run:04d}.json"
 
 
 def suite_cases(suite: str) -> list:

@@ -8,7 +8,8 @@ Metrics per entry (a model or a baseline), over all its runs and per task:
 - stage-wise SR for multi-stage tasks (lift: reach, grasp, lift), from each run's ``stages`` record.
 
 The aggregate table is laid out like the paper's: ``| Side | Wrist | Predictor | SR | FPE | FAE |``
-with check marks for the views the entry uses (baselines use none).
+with check marks for the views the entry uses (baselines use none). The per-run records lie at
+:func:`run_path` (``OUT/runs/<entry>/<case>/runNNNN.json``, videos beside them).
 """
 
 from __future__ import annotations
@@ -21,6 +22,16 @@ import numpy as np
 from duetwm.core import atomic_path
 
 CHECK, DASH = "✓", "--"
+
+
+def case_dir(task: str) -> str:
+    """File-system name of a suite case (``reach_milk/bg=wood/layout=L2`` -> ``reach_milk__bg=wood__layout=L2``)."""
+    return str(task).replace("/", "__")
+
+
+def run_path(out: Path, entry: str, task: str, run: int) -> Path:
+    """The record of run ``run`` of ``entry`` on ``task`` under the results folder ``out``."""
+    return Path(out) / "runs" / entry / case_dir(task) / f"run{run:04d}.json"
 
 
 def summarize(records: list[dict]) -> dict:

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import json
 
+from duetwm.config import add_command
+
 
 def model_info(cfg) -> dict:
     """The numbers ``duet info`` prints, for a loaded :class:`duetwm.config.Config`."""
@@ -93,11 +95,7 @@ def run(args) -> int:
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser(
-        "info",
-        help="parameters, tokens and FLOPs of a configuration (no weights)",
-        description=__doc__.split("\n\n")[0],
-    )
+    summary = "parameters, tokens and FLOPs of a configuration (no weights)"
+    p = add_command(subparsers, "info", run, help=summary, description=__doc__.split("\n\n")[0])
     p.add_argument("--config", required=True, help="YAML file or preset name (e.g. paper-duet-dino, cpu-duet)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
-    p.set_defaults(func=run)

@@ -255,6 +255,13 @@ class WorldModel(nn.Module):
             extra["fused"] = True
         return torch.optim.AdamW(groups, lr=lr, betas=tuple(betas), **extra)
 
+    def clip_groups(self) -> list[list[nn.Parameter]]:
+        """The parameter groups whose gradient norm is clipped together: all trainable parameters (the
+        global norm), or each head on its own for the ``independent`` variant, so that it trains exactly
+        like two separate single-view runs."""
+        heads = [self.predictors[v] for v in self.views] if self.cfg.variant == "independent" else [self]
+        return [[p for p in m.parameters() if p.requires_grad] for m in heads]
+
     def param_counts(self) -> dict[str, int]:
         """Parameters per component: ``xattn/<view>`` stacks and ``predictor/<view>`` heads."""
         counts = {}

@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
-from pathlib import Path
+from dataclasses import dataclass
 from typing import Literal
 
-from duetwm.errors import ConfigError, check, check_at_least, check_positive
+from duetwm.errors import check, check_at_least, check_positive
 
 
 @dataclass
@@ -76,30 +75,3 @@ class PlanConfig:
             f"must be in [1, plan.horizon={self.horizon}]",
         )
         check(self.dtype in ("float32", "bfloat16"), "plan.dtype", self.dtype, "must be 'float32' or 'bfloat16'")
-
-
-# Named planner settings, one YAML file each (``configs/plan/NAME.yaml``, PlanConfig fields): ``paper-sim``
-# (the defaults above), ``paper-hardware`` (the paper's real-robot budget) and ``cpu`` (the CPU demo).
-PLAN_PRESET_DIR = Path(__file__).resolve().parent.parent / "configs" / "plan"
-
-
-def plan_presets() -> list[str]:
-    """Names of the planner presets."""
-    return sorted(p.stem for p in PLAN_PRESET_DIR.glob("*.yaml"))
-
-
-# Planning steps per episode that go with a preset (``duet eval --plan NAME`` uses it unless --max-steps
-# is given): the paper's hardware runs had a budget of 15 planning steps.
-PRESET_EPISODE_STEPS: dict[str, int] = {"paper-hardware": 15}
-
-
-def plan_preset(name: str, **overrides) -> PlanConfig:
-    """A :class:`PlanConfig` from the preset ``configs/plan/NAME.yaml``, with field overrides."""
-    import yaml
-
-    from duetwm.config import from_dict  # the loader composes this module's PlanConfig
-
-    path = PLAN_PRESET_DIR / f"{name}.yaml"
-    if name not in plan_presets():
-        raise ConfigError(f"config field 'plan' = {name!r}: unknown planner preset (known: {plan_presets()})")
-    return replace(from_dict(PlanConfig, yaml.safe_load(path.read_text()) or {}, "plan"), **overrides)

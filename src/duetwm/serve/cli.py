@@ -20,7 +20,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from duetwm.config import add_set_argument
+from duetwm.config import add_command, add_set_argument
 
 
 def _serve_config(
@@ -132,12 +132,8 @@ def _fit_topk(overrides: dict) -> dict:
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser(
-        "serve",
-        help="serve the planner to a robot (openpi websocket protocol or VLAgents)",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    summary = "serve the planner to a robot (openpi websocket protocol or VLAgents)"
+    p = add_command(subparsers, "serve", run, help=summary, description=__doc__, raw=True)
     p.add_argument("--checkpoint", metavar="RUN", help="training run directory or checkpoint directory")
     p.add_argument(
         "--goal", nargs="+", metavar="GOAL", help="goal folder (side.png + wrist.png) or two image files SIDE WRIST"
@@ -188,4 +184,3 @@ def add_parser(subparsers) -> None:
         action="store_true",
         help="DEMO ONLY: analytic world model from the robot state, no checkpoint; for testing clients",
     )
-    p.set_defaults(func=run)

@@ -56,6 +56,7 @@ class Kinematics(Protocol):
     """What the filter needs from a robot model (``duetwm.sim.kinematics.PandaKinematics`` provides it)."""
 
     joint_limits: np.ndarray  # [7, 2] (lower, upper)
+    model: Any  # its ``mujoco.MjModel``: the self-collision check poses the arm in it
 
     def fk(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
 
@@ -136,7 +137,7 @@ class SafetyFilter:
         self.consecutive_unsafe = 0
         self._ik_seconds = 0.0
         self.collision = None
-        if cfg.check_self_collision and kinematics is not None and hasattr(kinematics, "model"):
+        if cfg.check_self_collision and kinematics is not None:
             from duetwm.sim.kinematics import ARM_JOINTS
 
             self.collision = SelfCollision(kinematics.model, ARM_JOINTS)

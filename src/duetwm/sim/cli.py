@@ -5,10 +5,14 @@ from __future__ import annotations
 import argparse
 import json
 
+from duetwm.config import add_command
+
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser(
+    p = add_command(
+        subparsers,
         "collect",
+        _run,
         help="collect scripted simulator episodes (15 Hz) into a LeRobot v3 dataset",
         description="Run scripted motions (random poses, yaw/pitch/roll changes, gripper open/close, "
         "approaches, grasps and lifts) in randomised simulator scenes and write a LeRobot v3 dataset. "
@@ -34,13 +38,12 @@ def add_parser(subparsers) -> None:
         help="then upload the dataset to this Hugging Face Hub dataset repo, tagged v3.0 (log in first)",
     )
     p.add_argument("--private", action="store_true", help="with --push: create the repo private")
-    p.set_defaults(func=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
     from duetwm.config import from_args
+    from duetwm.core import HUB_ID
     from duetwm.errors import ConfigError
-    from duetwm.hub import HUB_ID
     from duetwm.sim.collect import CollectConfig, collect
 
     cfg = from_args(CollectConfig, args)

@@ -134,6 +134,7 @@ class DuetEnv:
         self.background_name = background
         self.layout = layout
         self.camera_seed = camera_seed
+        self._seed: int | None = None  # of the episode, set by reset
         self.render_enabled = render
         self.record = record
         self.objects = T.with_layout(task, layout)
@@ -495,7 +496,7 @@ class DuetEnv:
         """
         if self._bad_state_count() > bad_before:
             self._started = False
-            raise SimulationUnstable(step, self.task.name, getattr(self, "_seed", None), _LAST_MUJOCO_WARNING[0])
+            raise SimulationUnstable(step, self.task.name, self._seed, _LAST_MUJOCO_WARNING[0])
 
     def _evaluate(self, tgt: np.ndarray) -> dict:
         s = self.state()

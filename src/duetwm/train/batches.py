@@ -9,11 +9,13 @@ raw features either way and ``model.latents`` maps both into model space.
 from __future__ import annotations
 
 import dataclasses
+from typing import Protocol
 
 import numpy as np
 import torch
 from torch.utils.data import Dataset, default_collate
 
+from duetwm.core import VIEWS
 from duetwm.errors import ConfigError
 
 
@@ -27,18 +29,28 @@ def apply_sources(cfg, sources):
     return dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, sources=parsed))
 
 
+class EpochDataset(Protocol):
+    """A map-style dataset whose items depend on the epoch (``duetwm.data.clips.ClipDataset``: a mixture draws
+    each item from ``(seed, epoch, i)``)."""
+
+    def __len__(self) -> int: ...
+
+    def __getitem__(self, i: int) -> dict: ...
+
+    def set_epoch(self, epoch: int) -> None: ...
+
+
 class CachedClips(Dataset):
     """A ``load_images=False`` clip dataset whose items get ``"feats": {view: [T, P, D]}`` from a cache."""
 
-    def __init__(self, clips: Dataset, cache, views=("side", "wrist")):
+    def __init__(self, clips: EpochDataset, cache, views=VIEWS):
         self.clips, self.cache, self.views = clips, cache, tuple(views)
 
     def __len__(self) -> int:
         return len(self.clips)
 
     def set_epoch(self, epoch: int) -> None:
-        if hasattr(self.clips, "set_epoch"):
-            self.clips.set_epoch(epoch)
+        self.clips.set_epoch(epoch)
 
     def __getitem__(self, i: int) -> dict:
         item = dict(self.clips[i])
@@ -123,7 +135,7 @@ class EpochItems(Dataset):
     per item (instead of per epoch in the main process) keeps DataLoader workers in step.
     """
 
-    def __init__(self, ds: Dataset):
+    def __init__(self, ds: EpochDataset):
         self.ds = ds
 
     def __len__(self) -> int:
@@ -131,6 +143,5 @@ class EpochItems(Dataset):
 
     def __getitem__(self, j: int) -> dict:
         epoch, i = divmod(int(j), len(self.ds))
-        if hasattr(self.ds, "set_epoch"):
-            self.ds.set_epoch(epoch)
+        self.ds.set_epoch(epoch)
         return self.ds[i]

@@ -25,10 +25,11 @@ from typing import Any
 import torch
 import yaml
 
-from duetwm.core import atomic_path
-from duetwm.errors import CheckpointError, DuetError
+from duetwm.core import HUB_ID, atomic_path
+from duetwm.errors import CheckpointError, ConfigError, DuetError
 
 CKPT_SUBDIR = "checkpoints"
+PORTABLE_FILES = ("model.safetensors", "config.yaml", "meta.json")  # what planning needs (state.pt resumes)
 _STEP_RE = re.compile(r"^step_(\d{8})$")
 
 
@@ -88,11 +89,44 @@ def latest_checkpoint(run_dir: str | Path) -> Path | None:
     return ckpts[-1] if ckpts else None
 
 
+def split_revision(source: str, revision: str | None = None) -> tuple[str, str | None]:
+    """``"user/repo@v1"`` -> ``("user/repo", "v1")``; an explicit ``revision`` wins."""
+    if revision is None and "@" in source and not Path(source).exists():
+        source, _, revision = source.rpartition("@")
+    return source, revision
+
+
+def resolve_run(source: str | Path, revision: str | None = None, cache_dir: str | Path | None = None) -> Path:
+    """A local run / checkpoint directory, or the cached snapshot of hub model repo ``source`` (``duet push``
+    uploads one; downloaded through the Hugging Face cache unless ``HF_HUB_OFFLINE=1``)."""
+    source, revision = split_revision(str(source), revision)
+    if Path(source).exists():
+        if revision is not None:
+            raise ConfigError(f"{source}: a local run has no revisions (revision {revision!r})")
+        return Path(source)
+    if not HUB_ID.match(source):
+        raise CheckpointError(f"{source}: no such run directory or checkpoint (nor a hub id user/repo)")
+    from huggingface_hub import snapshot_download
+    from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError, RepositoryNotFoundError
+
+    try:
+        path = snapshot_download(
+            source, revision=revision, cache_dir=cache_dir, allow_patterns=[*PORTABLE_FILES, "*.json"]
+        )
+    except LocalEntryNotFoundError as e:
+        raise CheckpointError(
+            f"{source}: not a local run, and hub repo {source!r}"
+            f"{'@' + revision if revision else ''} is not in the Hugging Face cache "
+            f"(offline: HF_HUB_OFFLINE=1, or no network): {e}"
+        ) from None
+    except (RepositoryNotFoundError, HfHubHTTPError) as e:
+        raise CheckpointError(f"{source}: cannot download hub repo {source!r} ({e})") from None
+    return Path(path)
+
+
 def resolve_checkpoint(path: str | Path) -> Path:
     """A checkpoint directory, given itself or a run directory (its newest checkpoint), or a hub model repo
-    id ``user/repo[@revision]`` that is not a local path (its cached snapshot, see ``duetwm.hub``)."""
-    from duetwm.hub import HUB_ID, resolve_run, split_revision
-
+    id ``user/repo[@revision]`` that is not a local path (its cached snapshot, :func:`resolve_run`)."""
     p = Path(path)
     if not p.exists() and HUB_ID.match(split_revision(str(path))[0]):
         p = resolve_run(str(path))
@@ -191,8 +225,16 @@ def resume(
 
 
 # --------------------------------------------------------------------------------------- planning
-def load_world_model(run_dir_or_checkpoint: str | Path, device: str | torch.device = "cpu", with_encoder: bool = True):
-    """Rebuild a trained world model from its run directory (newest checkpoint) or a checkpoint directory.
+def load_world_model(
+    run_dir_or_checkpoint: str | Path,
+    device: str | torch.device = "cpu",
+    with_encoder: bool = True,
+    *,
+    revision: str | None = None,
+    cache_dir: str | Path | None = None,
+):
+    """Rebuild a trained world model from its run directory (newest checkpoint), a checkpoint directory or
+    a hub model repo id ``user/repo`` (at ``revision``, through the Hugging Face cache ``cache_dir``).
 
     Returns ``(model, cfg)``: the model in ``eval()`` mode on ``device`` and the experiment config that
     travelled inside the checkpoint. With ``with_encoder`` the frozen encoder named by the config is
@@ -202,7 +244,7 @@ def load_world_model(run_dir_or_checkpoint: str | Path, device: str | torch.devi
     from duetwm.encoders.build import build_encoder
     from duetwm.models.world_model import build_world_model
 
-    ck = read_checkpoint(run_dir_or_checkpoint, with_state=False, device="cpu")
+    ck = read_checkpoint(resolve_run(run_dir_or_checkpoint, revision, cache_dir), with_state=False, device="cpu")
     cfg, meta = ck["config"], ck["meta"]
     encoder = None
     if with_encoder:

@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 
-from duetwm.config import add_set_argument
+from duetwm.config import add_command, add_set_argument
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -50,14 +50,16 @@ def add_encode_arguments(p: argparse.ArgumentParser) -> None:
 def add_parser(subparsers) -> None:
     """Add ``duet encode`` and ``duet train`` to the ``duet`` command."""
     add_encode_arguments(
-        subparsers.add_parser(
+        add_command(
+            subparsers,
             "encode",
             help="encode every usable frame with the frozen encoder into a feature cache",
             description="Write the frozen-feature cache of a config's data (resumable, shards over torchrun ranks).",
         )
     )
     add_train_arguments(
-        subparsers.add_parser(
+        add_command(
+            subparsers,
             "train",
             help="train a world model (single process or torchrun / DDP)",
             description="Train a world model; checkpoints, metrics.jsonl, TensorBoard and summary.json go to --out.",

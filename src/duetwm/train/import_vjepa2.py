@@ -24,6 +24,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from duetwm.config import add_command
 from duetwm.core import file_sha256
 from duetwm.errors import CheckpointError
 
@@ -85,6 +86,8 @@ def import_vjepa2_ac(
     force: bool = False,
 ) -> Path:
     """Write the run directory ``out`` for the official checkpoint file; returns its checkpoint directory."""
+    import torch
+
     from duetwm.config import Config
     from duetwm.data.config import DataConfig, SourceConfig
     from duetwm.encoders.build import build_encoder
@@ -121,7 +124,7 @@ def import_vjepa2_ac(
         "file": checkpoint.name,
         "sha256": file_sha256(checkpoint),
         "encoder_tensors": len(enc_sd),
-        "encoder_params": int(sum(t.numel() for t in enc_sd.values() if hasattr(t, "numel"))),
+        "encoder_params": int(sum(t.numel() for t in enc_sd.values() if isinstance(t, torch.Tensor))),
     }
     meta = {
         "encoder_fingerprint": encoder.fingerprint(),
@@ -151,11 +154,8 @@ def run(args) -> int:
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser(
-        "import",
-        help="turn an external checkpoint into a run directory (vjepa2-ac)",
-        description=__doc__.split("\n\n")[0],
-    )
+    summary = "turn an external checkpoint into a run directory (vjepa2-ac)"
+    p = add_command(subparsers, "import", run, help=summary, description=__doc__.split("\n\n")[0])
     p.add_argument("format", choices=("vjepa2-ac",), help="the checkpoint's format: Meta's V-JEPA 2-AC file")
     p.add_argument("checkpoint", help="the official file ({'encoder': ..., 'predictor': ...})")
     p.add_argument("--out", required=True, help="run directory to write")
@@ -167,4 +167,3 @@ def add_parser(subparsers) -> None:
     p.add_argument("--name", default="vjepa2-ac", help="run name (the row name in duet eval tables)")
     p.add_argument("--heads", type=int, default=None, help="attention heads (default width / 64, V-JEPA 2's)")
     p.add_argument("--force", action="store_true", help="overwrite a run already in --out")
-    p.set_defaults(func=run)

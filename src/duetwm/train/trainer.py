@@ -382,7 +382,7 @@ def _encoder_and_data(cfg, env: dist.DistEnv, cache_dir):
     train_ds, val_ds, weights = build_clip_datasets(cfg, image_size=enc_info["image_size"], load_images=cache is None)
     if cache is not None:
         for ds in (train_ds, val_ds):  # fail now, not at the first batch that needs a missing frame
-            if ds is not None and hasattr(ds, "usable_rows"):
+            if ds is not None:
                 cache.check_covers(sorted(ds.usable_rows().items()))
         train_ds = CachedClips(train_ds, cache, cfg.model.views)
         val_ds = CachedClips(val_ds, cache, cfg.model.views) if val_ds is not None else None
@@ -440,15 +440,8 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
     model.to(env.device).train()
     optimizer = model.configure_optimizer(weight_decay=tcfg.weight_decay, lr=tcfg.lr, betas=tuple(tcfg.betas))
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, Schedule.from_config(tcfg))
-    params = [p for p in model.parameters() if p.requires_grad]
-    n_params = sum(p.numel() for p in params)
-    # gradient clipping acts on the global norm; the independent dual-view baseline clips each view's head
-    # on its own, so that it trains exactly like two separate single-view runs
-    clip_groups = (
-        [[p for p in model.predictors[v].parameters() if p.requires_grad] for v in model.views]
-        if cfg.model.variant == "independent"
-        else [params]
-    )
+    n_params = sum(p.numel() for p in model.parameters() if p.requires_grad)
+    clip_groups = model.clip_groups()  # the global norm, or each head's (the independent baseline)
     # FLOPs: forward + backward of the world model ~ 3x its forward; the encoder runs forward only,
     # and only when features are not cached.
     model_flops_step = 3 * int(model.flops_per_clip(cfg.data.frames)) * tcfg.batch_size
@@ -524,6 +517,11 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
         dist.barrier(env)
         return path
 
+    def validate_now() -> dict[str, float]:
+        return validate(
+            model, val_ds, val_idx, encoder=encoder, env=env, micro_batch=micro_batch, rollout_steps=K_val, amp=tcfg.amp
+        )
+
     # --- the loop -----------------------------------------------------------------------------------
     last_train, last_val, t_start, data_iter = {}, {}, time.perf_counter(), iter(loader)
     bar = tqdm(
@@ -540,16 +538,13 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
             step_vals = _backward(
                 ddp_model, data_iter, encoder, model.views, term_keys, env, accum, tcfg.amp, clip_groups, tcfg.grad_clip
             )  # [terms..., total, grad_norm]
-            # every rank takes the same decision: skip the update if any rank saw a non-finite loss or gradient
-            bad = torch.tensor([0.0 if bool(torch.isfinite(step_vals).all()) else 1.0])
-            dist.all_reduce_sum(bad, env)
             lr = scheduler.get_last_lr()[0]
-            if bad.item() > 0:
-                stats.skip()
-                _report_nonfinite(stats, step + 1, step_vals, logger, env, tcfg.max_nonfinite, run_dir)
-            else:
+            if _all_finite(step_vals, env):
                 optimizer.step()
                 stats.add(step_vals)
+            else:
+                stats.skip()
+                _report_nonfinite(stats, step + 1, step_vals, logger, env, tcfg.max_nonfinite, run_dir)
             optimizer.zero_grad(set_to_none=True)
             scheduler.step()
             step += 1
@@ -567,16 +562,7 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
                 logger.log("train", step, last_train)
                 bar.set_postfix(loss=f"{last_train['loss/total']:.4f}", lr=f"{lr:.2e}")
             if val_idx and (step % tcfg.val_every == 0 or step == last_step):
-                last_val = validate(
-                    model,
-                    val_ds,
-                    val_idx,
-                    encoder=encoder,
-                    env=env,
-                    micro_batch=micro_batch,
-                    rollout_steps=K_val,
-                    amp=tcfg.amp,
-                )
+                last_val = validate_now()
                 logger.log("val", step, last_val)
             if step % tcfg.ckpt_every == 0 or step == last_step:
                 save(step)
@@ -623,6 +609,14 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
     if env.is_main:
         write_json(run_dir / "summary.json", summary)
     return summary
+
+
+def _all_finite(step_vals: torch.Tensor, env: dist.DistEnv) -> bool:
+    """Whether every rank's loss and gradient norm are finite: all ranks take the same decision (skip the
+    update if any rank saw a non-finite value)."""
+    bad = torch.tensor([0.0 if bool(torch.isfinite(step_vals).all()) else 1.0])
+    dist.all_reduce_sum(bad, env)
+    return bad.item() == 0
 
 
 def _report_nonfinite(
