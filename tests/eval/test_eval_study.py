@@ -106,7 +106,7 @@ def test_asking_for_a_gpu_that_is_not_there_fails_before_any_stage(tmp_path):
 
 def test_paired_tables_read_the_per_run_files(tmp_path):
     from duetwm.core import write_json
-    from duetwm.eval.runner import run_path
+    from duetwm.eval.tables import run_path
 
     def put(entry, run, ok, fpe):
         write_json(
