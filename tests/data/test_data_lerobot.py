@@ -175,3 +175,77 @@ def test_reads_episodes_packed_into_shared_files(tmp_path):
     assert [T.decode_row(f) for f in ep.wrist_frames([12])] == [(12, 3)]
     ep0 = read_episode(tmp_path, "lerobot", episode=0)
     assert ep0.length == 9 and [T.decode_row(f)[0] for f in ep0.side_frames(range(9))] == list(range(9))
+
+
+LEROBOT_STATS = {"min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99"}
+
+
+def test_stats_have_lerobot_quantiles_and_index_features(tmp_path):
+    """Every feature LeRobot computes stats for (index columns too) has LeRobot's statistics, quantiles
+    included (pi0.5-style quantile normalisation reads q01/q99): the first value whose cumulative count
+    reaches q * N, as LeRobot's histogram reads it; dataset quantiles are the count-weighted mean of the
+    episodes' (LeRobot's aggregate_stats)."""
+    lengths = (10, 12)
+    T.write_lerobot(tmp_path, lengths=lengths)
+    stats = json.loads((tmp_path / "meta/stats.json").read_text())
+    keys = ("observation.images.side", "observation.images.wrist", "observation.state", "action")
+    for key in (*keys, "timestamp", "frame_index", "episode_index", "index", "task_index"):
+        assert set(stats.get(key, {})) == LEROBOT_STATS, key
+    eps = pq.read_table(tmp_path / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
+    qs = (0.01, 0.10, 0.50, 0.90, 0.99)
+    states = [T.known_states(n, seed=e).astype(np.float32).astype(np.float64) for e, n in enumerate(lengths)]
+    for e, s in enumerate(states):
+        for q in qs:
+            name = f"q{round(q * 100):02d}"
+            np.testing.assert_allclose(
+                eps[e][f"stats/observation.state/{name}"], np.quantile(s, q, axis=0, method="inverted_cdf"), atol=1e-6
+            )
+    for q in qs:
+        name = f"q{round(q * 100):02d}"
+        want = sum(n * np.quantile(s, q, axis=0, method="inverted_cdf") for n, s in zip(lengths, states)) / sum(lengths)
+        np.testing.assert_allclose(stats["observation.state"][name], want, atol=1e-6)
+    ts = stats["timestamp"]
+    assert ts["min"] == [0.0] and ts["max"] == pytest.approx([11 / 15]) and ts["count"] == [22]
+    assert stats["index"]["max"] == [21] and stats["episode_index"]["mean"] == pytest.approx([12 / 22])
+    assert stats["frame_index"]["q50"] == pytest.approx([(10 * 4 + 12 * 5) / 22])  # 5th of 10, 6th of 12
+    # images: per channel in [0, 1], shaped [3, 1, 1]; exact over every pixel of the frames given
+    side = T.row_frames(lengths[0], 1, H, W).reshape(-1, 3).astype(np.float64) / 255
+    for name, want in (
+        ("mean", side.mean(0)),
+        ("std", side.std(0)),
+        ("q10", np.quantile(side, 0.1, axis=0, method="inverted_cdf")),
+    ):
+        got = np.asarray(eps[0][f"stats/observation.images.side/{name}"])
+        np.testing.assert_allclose(got, want, atol=1e-9)
+    assert np.asarray(stats["observation.images.side"]["q99"]).shape == (3, 1, 1)
+
+
+def test_frame_conversion_threads_argument_follows_pyav_version():
+    """PyAV < 17 (LeRobot 0.4 pins av < 16) has no ``threads`` argument on reformat / to_ndarray."""
+    import av
+
+    from duetwm.data.video import single_thread_conversion
+
+    assert single_thread_conversion("15.1.0") == {} and single_thread_conversion("16.1.0") == {}
+    assert single_thread_conversion("17.0.0") == {"threads": 1} == single_thread_conversion("18.1.1")
+    frame = av.VideoFrame.from_ndarray(np.zeros((4, 4, 3), np.uint8), format="rgb24")
+    assert frame.reformat(format="yuv420p", **single_thread_conversion(av.__version__)).format.name == "yuv420p"
+
+
+def test_resuming_a_dataset_written_without_quantiles(tmp_path):
+    """Appending to a dataset from before quantile / index stats: no partial stats, every row keeps its columns."""
+    T.write_lerobot(tmp_path, lengths=(6,))
+    ep_path = tmp_path / "meta/episodes/chunk-000/file-000.parquet"
+    old = pq.read_table(ep_path)
+    keep = [c for c in old.column_names if not (c.split("/")[-1].startswith("q") or "_index/" in c or "/index/" in c)]
+    keep = [c for c in keep if not c.startswith("stats/timestamp/")]
+    pq.write_table(old.select(keep), ep_path)
+    with LeRobotWriter(tmp_path, fps=15, image_size=(H, W)) as w:
+        w.add_episode(T.row_frames(5, 1, H, W), T.row_frames(5, 3, H, W), T.known_states(5, seed=2), task="t")
+    stats = json.loads((tmp_path / "meta/stats.json").read_text())
+    assert set(stats) == {"observation.images.side", "observation.images.wrist", "observation.state", "action"}
+    assert set(stats["observation.state"]) == {"min", "max", "mean", "std", "count"}
+    assert stats["observation.state"]["count"] == [11]
+    rows = pq.read_table(ep_path).to_pylist()
+    assert rows[0]["stats/observation.state/q50"] is None and len(rows[1]["stats/observation.state/q50"]) == 7
+    assert rows[1]["stats/index/min"] == [6]

@@ -58,21 +58,44 @@ def _write_parquet(path: Path, table) -> None:
         pq.write_table(table, tmp)
 
 
+QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)  # LeRobot's q01 q10 q50 q90 q99 (its quantile normalisation)
+QUANTILE_NAMES = tuple(f"q{round(q * 100):02d}" for q in QUANTILES)
+STAT_NAMES = ("min", "max", "mean", "std", "count", *QUANTILE_NAMES)
+INDEX_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_index")
+
+
 def _stats(x: np.ndarray) -> dict[str, np.ndarray]:
-    """Per-dimension stats of ``x [N, D]`` in the v3.0 style."""
+    """Per-dimension stats of ``x [N, D]`` (or ``[N]``, then shaped ``[1]``) as LeRobot computes them."""
     x = np.asarray(x, dtype=np.float64)
-    return {"min": x.min(0), "max": x.max(0), "mean": x.mean(0), "std": x.std(0), "count": np.array([len(x)])}
+    x = x.reshape(len(x), -1)
+    s = {"min": x.min(0), "max": x.max(0), "mean": x.mean(0), "std": x.std(0), "count": np.array([len(x)])}
+    # LeRobot's quantile is the smallest value whose cumulative count reaches q * N (read off a fine histogram)
+    return s | dict(zip(QUANTILE_NAMES, np.quantile(x, QUANTILES, axis=0, method="inverted_cdf")))
 
 
 def _image_stats(frames: np.ndarray) -> dict[str, np.ndarray]:
-    """Per-channel stats of ``uint8 [N, H, W, 3]`` in [0, 1], shaped ``[3, 1, 1]`` as LeRobot stores them."""
-    x = frames.reshape(-1, 3).astype(np.float64) / 255.0
-    s = _stats(x)
-    return {k: (v.reshape(3, 1, 1) if k != "count" else np.array([len(frames)])) for k, v in s.items()}
+    """Per-channel stats of ``uint8 [N, H, W, 3]`` over every pixel, in [0, 1], shaped ``[3, 1, 1]`` as LeRobot
+    stores them (``count``: frames). Exact, from each channel's histogram of the 256 values."""
+    values = np.arange(256, dtype=np.float64)
+    out: dict[str, list] = {name: [] for name in STAT_NAMES if name != "count"}
+    for c in range(3):
+        hist = np.bincount(frames[..., c].reshape(-1), minlength=256).astype(np.float64)
+        total = hist.sum()
+        mean = (hist * values).sum() / total
+        present = np.flatnonzero(hist)
+        out["min"].append(values[present[0]])
+        out["max"].append(values[present[-1]])
+        out["mean"].append(mean)
+        out["std"].append(np.sqrt((hist * (values - mean) ** 2).sum() / total))
+        cum = np.cumsum(hist)
+        for name, q in zip(QUANTILE_NAMES, QUANTILES):  # as _stats: the first value whose count reaches q * N
+            out[name].append(values[np.searchsorted(cum, q * total, side="left")])
+    return {k: (np.asarray(v) / 255.0).reshape(3, 1, 1) for k, v in out.items()} | {"count": np.array([len(frames)])}
 
 
 def _merge_stats(parts: list[dict[str, np.ndarray]]) -> dict[str, list]:
-    """Combine per-episode stats (parallel mean/variance) into dataset stats."""
+    """Combine per-episode stats into dataset stats as LeRobot's ``aggregate_stats`` does: parallel
+    mean/variance, and quantiles as the count-weighted mean of the episodes' (where every episode has them)."""
     counts = np.array([float(p["count"][0]) for p in parts])
     total = counts.sum()
     w = (counts / total).reshape(-1, *([1] * np.asarray(parts[0]["mean"]).ndim))
@@ -80,13 +103,17 @@ def _merge_stats(parts: list[dict[str, np.ndarray]]) -> dict[str, list]:
     stds = np.stack([np.asarray(p["std"], dtype=np.float64) for p in parts])
     mean = (w * means).sum(0)
     var = (w * (stds**2 + (means - mean) ** 2)).sum(0)
-    return {
+    out = {
         "min": np.min(np.stack([p["min"] for p in parts]), 0).tolist(),
         "max": np.max(np.stack([p["max"] for p in parts]), 0).tolist(),
         "mean": mean.tolist(),
         "std": np.sqrt(np.maximum(var, 0)).tolist(),
         "count": [int(total)],
     }
+    for name in QUANTILE_NAMES:
+        if all(name in p for p in parts):
+            out[name] = (w * np.stack([np.asarray(p[name], dtype=np.float64) for p in parts])).sum(0).tolist()
+    return out
 
 
 def _num(x: float) -> int | float:
@@ -274,6 +301,8 @@ class LeRobotWriter:
         _write_parquet(self.root / DATA_PATH.format(chunk_index=chunk, file_index=file), table)
         stats[self.state_key] = _stats(states.astype(npdt))
         stats[self.action_key] = _stats(actions.astype(npdt))
+        for key in INDEX_FEATURES:  # LeRobot keeps stats of these too
+            stats[key] = _stats(table.column(key).to_numpy())
         row.update({"data/chunk_index": chunk, "data/file_index": file})
         row.update({"dataset_from_index": start, "dataset_to_index": start + n})
         row.update({"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0})
@@ -333,7 +362,11 @@ class LeRobotWriter:
         pa, _ = _pa()
         meta = self.root / "meta"
         if self._episodes:
-            _write_parquet(self.root / EPISODES_PATH, pa.Table.from_pylist(self._episodes))
+            # every row's columns (from_pylist keeps only the first row's: an episode resumed from an older
+            # dataset may lack the stats columns later episodes have)
+            columns = list(dict.fromkeys(k for e in self._episodes for k in e))
+            rows = [{k: e.get(k) for k in columns} for e in self._episodes]
+            _write_parquet(self.root / EPISODES_PATH, pa.Table.from_pylist(rows))
         tasks = sorted(self._tasks.items(), key=lambda kv: kv[1])
         task_table = pa.table({"task_index": [i for _, i in tasks], "task": [t for t, _ in tasks]})
         pandas_meta = {  # so that pandas readers (lerobot) see "task" as the index, as lerobot writes it
@@ -360,22 +393,18 @@ class LeRobotWriter:
         task_table = task_table.replace_schema_metadata({b"pandas": json.dumps(pandas_meta).encode()})
         _write_parquet(meta / "tasks.parquet", task_table)
         stats = {}
-        feature_keys = (*self.camera_keys, self.state_key, self.action_key)
-        for key in feature_keys:
-            parts = []
-            for e in self._episodes:
-                if f"stats/{key}/mean" not in e:
-                    continue
-                shape = (3, 1, 1) if key in self.camera_keys else (-1,)
-                parts.append(
-                    {
-                        n: np.asarray(e[f"stats/{key}/{n}"]).reshape(shape)
-                        if n != "count"
-                        else np.asarray(e[f"stats/{key}/{n}"])
-                        for n in ("min", "max", "mean", "std", "count")
-                    }
-                )
-            if parts:
+        for key in (*self.camera_keys, self.state_key, self.action_key, *INDEX_FEATURES):
+            shape = (3, 1, 1) if key in self.camera_keys else (-1,)
+            parts = [
+                {
+                    n: np.asarray(e[f"stats/{key}/{n}"]).reshape(shape if n != "count" else (-1,))
+                    for n in STAT_NAMES
+                    if e.get(f"stats/{key}/{n}") is not None
+                }
+                for e in self._episodes
+                if e.get(f"stats/{key}/mean") is not None
+            ]
+            if parts and len(parts) == len(self._episodes):  # not for episodes written before a feature had stats
                 stats[key] = _merge_stats(parts)
         write_json(meta / "stats.json", stats)
         total_frames = self.num_frames

@@ -29,6 +29,21 @@ def _av():
     return av
 
 
+def single_thread_conversion(av_version: str) -> dict[str, int]:
+    """Keyword arguments that keep PyAV's frame conversion (``reformat`` / ``to_ndarray``) on one thread.
+
+    PyAV >= 17 converts through ``sws_scale_frame`` with an automatic thread pool, which deadlocks in
+    forked DataLoader workers, so it is asked for ``threads=1``. Older PyAV (LeRobot 0.4 pins ``av < 16``)
+    converts on the calling thread and has no ``threads`` argument (passing it is a ``TypeError``).
+    """
+    major = int(av_version.split(".")[0])
+    return {"threads": 1} if major >= 17 else {}
+
+
+def _one_thread() -> dict[str, int]:
+    return single_thread_conversion(_av().__version__)
+
+
 class VideoWriter:
     """An MP4 written frame by frame (``uint8 [H, W, 3]`` RGB); it appears at ``path`` whole on :meth:`close`.
 
@@ -71,7 +86,7 @@ class VideoWriter:
             self._stream.codec_context.time_base = 1 / self.rate
         vf = av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")
         if self.pix_fmt != "rgb24":  # convert here, single-threaded (swscale's thread pool is not fork-safe)
-            vf = vf.reformat(format=self.pix_fmt, threads=1)
+            vf = vf.reformat(format=self.pix_fmt, **_one_thread())
         vf.pts = self.frames
         for packet in self._stream.encode(vf):
             self._out.mux(packet)
@@ -247,12 +262,16 @@ class VideoReader:
                     pos = int(np.searchsorted(self._pts, frame.pts)) if frame.pts is not None else self._next
                     self._next = pos + 1
                     if pos == idx:
-                        # threads=1: swscale's automatic thread pool deadlocks in forked DataLoader workers
+                        # one thread: swscale's automatic thread pool deadlocks in forked DataLoader workers
                         if size is None:
-                            got[idx] = frame.to_ndarray(format="rgb24", threads=1)
+                            got[idx] = frame.to_ndarray(format="rgb24", **_one_thread())
                         else:
                             got[idx] = frame.to_ndarray(
-                                width=int(size[1]), height=int(size[0]), format="rgb24", interpolation="AREA", threads=1
+                                width=int(size[1]),
+                                height=int(size[0]),
+                                format="rgb24",
+                                interpolation="AREA",
+                                **_one_thread(),
                             )
                         break
                     if pos > idx:
