@@ -1,31 +1,61 @@
-"""Planning speed: one CEM planning step, optimised vs. a naive reference, measured in one run.
+"""Planning speed: one CEM planning step against this machine's matmul rate at the step's own shapes.
 
-Optimised: all samples and both views through one batched, KV-cached ``model.rollout`` per chunk.
-Naive reference: ``model.rollout_naive`` (recomputes every earlier frame at every rollout step, views
-one after the other), in chunks of ``--naive-chunk`` samples (default: the same chunks). Both plan from the
-same latents with the same seed, so they do the same search.
+For each horizon (default H=1 and H=2) the benchmark
 
-Prints the speed-up, seconds per planning step, the achieved FLOP rate next to this machine's fp32
-matrix-multiply rate measured in the same run, and the FLOPs of one paper-configuration planning
-step (DUET-DINO: two 24x1024 heads, 196 patches, N=800, 2 iterations). ``--json`` prints one JSON
-object instead (``speedup_vs_naive``, ``seconds_per_step``, ...).
+1. records every matrix product one planning step executes (``mm``/``addmm``/``bmm`` and the two
+   products inside each ``scaled_dot_product_attention``, with their shapes and dtypes) under a
+   ``TorchDispatchMode``: these are the FLOPs the step really runs (``executed_matmul_flops``);
+2. times the step and the **reference**, interleaved: reference, step, reference, step, ..., reference
+   (``--repeats`` steps, ``--repeats + 1`` references, each reference before and after a step). The
+   reference runs exactly the recorded products alone (same shapes, same dtype, same thread count,
+   each product timed as the best of ``--inner`` calls), so ``fraction_of_matmul_rate`` =
+   (best reference time) / (best step time) is the share of this machine's matmul rate, at these shapes,
+   that the whole step achieves; the spread of both over the repeats is reported;
+3. compares the plan with the naive rollout's (``rollout_naive``: every earlier frame recomputed, views
+   one after the other; same seed, so the same search): ``plans_match`` and ``speedup_vs_naive``;
+4. profiles one step with ``torch.profiler``: the top 5 ops by self time and a breakdown into attention,
+   MLP, layer norms, cross-view blocks, embeddings/output maps, other predictor ops (RoPE, token
+   concatenation, residuals), cost, sampling, CEM update, state propagation, and the rest (Python and
+   dispatch overhead: step time not spent inside any op).
 
-    python benchmarks/plan_speed.py                # cpu-duet preset, random weights, N=128, H=2
-    python benchmarks/plan_speed.py --json --samples 64
+It also prints the FLOPs of one paper-configuration planning step (DUET-DINO: two 24x1024 heads, 196
+patches, N=800, 2 iterations). ``--json`` prints one JSON object instead.
+
+    python benchmarks/plan_speed.py                          # cpu-duet, random weights, N=128, I=2, H=1 and 2
+    python benchmarks/plan_speed.py --json --horizons 2 --repeats 10
+    python benchmarks/plan_speed.py --dtype bfloat16 --no-naive
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
 import json
+import statistics
 import time
 
 import torch
+import torch.nn as nn
+from torch.utils._python_dispatch import TorchDispatchMode
 
 from duetwm.config import load_config
+from duetwm.models.crossview import CrossView
+from duetwm.models.predictor import MLP, ActionConditionedPredictor, Attention
 from duetwm.models.world_model import build_world_model
 from duetwm.plan.cem import CEMPlanner
 from duetwm.plan.config import PlanConfig
+
+aten = torch.ops.aten
+SDPA_OPS = tuple(
+    getattr(aten, name)
+    for name in (
+        "_scaled_dot_product_flash_attention_for_cpu",
+        "_scaled_dot_product_attention_math",
+        "_scaled_dot_product_flash_attention",
+        "_scaled_dot_product_efficient_attention",
+    )
+    if hasattr(aten, name)
+)
 
 
 class NaiveRollout:
@@ -33,14 +63,102 @@ class NaiveRollout:
 
     def __init__(self, model):
         self.model, self.views = model, model.views
-        self.cost_normalization = getattr(model, "cost_normalization", "joint")
+        self.cost_normalization = model.cost_normalization
 
     def rollout(self, z0, s0, actions):
         return self.model.rollout_naive(z0, s0, actions)
 
 
-def matmul_rate(n: int = 1024, repeats: int = 5) -> float:
-    """Achieved fp32 matmul FLOP/s on ``n x n`` matrices (best of ``repeats``)."""
+# ----------------------------------------------------------------------------- the matmul reference
+
+
+class MatmulRecorder(TorchDispatchMode):
+    """Counts the matrix products run inside it, by kind, shape and dtype.
+
+    Keys are ``("mm", M, K, N, dtype)`` (``mm`` and ``addmm``: ``[M, K] @ [K, N]``) and
+    ``("bmm", B, M, K, N, dtype)`` (``bmm``, and the score and value products of a fused attention:
+    ``[B*heads, L, E] @ [B*heads, E, S]`` and ``[B*heads, L, S] @ [B*heads, S, Ev]``).
+    """
+
+    def __init__(self):
+        super().__init__()
+        self.counts: collections.Counter = collections.Counter()
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        pkt = func.overloadpacket
+        if pkt is aten.addmm:
+            (M, K), N = args[1].shape, args[2].shape[1]
+            self.counts[("mm", M, K, N, args[1].dtype)] += 1
+        elif pkt is aten.mm:
+            (M, K), N = args[0].shape, args[1].shape[1]
+            self.counts[("mm", M, K, N, args[0].dtype)] += 1
+        elif pkt in (aten.bmm, aten.baddbmm):
+            a, b = (args[0], args[1]) if pkt is aten.bmm else (args[1], args[2])
+            (B, M, K), N = a.shape, b.shape[2]
+            self.counts[("bmm", B, M, K, N, a.dtype)] += 1
+        elif func.overloadpacket in SDPA_OPS:
+            q, k, v = args[:3]
+            BH = q.shape[:-2].numel()
+            L, E, S, Ev = q.shape[-2], q.shape[-1], k.shape[-2], v.shape[-1]
+            self.counts[("bmm", BH, L, E, S, q.dtype)] += 1
+            self.counts[("bmm", BH, L, S, Ev, q.dtype)] += 1
+        return func(*args, **kwargs)
+
+
+def product_flops(key) -> int:
+    """FLOPs of one recorded product (2 per multiply-add)."""
+    if key[0] == "mm":
+        _, M, K, N, _ = key
+        return 2 * M * K * N
+    _, B, M, K, N, _ = key
+    return 2 * B * M * K * N
+
+
+class MatmulReference:
+    """Times the recorded products alone: one :meth:`measure` runs each shape ``inner`` times (best kept)."""
+
+    def __init__(self, counts: collections.Counter, inner: int = 3):
+        g = torch.Generator().manual_seed(0)
+        self.inner = inner
+        self.items = []
+        for key, count in sorted(counts.items(), key=lambda kv: -product_flops(kv[0]) * kv[1]):
+            dtype = key[-1]
+            if key[0] == "mm":  # as F.linear calls it: x [M, K] @ weight.T, weight [N, K], plus a bias
+                _, M, K, N, _ = key
+                x, w, b = (torch.randn(s, generator=g).to(dtype) for s in ((M, K), (N, K), (N,)))
+                fn = lambda x=x, w=w, b=b: torch.addmm(b, x, w.t())  # noqa: E731
+            else:
+                _, B, M, K, N, _ = key
+                x, y = (torch.randn(s, generator=g).to(dtype) for s in ((B, M, K), (B, K, N)))
+                fn = lambda x=x, y=y: torch.bmm(x, y)  # noqa: E731
+            fn()  # warm-up (allocator, kernel selection)
+            self.items.append((key, count, fn))
+        self.flops = sum(product_flops(k) * c for k, c, _ in self.items)
+
+    def measure(self) -> float:
+        """Seconds for one pass over all recorded products at their counts (each the best of ``inner``)."""
+        total = 0.0
+        for _, count, fn in self.items:
+            best = float("inf")
+            for _ in range(self.inner):
+                t0 = time.perf_counter()
+                fn()
+                best = min(best, time.perf_counter() - t0)
+            total += count * best
+        return total
+
+    def shapes(self, top: int = 8) -> list[dict]:
+        """The products that carry the most FLOPs (kind, shape, count, share of the FLOPs)."""
+        return [
+            {"op": k[0], "shape": list(k[1:-1]), "dtype": str(k[-1]).removeprefix("torch."), "count": c,
+             "flop_share": product_flops(k) * c / self.flops}
+            for k, c, _ in self.items[:top]
+        ]  # fmt: skip
+
+
+def square_matmul_rate(n: int = 1024, repeats: int = 10) -> float:
+    """fp32 FLOP/s on ``n x n`` matrices (best of ``repeats``): the figure earlier versions used, for context."""
     a, b = torch.randn(n, n), torch.randn(n, n)
     a @ b
     best = float("inf")
@@ -51,14 +169,100 @@ def matmul_rate(n: int = 1024, repeats: int = 5) -> float:
     return 2 * n**3 / best
 
 
-def time_plan(planner, model, z, s, goal, seed, repeats):
-    """Best wall time of one planning step over ``repeats`` and the plan (same seed every time)."""
-    best, res = float("inf"), None
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        res = planner.plan(model, z, s, goal, torch.Generator().manual_seed(seed))
-        best = min(best, time.perf_counter() - t0)
-    return best, res
+def spread(xs: list[float]) -> dict:
+    return {"min": min(xs), "median": statistics.median(xs), "max": max(xs), "n": len(xs)}
+
+
+# ------------------------------------------------------------------------------------------ profile
+
+# Model parts labelled in the profile: the first class a module is an instance of; the predictor's own
+# linear maps (action/state/patch embeddings and the output map) are labelled ``embed_out``.
+MODULE_LABELS = (
+    (CrossView, "cross_view"),
+    (Attention, "attention"),
+    (MLP, "mlp"),
+    (nn.LayerNorm, "layer_norm"),
+    (ActionConditionedPredictor, "predictor_other"),
+)
+# Planner stages, labelled with torch.profiler.record_function in duetwm.plan and duetwm.models
+PLAN_LABELS = {
+    "plan/sample": "sampling",
+    "plan/update": "cem_update",
+    "plan/cost": "cost",
+    "rollout/states": "state_propagation",
+}
+
+
+def _label_modules(model) -> list:
+    """Forward hooks that wrap each labelled module's call in a ``record_function`` region."""
+    labelled = [(m, next((name for cls, name in MODULE_LABELS if isinstance(m, cls)), None)) for m in model.modules()]
+    for m in model.modules():
+        if isinstance(m, ActionConditionedPredictor):
+            labelled += [(lin, "embed_out") for lin in (m.action_embed, m.state_embed, m.patch_embed, m.out)]
+    handles = []
+    for m, label in labelled:
+        if label is None:
+            continue
+        regions = []
+
+        def pre(_m, _inp, label=label, regions=regions):
+            rf = torch.profiler.record_function(f"model/{label}")
+            rf.__enter__()
+            regions.append(rf)
+
+        def post(_m, _inp, _out, regions=regions):
+            regions.pop().__exit__(None, None, None)
+
+        handles += [m.register_forward_pre_hook(pre), m.register_forward_hook(post)]
+    return handles
+
+
+def profile_step(plan_fn, model, top: int = 5) -> dict:
+    """``torch.profiler`` over one planning step: the top ops by self time and the time per part."""
+    handles = _label_modules(model)
+    try:
+        with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
+            t0 = time.perf_counter()
+            plan_fn()
+            wall = time.perf_counter() - t0
+    finally:
+        for h in handles:
+            h.remove()
+    labels = {f"model/{name}" for _, name in MODULE_LABELS} | {"model/embed_out"} | set(PLAN_LABELS)
+    parts: collections.Counter = collections.Counter()
+    op_time = 0.0
+    for ev in prof.events():
+        if ev.name in labels:
+            continue
+        op_time += ev.self_cpu_time_total
+        chain, p = [], ev.cpu_parent
+        while p is not None:
+            if p.name in labels:
+                chain.append(p.name)
+            p = p.cpu_parent
+        if "model/cross_view" in chain:  # everything inside the cross-view blocks counts as cross-view
+            part = "cross_view"
+        elif chain:
+            part = PLAN_LABELS.get(chain[0]) or chain[0].removeprefix("model/")
+        else:
+            part = "other_ops"
+        parts[part] += ev.self_cpu_time_total
+    wall_us = wall * 1e6
+    parts["python_and_dispatch"] = max(0.0, wall_us - op_time)
+    ops = sorted(prof.key_averages(), key=lambda e: -e.self_cpu_time_total)
+    ops = [e for e in ops if e.key not in labels][:top]
+    return {
+        "profiled_seconds": wall,
+        "parts": {k: {"seconds": v / 1e6, "share": v / wall_us} for k, v in parts.most_common()},
+        "top_ops": [
+            {"op": e.key, "calls": e.count, "self_seconds": e.self_cpu_time_total / 1e6,
+             "share": e.self_cpu_time_total / wall_us}
+            for e in ops
+        ],  # fmt: skip
+    }
+
+
+# ---------------------------------------------------------------------------------------- the runs
 
 
 def paper_step_flops(horizon: int = 1, samples: int = 800, iterations: int = 2) -> int:
@@ -66,28 +270,92 @@ def paper_step_flops(horizon: int = 1, samples: int = 800, iterations: int = 2) 
     cfg = load_config("paper-duet-dino")
     with torch.device("meta"):
         m = build_world_model(cfg.model, enc_dim=1280, patch_grid=(14, 14))
-    return samples * iterations * m.flops_per_rollout(horizon)
+    return (samples * iterations + 2) * m.flops_per_rollout(horizon)
+
+
+def bench_horizon(model, z, s, goal, args, H: int) -> dict:
+    """Everything measured for one horizon (see the module docstring)."""
+    plan_cfg = PlanConfig(
+        samples=args.samples,
+        topk=min(16, args.samples),
+        iterations=args.iterations,
+        horizon=H,
+        chunk_size=args.chunk_size,
+        dtype=args.dtype,
+    )
+    planner = CEMPlanner(plan_cfg)
+
+    def plan(m=model):
+        return planner.plan(m, z, s, goal, torch.Generator().manual_seed(0))
+
+    t0 = time.perf_counter()
+    result = plan()  # warm-up (allocator; compilation with --compile)
+    first_call = time.perf_counter() - t0
+    with MatmulRecorder() as rec:
+        plan()
+    ref = MatmulReference(rec.counts, inner=args.inner)
+    ref_times, step_times = [ref.measure()], []
+    for _ in range(args.repeats):  # interleaved: every step has a reference run before and after it
+        t0 = time.perf_counter()
+        result = plan()
+        step_times.append(time.perf_counter() - t0)
+        ref_times.append(ref.measure())
+    t_step, t_ref = min(step_times), min(ref_times)
+    out = {
+        "horizon": H,
+        "seconds_per_step": t_step,
+        "seconds_per_step_spread": spread(step_times),
+        "first_call_seconds": first_call,
+        "rollouts": result.info["rollouts"],
+        "executed_matmul_flops": ref.flops,
+        "model_flops_per_step": result.info["rollouts"] * model.flops_per_rollout(H),
+        "achieved_matmul_flops_per_s": ref.flops / t_step,
+        "matmul_flops_per_s": ref.flops / t_ref,
+        "matmul_flops_per_s_spread": {k: (ref.flops / v if k != "n" else v) for k, v in spread(ref_times).items()},
+        "fraction_of_matmul_rate": t_ref / t_step,
+        "fraction_of_matmul_rate_median": statistics.median(ref_times) / statistics.median(step_times),
+        "matmul_shapes": ref.shapes(),
+    }
+    if not args.no_naive:
+        naive_planner = CEMPlanner(plan_cfg)
+        naive = NaiveRollout(model)
+        naive_times = []
+        for _ in range(args.naive_repeats):
+            t0 = time.perf_counter()
+            r_naive = naive_planner.plan(naive, z, s, goal, torch.Generator().manual_seed(0))
+            naive_times.append(time.perf_counter() - t0)
+        out["seconds_per_step_naive"] = min(naive_times)
+        out["speedup_vs_naive"] = min(naive_times) / t_step
+        out["plans_match"] = bool(torch.allclose(result.actions, r_naive.actions, atol=1e-4))
+    if not args.no_profile:
+        out["profile"] = profile_step(plan, model)
+    return out
 
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default="cpu-duet", help="model preset (random weights)")
     ap.add_argument("--samples", type=int, default=128)
-    ap.add_argument("--horizon", type=int, default=2)
+    ap.add_argument("--horizons", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--iterations", type=int, default=2)
-    ap.add_argument("--chunk-size", type=int, default=256)
-    ap.add_argument(
-        "--naive-chunk", type=int, default=None, help="samples per naive rollout call (default: --chunk-size)"
-    )
+    ap.add_argument("--chunk-size", type=int, default=None, help="samples per rollout call (default: the config's)")
     ap.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32")
-    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=10, help="timed planning steps (references: one more)")
+    ap.add_argument("--inner", type=int, default=3, help="calls per product in one reference pass (best kept)")
+    ap.add_argument("--naive-repeats", type=int, default=2)
+    ap.add_argument("--no-naive", action="store_true", help="skip the naive rollout (no plans_match)")
+    ap.add_argument("--no-profile", action="store_true", help="skip the torch.profiler breakdown")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: leave the default)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
+    if args.repeats < 1 or args.inner < 1 or args.naive_repeats < 1:
+        ap.error("--repeats, --inner and --naive-repeats must be >= 1")
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     cfg = load_config(args.config)
+    if args.chunk_size is None:
+        args.chunk_size = cfg.plan.chunk_size
     # EfficientNet-Lite0 block 10 at 128 px: 8x8 patches of 112 channels (the CPU presets' encoder).
     grid = (cfg.encoder.image_size // 16, cfg.encoder.image_size // 16)
     dim = 112 if cfg.encoder.name == "efficientnet-lite0" else 1280
@@ -96,64 +364,59 @@ def main(argv=None) -> dict:
     z = {v: torch.randn(P, dim) for v in model.views}
     goal = {v: torch.randn(P, dim) for v in model.views}
     s = torch.tensor([0.5, 0.0, 0.3, 3.1, 0.0, 0.0, 0.0])
-    plan_cfg = PlanConfig(
-        samples=args.samples,
-        topk=min(16, args.samples),
-        iterations=args.iterations,
-        horizon=args.horizon,
-        chunk_size=args.chunk_size,
-        dtype=args.dtype,
-    )
-    naive_cfg = PlanConfig(
-        samples=args.samples,
-        topk=min(16, args.samples),
-        iterations=args.iterations,
-        horizon=args.horizon,
-        chunk_size=args.naive_chunk or args.chunk_size,
-        dtype=args.dtype,
-    )
-    rate = matmul_rate()
-    with torch.no_grad():
-        t_opt, r_opt = time_plan(CEMPlanner(plan_cfg), model, z, s, goal, 0, args.repeats)
-        t_naive, r_naive = time_plan(CEMPlanner(naive_cfg), NaiveRollout(model), z, s, goal, 0, args.repeats)
-    rollouts = r_opt.info["rollouts"]  # sampled sequences + the zero-action baseline + the final plan
-    step_flops = rollouts * model.flops_per_rollout(args.horizon)
     out = {
         "config": args.config,
         "samples": args.samples,
-        "horizon": args.horizon,
         "iterations": args.iterations,
+        "chunk_size": args.chunk_size,
         "dtype": args.dtype,
         "threads": torch.get_num_threads(),
-        "seconds_per_step": t_opt,
-        "seconds_per_step_naive": t_naive,
-        "speedup_vs_naive": t_naive / t_opt,
-        "plans_match": bool(torch.allclose(r_opt.actions, r_naive.actions, atol=1e-4)),
-        "flops_per_step": step_flops,
-        "achieved_flops_per_s": step_flops / t_opt,
-        "matmul_flops_per_s": rate,
-        "fraction_of_matmul_rate": step_flops / t_opt / rate,
-        "paper_step_flops_h1": paper_step_flops(1),
-        "paper_step_flops_h2": paper_step_flops(2),
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "square_1024_matmul_flops_per_s": square_matmul_rate(),
+        "horizons": {},
     }
+    with torch.no_grad():
+        for H in args.horizons:
+            out["horizons"][str(H)] = bench_horizon(model, z, s, goal, args, H)
+    out["fraction_of_matmul_rate"] = {h: r["fraction_of_matmul_rate"] for h, r in out["horizons"].items()}
+    out["profile_top_ops"] = {h: r["profile"]["top_ops"] for h, r in out["horizons"].items() if "profile" in r}
+    out["paper_step_flops_h1"] = paper_step_flops(1)
+    out["paper_step_flops_h2"] = paper_step_flops(2)
     if args.json:
         print(json.dumps(out))
-    else:
+        return out
+    print(
+        f"planning step ({args.config}, N={args.samples}, I={args.iterations}, chunk {args.chunk_size}, "
+        f"{args.dtype}, {out['threads']} threads, CPU capability {out['cpu_capability']})"
+    )
+    for H, r in out["horizons"].items():
+        st, mm = r["seconds_per_step_spread"], r["matmul_flops_per_s_spread"]
         print(
-            f"planning step ({args.config}, N={args.samples}, H={args.horizon}, I={args.iterations}, {args.dtype}, "
-            f"{out['threads']} threads)"
-        )
-        print(f"  optimised (KV cache, views batched): {t_opt:.3f} s")
-        print(f"  naive (recompute frames, views sequential): {t_naive:.3f} s")
-        print(f"  speed-up: {out['speedup_vs_naive']:.2f}x   plans match: {out['plans_match']}")
-        print(
-            f"  achieved {out['achieved_flops_per_s'] / 1e9:.1f} GFLOP/s of {step_flops / 1e9:.2f} GFLOP; "
-            f"matmul on this machine {rate / 1e9:.1f} GFLOP/s ({100 * out['fraction_of_matmul_rate']:.0f}%)"
+            f"H={H}: {r['seconds_per_step']:.3f} s per step (median {st['median']:.3f}, max {st['max']:.3f}, "
+            f"n={st['n']}; first call {r['first_call_seconds']:.2f} s)"
         )
         print(
-            f"  paper configuration (DUET-DINO, N=800, I=2): {out['paper_step_flops_h1'] / 1e12:.0f} TFLOP per step "
-            f"at H=1, {out['paper_step_flops_h2'] / 1e12:.0f} TFLOP at H=2"
+            f"  {r['executed_matmul_flops'] / 1e9:.2f} GFLOP of matrix products: "
+            f"{r['achieved_matmul_flops_per_s'] / 1e9:.1f} GFLOP/s vs {r['matmul_flops_per_s'] / 1e9:.1f} GFLOP/s "
+            f"for the same products alone (spread {mm['max'] / 1e9:.1f}-{mm['min'] / 1e9:.1f}): "
+            f"{100 * r['fraction_of_matmul_rate']:.0f}% of the matmul rate "
+            f"(median/median {100 * r['fraction_of_matmul_rate_median']:.0f}%)"
         )
+        if "plans_match" in r:
+            print(
+                f"  naive rollout {r['seconds_per_step_naive']:.3f} s: speed-up {r['speedup_vs_naive']:.2f}x, "
+                f"plans match: {r['plans_match']}"
+            )
+        if "profile" in r:
+            parts = ", ".join(f"{k} {100 * v['share']:.0f}%" for k, v in r["profile"]["parts"].items())
+            print(f"  profile: {parts}")
+            top = ", ".join(f"{o['op']} {100 * o['share']:.0f}%" for o in r["profile"]["top_ops"])
+            print(f"  top ops: {top}")
+    print(f"square 1024 fp32 matmul: {out['square_1024_matmul_flops_per_s'] / 1e9:.1f} GFLOP/s (context only)")
+    print(
+        f"paper configuration (DUET-DINO, N=800, I=2): {out['paper_step_flops_h1'] / 1e12:.0f} TFLOP per step "
+        f"at H=1, {out['paper_step_flops_h2'] / 1e12:.0f} TFLOP at H=2"
+    )
     return out
 
 

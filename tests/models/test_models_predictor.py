@@ -79,3 +79,19 @@ def test_flops_count_matches_two_per_multiply_add_of_the_linear_maps():
     assert model.flops(new_frames=1, past_frames=0) == 2 * (linear_macs + attn_macs)
     # a cached step pays for attention over the earlier frames only
     assert model.flops(1, 2) - model.flops(1, 0) == 2 * 2 * (2 * n * (2 * n) * w)
+
+
+def test_table_rotation_equals_the_reference_rope_for_both_layouts():
+    """The attention's fast RoPE (whole-vector tables, q and k at once) is the readable pairwise rotation."""
+    from duetwm.models.predictor import ROPE_LAYOUTS, rotate
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(2, 14, 2, 3, 12, generator=g)  # [B, L, q|k, heads, hd]
+    for name, layout in ROPE_LAYOUTS.items():
+        spatial, time = layout.angles(12, GRID, 10000.0)
+        ang = spatial + 3 * time  # frame 3: [14, hd/2] (duet) or [14, hd] (vjepa2)
+        cos, sin = layout.tables(ang)
+        fast = rotate(x, cos[:, None, None], sin[:, None, None], layout.swap)
+        ref = layout.apply(x.permute(0, 2, 3, 1, 4), ang.cos(), ang.sin()).permute(0, 3, 1, 2, 4)
+        torch.testing.assert_close(fast, ref, rtol=0, atol=1e-6, msg=name)
+        assert (fast - x).abs().max() > 0.1  # it really rotates

@@ -100,7 +100,55 @@ def apply_rope_adjacent(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -
     return x * cos + rot * sin
 
 
-ROPE_LAYOUTS = {"duet": (rope_angles, apply_rope), "vjepa2": (rope_angles_vjepa2, apply_rope_adjacent)}
+def swap_halves(x: torch.Tensor) -> torch.Tensor:
+    """``[..., hd]`` -> its halves swapped, ``[x2, x1]`` (the partners of the ``duet`` pairs ``(i, i + hd/2)``)."""
+    return x.unflatten(-1, (2, -1)).flip(-2).flatten(-2)
+
+
+def swap_adjacent(x: torch.Tensor) -> torch.Tensor:
+    """``[..., hd]`` -> each adjacent pair swapped, ``x[2i+1], x[2i]`` (the ``vjepa2`` pairs' partners)."""
+    return x.unflatten(-1, (-1, 2)).flip(-1).flatten(-2)
+
+
+@dataclass(frozen=True)
+class RopeLayout:
+    """One RoPE layout: its angles, its reference rotation, and the table form the attention applies.
+
+    The attention rotates with ``x * cos_t + swap(x) * sin_t`` (:func:`rotate`), where the tables
+    ``cos_t, sin_t [L, hd]`` are per head dimension and ``sin_t`` carries each pair's sign; this is
+    :attr:`apply` written as two whole-vector products, which runs in far fewer passes over memory.
+
+    Attributes:
+        angles: ``(head_dim, patch_grid, theta) -> spatial, time`` angles of one frame's tokens.
+        apply: the reference rotation ``(x, cos, sin) -> x`` with ``cos, sin`` as :attr:`angles` gives them.
+        swap: ``x -> the partner of each dimension in its pair``.
+        pairs_in_halves: pairs are ``(i, i + hd/2)`` with angles per pair (``duet``), else adjacent
+            ``(2i, 2i+1)`` with angles per dimension (``vjepa2``).
+    """
+
+    angles: object
+    apply: object
+    swap: object
+    pairs_in_halves: bool
+
+    def tables(self, ang: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Angles ``[L, hd/2]`` (halves) or ``[L, hd]`` (adjacent) -> ``cos_t, sin_t [L, hd]`` for :func:`rotate`."""
+        if self.pairs_in_halves:
+            cos, sin = ang.cos(), ang.sin()
+            return torch.cat([cos, cos], -1), torch.cat([-sin, sin], -1)
+        sign = torch.tensor([-1.0, 1.0], dtype=ang.dtype, device=ang.device).repeat(ang.shape[-1] // 2)
+        return ang.cos(), ang.sin() * sign
+
+
+def rotate(x: torch.Tensor, cos_t: torch.Tensor, sin_t: torch.Tensor, swap) -> torch.Tensor:
+    """RoPE from per-dimension tables (:meth:`RopeLayout.tables`): ``x * cos_t + swap(x) * sin_t``."""
+    return torch.addcmul(x * cos_t, swap(x), sin_t)
+
+
+ROPE_LAYOUTS = {
+    "duet": RopeLayout(rope_angles, apply_rope, swap_halves, pairs_in_halves=True),
+    "vjepa2": RopeLayout(rope_angles_vjepa2, apply_rope_adjacent, swap_adjacent, pairs_in_halves=False),
+}
 
 
 # ------------------------------------------------------------------------------------- KV cache
@@ -129,18 +177,21 @@ class Attention(nn.Module):
     def __init__(self, width: int, heads: int, rope: str = "duet"):
         super().__init__()
         self.heads = heads
-        self.rotate = ROPE_LAYOUTS[rope][1]
+        self.swap = ROPE_LAYOUTS[rope].swap
         self.qkv = nn.Linear(width, 3 * width, bias=True)
         self.proj = nn.Linear(width, width)
 
     def forward(self, x, cos, sin, mask=None, past_kv=None):
-        B, L, C = x.shape  # [B, L, C], L = new tokens
-        q, k, v = self.qkv(x).view(B, L, 3, self.heads, C // self.heads).permute(2, 0, 3, 1, 4)  # [B, H, L, hd]
-        q, k = self.rotate(q, cos, sin), self.rotate(k, cos, sin)
+        """``x [B, L, C]``; ``cos, sin [L, 2, heads, hd]``: the RoPE tables (:func:`rotate`) for q and k."""
+        B, L, C = x.shape  # L = new tokens
+        qkv = self.qkv(x).view(B, L, 3, self.heads, C // self.heads)  # [B, L, 3, H, hd]
+        qk = rotate(qkv[:, :, :2], cos, sin, self.swap)  # q and k rotated together, [B, L, 2, H, hd]
+        q, k = qk.permute(2, 0, 3, 1, 4)  # [B, H, L, hd] views
+        v = qkv[:, :, 2].transpose(1, 2)  # [B, H, L, hd]
         if past_kv is not None:
             k = torch.cat([past_kv[0], k], dim=2)  # [B, H, L_past + L, hd]
             v = torch.cat([past_kv[1], v], dim=2)
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # [B, H, L, hd]
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # [B, H, L, hd], laid out as [B, L, H, hd]
         return self.proj(y.transpose(1, 2).reshape(B, L, C)), (k, v)
 
 
@@ -217,7 +268,7 @@ class ActionConditionedPredictor(nn.Module):
         self.normalize_output = cfg.normalize_predictions and cfg.normalize_targets
         self.residual = cfg.residual
         self.rope = cfg.rope
-        spatial, time = ROPE_LAYOUTS[cfg.rope][0](cfg.width // cfg.heads, self.patch_grid, cfg.rope_theta)
+        spatial, time = ROPE_LAYOUTS[cfg.rope].angles(cfg.width // cfg.heads, self.patch_grid, cfg.rope_theta)
         self.register_buffer("rope_spatial", spatial, persistent=False)  # [N, hd/2] (duet) or [N, hd] (vjepa2)
         self.register_buffer("rope_time", time, persistent=False)  # same shape
         self._init_weights()
@@ -235,12 +286,15 @@ class ActionConditionedPredictor(nn.Module):
         return torch.cat([states[..., :3], rpy.sin(), rpy.cos(), states[..., 6:]], dim=-1)
 
     def _rope(self, first_frame: int, frames: int, dtype: torch.dtype):
-        """``cos, sin [frames * N, hd/2 or hd]`` for frames ``first_frame .. first_frame + frames - 1``."""
+        """RoPE tables ``cos, sin [frames * N, 2, heads, hd]`` (q and k of every head, see :func:`rotate`) for
+        frames ``first_frame .. first_frame + frames - 1``."""
         t = torch.arange(first_frame, first_frame + frames, device=self.rope_time.device, dtype=torch.float32)
         # angles in fp32 even if the module was cast to bf16 (positions up to max_frames need the precision)
         ang = self.rope_spatial.float()[None] + t[:, None, None] * self.rope_time.float()[None]  # [F, N, hd/2|hd]
-        ang = ang.reshape(frames * self.tokens_per_frame, -1)
-        return ang.cos().to(dtype), ang.sin().to(dtype)
+        cos, sin = ROPE_LAYOUTS[self.rope].tables(ang.reshape(frames * self.tokens_per_frame, -1))  # [L, hd]
+        # dense over (q|k, head): the rotation then broadcasts over the batch only, its fastest form
+        shape = (cos.shape[0], 2, self.heads, cos.shape[1])
+        return (cos.to(dtype)[:, None, None].expand(shape).contiguous(), sin.to(dtype)[:, None, None].expand(shape).contiguous())
 
     def _mask(self, past_frames: int, frames: int, device) -> torch.Tensor | None:
         """Block-causal boolean mask ``[frames * N, (past + frames) * N]`` (True = may attend)."""

@@ -22,6 +22,7 @@ import inspect
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from torch.profiler import record_function
 
 from duetwm import geometry
 from duetwm.core import VIEWS
@@ -219,7 +220,8 @@ class WorldModel(nn.Module):
         ``{view: [B, H, P, D]}`` predicted latents after each action. States follow ``apply_action``
         (computed in float64; ``s0``/``actions`` of any float dtype are accepted).
         """
-        states, actions = self._rollout_inputs(z0, s0, actions, "rollout")
+        with record_function("rollout/states"):
+            states, actions = self._rollout_inputs(z0, s0, actions, "rollout")
         return self.rollout_teacher_states(z0, states, actions)
 
     def rollout_naive(self, z0: dict[str, torch.Tensor], s0: torch.Tensor, actions: torch.Tensor):

@@ -22,6 +22,7 @@ import time
 from dataclasses import dataclass, field
 
 import torch
+from torch.profiler import record_function
 
 from duetwm.core import WorldModel
 from duetwm.errors import ConfigError
@@ -80,6 +81,29 @@ class CEMPlanner:
         noise = torch.randn((self.cfg.samples, *mean.shape), generator=generator, dtype=torch.float32)
         return self.clip(mean + std * noise)
 
+    def update(self, actions: torch.Tensor, costs: torch.Tensor, mean: torch.Tensor, std: torch.Tensor):
+        """One CEM / MPPI refit from samples ``[N, H, 7]`` and their costs ``[N]``.
+
+        Returns the new ``(mean, std)`` ``[H, 7]`` and this iteration's summary cost (mean elite cost for
+        CEM, weighted mean cost for MPPI). MPPI keeps ``std``.
+        """
+        cfg = self.cfg
+        if cfg.optimizer == "cem":
+            idx, w = topk_weights(costs, cfg.topk, cfg.temperature)
+            elites = actions[idx].double()  # [k, H, 7]
+            summary = float(costs[idx].mean())
+        else:
+            w = mppi_weights(costs, cfg.temperature)
+            elites = actions.double()
+            summary = float((w * costs.double()).sum())
+        w = w[:, None, None]
+        new_mean = (w * elites).sum(0).float()  # [H, 7]
+        new_std = std
+        if cfg.optimizer == "cem":
+            new_std = (w * (elites - new_mean.double()) ** 2).sum(0).sqrt().float()
+            new_std = (cfg.momentum * std + (1 - cfg.momentum) * new_std).clamp_min(cfg.min_std)
+        return cfg.momentum * mean + (1 - cfg.momentum) * new_mean, new_std, summary
+
     @torch.no_grad()
     def plan(
         self,
@@ -118,25 +142,15 @@ class CEMPlanner:
         std = self.init_std.expand(H, 7).clone()
         best_cost, best_actions, iteration_costs = float("inf"), mean, []
         for _ in range(cfg.iterations):
-            actions = self.sample(mean, std, generator)  # [N, H, 7]
+            with record_function("plan/sample"):
+                actions = self.sample(mean, std, generator)  # [N, H, 7]
             costs, _ = cost(actions)  # [N]
-            i_best = int(torch.argmin(costs))
-            if float(costs[i_best]) < best_cost:
-                best_cost, best_actions = float(costs[i_best]), actions[i_best]
-            if cfg.optimizer == "cem":
-                idx, w = topk_weights(costs, cfg.topk, cfg.temperature)
-                elites = actions[idx].double()  # [k, H, 7]
-                iteration_costs.append(float(costs[idx].mean()))
-            else:
-                w = mppi_weights(costs, cfg.temperature)
-                elites = actions.double()
-                iteration_costs.append(float((w * costs.double()).sum()))
-            w = w[:, None, None]
-            new_mean = (w * elites).sum(0).float()  # [H, 7]
-            mean = cfg.momentum * mean + (1 - cfg.momentum) * new_mean
-            if cfg.optimizer == "cem":
-                new_std = (w * (elites - new_mean.double()) ** 2).sum(0).sqrt().float()
-                std = (cfg.momentum * std + (1 - cfg.momentum) * new_std).clamp_min(cfg.min_std)
+            with record_function("plan/update"):
+                i_best = int(torch.argmin(costs))
+                if float(costs[i_best]) < best_cost:
+                    best_cost, best_actions = float(costs[i_best]), actions[i_best]
+                mean, std, summary = self.update(actions, costs, mean, std)
+                iteration_costs.append(summary)
         plan = self.clip(mean)
         final, raw = cost(plan.unsqueeze(0))
         return PlanResult(

@@ -19,6 +19,7 @@ from __future__ import annotations
 import contextlib
 
 import torch
+from torch.profiler import record_function
 
 from duetwm.core import WorldModel
 from duetwm.errors import ConfigError, DataError
@@ -118,9 +119,10 @@ class PlanningCost:
             s0 = self.state.unsqueeze(0).expand(b, 7)
             with autocast(self.dtype, self.device):
                 pred = self.model.rollout(z0, s0, a)  # {v: [b, H, P, D]}
-            last = {v: pred[v][:, -1] for v in self.views}  # [b, P, D]
-            for v, c in view_costs(last, self.goal).items():
-                out[v].append(c.float().cpu())
+            with record_function("plan/cost"):
+                last = {v: pred[v][:, -1] for v in self.views}  # [b, P, D]
+                for v, c in view_costs(last, self.goal).items():
+                    out[v].append(c.float().cpu())
         return {v: torch.cat(cs) for v, cs in out.items()}
 
     def __call__(self, actions: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
