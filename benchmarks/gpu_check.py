@@ -136,15 +136,10 @@ def bench_plan(model, plan_cfg, P, D, device, repeats, label):
 
 
 def compiled(model):
-    """The same model with its heads (and cross-view stacks) wrapped in ``torch.compile``."""
-    import copy
+    """The same model with its heads (and cross-view stacks) wrapped in ``torch.compile`` (static shapes)."""
+    from duetwm.models.world_model import compile_rollout
 
-    m = copy.deepcopy(model)
-    for v in m.views:
-        m.predictors[v] = torch.compile(m.predictors[v], dynamic=False)
-    if m.crossview is not None:
-        m.crossview = torch.compile(m.crossview, dynamic=False)
-    return m
+    return compile_rollout(model, dynamic=False)
 
 
 def check_against_cpu(device, small_cfg, enc_dim, grid):

@@ -41,7 +41,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 from duetwm.config import load_config
 from duetwm.models.crossview import CrossView
 from duetwm.models.predictor import MLP, ActionConditionedPredictor, Attention
-from duetwm.models.world_model import build_world_model
+from duetwm.models.world_model import build_world_model, compile_rollout
 from duetwm.plan.cem import CEMPlanner
 from duetwm.plan.config import PlanConfig
 
@@ -124,10 +124,10 @@ class MatmulReference:
         self.items = []
         for key, count in sorted(counts.items(), key=lambda kv: -product_flops(kv[0]) * kv[1]):
             dtype = key[-1]
-            if key[0] == "mm":  # as F.linear calls it: x [M, K] @ weight.T, weight [N, K], plus a bias
+            if key[0] == "mm":  # as F.linear multiplies: x [M, K] @ weight.T, weight [N, K]; no bias (pure product)
                 _, M, K, N, _ = key
-                x, w, b = (torch.randn(s, generator=g).to(dtype) for s in ((M, K), (N, K), (N,)))
-                fn = lambda x=x, w=w, b=b: torch.addmm(b, x, w.t())  # noqa: E731
+                x, w = (torch.randn(s, generator=g).to(dtype) for s in ((M, K), (N, K)))
+                fn = lambda x=x, w=w: torch.mm(x, w.t())  # noqa: E731
             else:
                 _, B, M, K, N, _ = key
                 x, y = (torch.randn(s, generator=g).to(dtype) for s in ((B, M, K), (B, K, N)))
@@ -218,8 +218,9 @@ def _label_modules(model) -> list:
 
 
 def profile_step(plan_fn, model, top: int = 5) -> dict:
-    """``torch.profiler`` over one planning step: the top ops by self time and the time per part."""
-    handles = _label_modules(model)
+    """``torch.profiler`` over one planning step: the top ops by self time and the time per part (the model's
+    parts only where ``model`` is given: hooks on a compiled model's modules would make it recompile)."""
+    handles = _label_modules(model) if model is not None else []
     try:
         with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
             t0 = time.perf_counter()
@@ -255,8 +256,12 @@ def profile_step(plan_fn, model, top: int = 5) -> dict:
         "profiled_seconds": wall,
         "parts": {k: {"seconds": v / 1e6, "share": v / wall_us} for k, v in parts.most_common()},
         "top_ops": [
-            {"op": e.key, "calls": e.count, "self_seconds": e.self_cpu_time_total / 1e6,
-             "share": e.self_cpu_time_total / wall_us}
+            {
+                "op": e.key,
+                "calls": e.count,
+                "self_seconds": e.self_cpu_time_total / 1e6,
+                "share": e.self_cpu_time_total / wall_us,
+            }
             for e in ops
         ],  # fmt: skip
     }
@@ -273,8 +278,9 @@ def paper_step_flops(horizon: int = 1, samples: int = 800, iterations: int = 2) 
     return (samples * iterations + 2) * m.flops_per_rollout(horizon)
 
 
-def bench_horizon(model, z, s, goal, args, H: int) -> dict:
-    """Everything measured for one horizon (see the module docstring)."""
+def bench_horizon(model, eager, z, s, goal, args, H: int) -> dict:
+    """Everything measured for one horizon (see the module docstring); ``model`` plans, ``eager`` (the same
+    model without torch.compile) records the products and runs the naive reference."""
     plan_cfg = PlanConfig(
         samples=args.samples,
         topk=min(16, args.samples),
@@ -292,7 +298,7 @@ def bench_horizon(model, z, s, goal, args, H: int) -> dict:
     result = plan()  # warm-up (allocator; compilation with --compile)
     first_call = time.perf_counter() - t0
     with MatmulRecorder() as rec:
-        plan()
+        plan(eager)
     ref = MatmulReference(rec.counts, inner=args.inner)
     ref_times, step_times = [ref.measure()], []
     for _ in range(args.repeats):  # interleaved: every step has a reference run before and after it
@@ -318,7 +324,7 @@ def bench_horizon(model, z, s, goal, args, H: int) -> dict:
     }
     if not args.no_naive:
         naive_planner = CEMPlanner(plan_cfg)
-        naive = NaiveRollout(model)
+        naive = NaiveRollout(eager)
         naive_times = []
         for _ in range(args.naive_repeats):
             t0 = time.perf_counter()
@@ -328,7 +334,7 @@ def bench_horizon(model, z, s, goal, args, H: int) -> dict:
         out["speedup_vs_naive"] = min(naive_times) / t_step
         out["plans_match"] = bool(torch.allclose(result.actions, r_naive.actions, atol=1e-4))
     if not args.no_profile:
-        out["profile"] = profile_step(plan, model)
+        out["profile"] = profile_step(plan, None if args.compile else model)
     return out
 
 
@@ -345,6 +351,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--naive-repeats", type=int, default=2)
     ap.add_argument("--no-naive", action="store_true", help="skip the naive rollout (no plans_match)")
     ap.add_argument("--no-profile", action="store_true", help="skip the torch.profiler breakdown")
+    ap.add_argument("--compile", action="store_true", help="plan with torch.compile on the heads and cross-view blocks")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: leave the default)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
@@ -360,6 +367,9 @@ def main(argv=None) -> dict:
     grid = (cfg.encoder.image_size // 16, cfg.encoder.image_size // 16)
     dim = 112 if cfg.encoder.name == "efficientnet-lite0" else 1280
     model = build_world_model(cfg.model, enc_dim=dim, patch_grid=grid).eval()
+    eager = model
+    if args.compile:
+        model = compile_rollout(model)
     P = grid[0] * grid[1]
     z = {v: torch.randn(P, dim) for v in model.views}
     goal = {v: torch.randn(P, dim) for v in model.views}
@@ -370,6 +380,7 @@ def main(argv=None) -> dict:
         "iterations": args.iterations,
         "chunk_size": args.chunk_size,
         "dtype": args.dtype,
+        "compile": args.compile,
         "threads": torch.get_num_threads(),
         "cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "square_1024_matmul_flops_per_s": square_matmul_rate(),
@@ -377,7 +388,7 @@ def main(argv=None) -> dict:
     }
     with torch.no_grad():
         for H in args.horizons:
-            out["horizons"][str(H)] = bench_horizon(model, z, s, goal, args, H)
+            out["horizons"][str(H)] = bench_horizon(model, eager, z, s, goal, args, H)
     out["fraction_of_matmul_rate"] = {h: r["fraction_of_matmul_rate"] for h, r in out["horizons"].items()}
     out["profile_top_ops"] = {h: r["profile"]["top_ops"] for h, r in out["horizons"].items() if "profile" in r}
     out["paper_step_flops_h1"] = paper_step_flops(1)
@@ -387,7 +398,7 @@ def main(argv=None) -> dict:
         return out
     print(
         f"planning step ({args.config}, N={args.samples}, I={args.iterations}, chunk {args.chunk_size}, "
-        f"{args.dtype}, {out['threads']} threads, CPU capability {out['cpu_capability']})"
+        f"{args.dtype}{', compiled' if args.compile else ''}, {out['threads']} threads, CPU capability {out['cpu_capability']})"
     )
     for H, r in out["horizons"].items():
         st, mm = r["seconds_per_step_spread"], r["matmul_flops_per_s_spread"]

@@ -74,3 +74,27 @@ def test_same_seed_same_noise_for_every_model():
     assert len(sampled[0]) == len(sampled[1]) == cfg.iterations
     assert torch.equal(sampled[0][0], sampled[1][0])  # the first iteration's noise is the seed's alone
     assert not torch.equal(sampled[0][0], sampled[0][1])  # and each iteration draws fresh noise
+
+
+@pytest.mark.slow
+def test_compiled_rollout_matches_naive_and_plans_agree():
+    """torch.compile (inductor) on the heads and cross-view blocks: the KV-cached rollout still equals the
+    naive reference in fp32, and a planning step chooses the same actions."""
+    from duetwm.models.world_model import compile_rollout
+
+    model = _duet()
+    compiled = compile_rollout(model)
+    g = torch.Generator().manual_seed(0)
+    B, H = 4, 2
+    z = {v: torch.randn(B, 6, 16, generator=g) for v in model.views}
+    s = torch.randn(B, 7, generator=g) * 0.1
+    a = torch.randn(B, H, 7, generator=g) * 0.05
+    with torch.no_grad():
+        fast, slow = compiled.rollout(z, s, a), model.rollout_naive(z, s, a)
+    for v in model.views:
+        assert torch.allclose(fast[v], slow[v], atol=1e-5), (fast[v] - slow[v]).abs().max()
+    z1, goal = {v: z[v][0] for v in model.views}, {v: z[v][1] for v in model.views}
+    cfg = PlanConfig(samples=8, topk=2, horizon=H, chunk_size=8)
+    p1 = CEMPlanner(cfg).plan(compiled, z1, s[0], goal, torch.Generator().manual_seed(7))
+    p2 = CEMPlanner(cfg).plan(Naive(model), z1, s[0], goal, torch.Generator().manual_seed(7))
+    assert torch.allclose(p1.actions, p2.actions, atol=1e-5)

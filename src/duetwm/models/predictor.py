@@ -294,7 +294,10 @@ class ActionConditionedPredictor(nn.Module):
         cos, sin = ROPE_LAYOUTS[self.rope].tables(ang.reshape(frames * self.tokens_per_frame, -1))  # [L, hd]
         # dense over (q|k, head): the rotation then broadcasts over the batch only, its fastest form
         shape = (cos.shape[0], 2, self.heads, cos.shape[1])
-        return (cos.to(dtype)[:, None, None].expand(shape).contiguous(), sin.to(dtype)[:, None, None].expand(shape).contiguous())
+        return (
+            cos.to(dtype)[:, None, None].expand(shape).contiguous(),
+            sin.to(dtype)[:, None, None].expand(shape).contiguous(),
+        )
 
     def _mask(self, past_frames: int, frames: int, device) -> torch.Tensor | None:
         """Block-causal boolean mask ``[frames * N, (past + frames) * N]`` (True = may attend)."""

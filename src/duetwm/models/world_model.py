@@ -328,6 +328,25 @@ def build_world_model(cfg: ModelConfig, enc_dim: int, patch_grid: tuple[int, int
     return model
 
 
+def compile_rollout(model: WorldModel, dynamic: bool | None = None) -> WorldModel:
+    """A copy of ``model`` whose predictor heads and cross-view stacks run under ``torch.compile`` (inductor).
+
+    Predictions equal the eager model's up to float rounding (tests check the compiled KV-cached rollout
+    against ``rollout_naive`` in fp32). The first call of every new input shape compiles (planning meets a
+    few: the one-sample baseline and final plan, the sample chunks, each cache length); ``dynamic`` is
+    passed to ``torch.compile``. ``docs/performance.md`` has the first-call cost and the speed on a CPU.
+    """
+    import copy
+
+    compiled = copy.deepcopy(model)
+    for v in compiled.views:
+        compiled.predictors[v] = torch.compile(compiled.predictors[v], dynamic=dynamic)
+    if compiled.crossview is not None:
+        compiled.crossview = torch.compile(compiled.crossview, dynamic=dynamic)
+    compiled.attach_encoder(model.encoder)
+    return compiled
+
+
 def join_single_view(models: dict[str, WorldModel], cost_normalization: str = "joint") -> WorldModel:
     """The independent dual-view baseline from two separately trained single-view models ``{"side": m1, "wrist": m2}``.
 
