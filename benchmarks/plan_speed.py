@@ -41,7 +41,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 from duetwm.config import load_config
 from duetwm.models.crossview import CrossView
 from duetwm.models.predictor import MLP, ActionConditionedPredictor, Attention
-from duetwm.models.world_model import build_world_model, compile_rollout
+from duetwm.models.world_model import build_world_model
 from duetwm.plan.cem import CEMPlanner
 from duetwm.plan.config import PlanConfig
 
@@ -369,6 +369,8 @@ def main(argv=None) -> dict:
     model = build_world_model(cfg.model, enc_dim=dim, patch_grid=grid).eval()
     eager = model
     if args.compile:
+        from duetwm.models.world_model import compile_rollout  # (absent from older trees measured as "before")
+
         model = compile_rollout(model)
     P = grid[0] * grid[1]
     z = {v: torch.randn(P, dim) for v in model.views}
