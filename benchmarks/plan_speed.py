@@ -169,6 +169,16 @@ def square_matmul_rate(n: int = 1024, repeats: int = 10) -> float:
     return 2 * n**3 / best
 
 
+def cpu_support() -> dict:
+    """What torch reports about this CPU: its kernel capability level and native bf16 support."""
+    out = {"capability": torch.backends.cpu.get_cpu_capability()}
+    for name in ("avx512_bf16", "amx_tile", "amx_fp16"):  # private probes of torch.cpu (absent in older torch)
+        probe = getattr(torch.cpu, f"_is_{name}_supported", None)
+        out[name] = bool(probe()) if probe is not None else None
+    out["mkldnn_bf16"] = bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    return out
+
+
 def spread(xs: list[float]) -> dict:
     return {"min": min(xs), "median": statistics.median(xs), "max": max(xs), "n": len(xs)}
 
@@ -384,7 +394,7 @@ def main(argv=None) -> dict:
         "dtype": args.dtype,
         "compile": args.compile,
         "threads": torch.get_num_threads(),
-        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "cpu": cpu_support(),
         "square_1024_matmul_flops_per_s": square_matmul_rate(),
         "horizons": {},
     }
@@ -400,7 +410,7 @@ def main(argv=None) -> dict:
         return out
     print(
         f"planning step ({args.config}, N={args.samples}, I={args.iterations}, chunk {args.chunk_size}, "
-        f"{args.dtype}{', compiled' if args.compile else ''}, {out['threads']} threads, CPU capability {out['cpu_capability']})"
+        f"{args.dtype}{', compiled' if args.compile else ''}, {out['threads']} threads, CPU {out['cpu']})"
     )
     for H, r in out["horizons"].items():
         st, mm = r["seconds_per_step_spread"], r["matmul_flops_per_s_spread"]
