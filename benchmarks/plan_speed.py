@@ -327,7 +327,7 @@ def bench_horizon(model, eager, z, s, goal, args, H: int) -> dict:
         "model_flops_per_step": result.info["rollouts"] * model.flops_per_rollout(H),
         "achieved_matmul_flops_per_s": ref.flops / t_step,
         "matmul_flops_per_s": ref.flops / t_ref,
-        "matmul_flops_per_s_spread": {k: (ref.flops / v if k != "n" else v) for k, v in spread(ref_times).items()},
+        "matmul_flops_per_s_spread": spread([ref.flops / t for t in ref_times]),
         "fraction_of_matmul_rate": t_ref / t_step,
         "fraction_of_matmul_rate_median": statistics.median(ref_times) / statistics.median(step_times),
         "matmul_shapes": ref.shapes(),
@@ -421,7 +421,7 @@ def main(argv=None) -> dict:
         print(
             f"  {r['executed_matmul_flops'] / 1e9:.2f} GFLOP of matrix products: "
             f"{r['achieved_matmul_flops_per_s'] / 1e9:.1f} GFLOP/s vs {r['matmul_flops_per_s'] / 1e9:.1f} GFLOP/s "
-            f"for the same products alone (spread {mm['max'] / 1e9:.1f}-{mm['min'] / 1e9:.1f}): "
+            f"for the same products alone (spread {mm['min'] / 1e9:.1f}-{mm['max'] / 1e9:.1f}): "
             f"{100 * r['fraction_of_matmul_rate']:.0f}% of the matmul rate "
             f"(median/median {100 * r['fraction_of_matmul_rate_median']:.0f}%)"
         )
