@@ -17,6 +17,13 @@ def _duet(variant="duet", views=("side", "wrist"), seed=0):
     return build_world_model(cfg, enc_dim=16, patch_grid=(2, 3)).eval()
 
 
+def _rollout_inputs(views, B, H):
+    """Latents ``{view: [B, 6, 16]}``, states ``[B, 7]`` and actions ``[B, H, 7]`` from a fixed seed."""
+    g = torch.Generator().manual_seed(0)
+    z = {v: torch.randn(B, 6, 16, generator=g) for v in views}
+    return z, torch.randn(B, 7, generator=g) * 0.1, torch.randn(B, H, 7, generator=g) * 0.05
+
+
 class Naive:
     def __init__(self, m):
         self.m, self.views, self.cost_normalization = m, m.views, m.cost_normalization
@@ -31,11 +38,8 @@ def test_cached_rollout_matches_naive_and_plans_agree(kind):
         model = join_single_view({"side": _duet("single", ("side",), 1), "wrist": _duet("single", ("wrist",), 2)})
     else:
         model = _duet(kind)
-    g = torch.Generator().manual_seed(0)
     B, H = 5, 3
-    z = {v: torch.randn(B, 6, 16, generator=g) for v in model.views}
-    s = torch.randn(B, 7, generator=g) * 0.1
-    a = torch.randn(B, H, 7, generator=g) * 0.05
+    z, s, a = _rollout_inputs(model.views, B, H)
     with torch.no_grad():
         fast, slow = model.rollout(z, s, a), model.rollout_naive(z, s, a)
     for v in model.views:
@@ -84,11 +88,7 @@ def test_compiled_rollout_matches_naive():
 
     model = _duet()
     compiled = compile_rollout(model)
-    g = torch.Generator().manual_seed(0)
-    B, H = 4, 2
-    z = {v: torch.randn(B, 6, 16, generator=g) for v in model.views}
-    s = torch.randn(B, 7, generator=g) * 0.1
-    a = torch.randn(B, H, 7, generator=g) * 0.05
+    z, s, a = _rollout_inputs(model.views, B=4, H=2)
     with torch.no_grad():
         fast, slow = compiled.rollout(z, s, a), model.rollout_naive(z, s, a)
     for v in model.views:
