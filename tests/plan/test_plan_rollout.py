@@ -17,6 +17,13 @@ def _duet(variant="duet", views=("side", "wrist"), seed=0):
     return build_world_model(cfg, enc_dim=16, patch_grid=(2, 3)).eval()
 
 
+def _rollout_inputs(views, B, H):
+    """Latents ``{view: [B, 6, 16]}``, states ``[B, 7]`` and actions ``[B, H, 7]`` from a fixed seed."""
+    g = torch.Generator().manual_seed(0)
+    z = {v: torch.randn(B, 6, 16, generator=g) for v in views}
+    return z, torch.randn(B, 7, generator=g) * 0.1, torch.randn(B, H, 7, generator=g) * 0.05
+
+
 class Naive:
     def __init__(self, m):
         self.m, self.views, self.cost_normalization = m, m.views, m.cost_normalization
@@ -31,11 +38,8 @@ def test_cached_rollout_matches_naive_and_plans_agree(kind):
         model = join_single_view({"side": _duet("single", ("side",), 1), "wrist": _duet("single", ("wrist",), 2)})
     else:
         model = _duet(kind)
-    g = torch.Generator().manual_seed(0)
     B, H = 5, 3
-    z = {v: torch.randn(B, 6, 16, generator=g) for v in model.views}
-    s = torch.randn(B, 7, generator=g) * 0.1
-    a = torch.randn(B, H, 7, generator=g) * 0.05
+    z, s, a = _rollout_inputs(model.views, B, H)
     with torch.no_grad():
         fast, slow = model.rollout(z, s, a), model.rollout_naive(z, s, a)
     for v in model.views:
@@ -74,3 +78,18 @@ def test_same_seed_same_noise_for_every_model():
     assert len(sampled[0]) == len(sampled[1]) == cfg.iterations
     assert torch.equal(sampled[0][0], sampled[1][0])  # the first iteration's noise is the seed's alone
     assert not torch.equal(sampled[0][0], sampled[0][1])  # and each iteration draws fresh noise
+
+
+@pytest.mark.slow
+def test_compiled_rollout_matches_naive():
+    """torch.compile (inductor) on the heads and cross-view blocks: the KV-cached rollout still equals the
+    naive reference in fp32 (each new shape compiles for minutes on 2 cores, so one rollout only)."""
+    from duetwm.models.world_model import compile_rollout
+
+    model = _duet()
+    compiled = compile_rollout(model)
+    z, s, a = _rollout_inputs(model.views, B=4, H=2)
+    with torch.no_grad():
+        fast, slow = compiled.rollout(z, s, a), model.rollout_naive(z, s, a)
+    for v in model.views:
+        assert torch.allclose(fast[v], slow[v], atol=1e-5), (fast[v] - slow[v]).abs().max()

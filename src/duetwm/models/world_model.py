@@ -22,6 +22,7 @@ import inspect
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from torch.profiler import record_function
 
 from duetwm import geometry
 from duetwm.core import VIEWS
@@ -219,7 +220,8 @@ class WorldModel(nn.Module):
         ``{view: [B, H, P, D]}`` predicted latents after each action. States follow ``apply_action``
         (computed in float64; ``s0``/``actions`` of any float dtype are accepted).
         """
-        states, actions = self._rollout_inputs(z0, s0, actions, "rollout")
+        with record_function("rollout/states"):
+            states, actions = self._rollout_inputs(z0, s0, actions, "rollout")
         return self.rollout_teacher_states(z0, states, actions)
 
     def rollout_naive(self, z0: dict[str, torch.Tensor], s0: torch.Tensor, actions: torch.Tensor):
@@ -331,6 +333,25 @@ def build_world_model(cfg: ModelConfig, enc_dim: int, patch_grid: tuple[int, int
     if encoder is not None:
         model.attach_encoder(encoder)
     return model
+
+
+def compile_rollout(model: WorldModel, dynamic: bool | None = None) -> WorldModel:
+    """A copy of ``model`` whose predictor heads and cross-view stacks run under ``torch.compile`` (inductor).
+
+    Predictions equal the eager model's up to float rounding (tests check the compiled KV-cached rollout
+    against ``rollout_naive`` in fp32). The first call of every new input shape compiles (planning meets a
+    few: the one-sample baseline and final plan, the sample chunks, each cache length); ``dynamic`` is
+    passed to ``torch.compile``. ``docs/performance.md`` has the first-call cost and the speed on a CPU.
+    """
+    import copy
+
+    compiled = copy.deepcopy(model)
+    for v in compiled.views:
+        compiled.predictors[v] = torch.compile(compiled.predictors[v], dynamic=dynamic)
+    if compiled.crossview is not None:
+        compiled.crossview = torch.compile(compiled.crossview, dynamic=dynamic)
+    compiled.attach_encoder(model.encoder)
+    return compiled
 
 
 def join_single_view(models: dict[str, WorldModel], cost_normalization: str = "joint") -> WorldModel:
