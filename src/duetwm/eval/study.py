@@ -550,17 +550,14 @@ def run_study(
         }
     suites = {}
     for s in preset.suites:
-        log(
-            f"[study {preset.name}] 4 evaluate {s.suite}: {s.runs} run(s) x "
-            f"{len(evenly_spaced(suite_tasks(s.suite), s.cases))} case(s)"
-        )
+        cases = evenly_spaced(suite_tasks(s.suite), s.cases)
+        log(f"[study {preset.name}] 4 evaluate {s.suite}: {s.runs} run(s) x {len(cases)} case(s)")
         res = timed(
             f"eval_{s.suite}",
             lambda s=s: eval_stage(
                 preset, s, train_dir, results / "eval" / s.suite, seed, workers, shard, progress, device
             ),
         )
-        cases = evenly_spaced(suite_tasks(s.suite), s.cases)
         names = list(res["entries"])
         suites[s.suite] = {
             "results": res,

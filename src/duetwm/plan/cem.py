@@ -90,18 +90,15 @@ class CEMPlanner:
         cfg = self.cfg
         if cfg.optimizer == "cem":
             idx, w = topk_weights(costs, cfg.topk, cfg.temperature)
-            elites = actions[idx].double()  # [k, H, 7]
+            elites, w = actions[idx].double(), w[:, None, None]  # [k, H, 7], [k, 1, 1]
+            new_mean = (w * elites).sum(0).float()  # [H, 7]
+            new_std = (w * (elites - new_mean.double()) ** 2).sum(0).sqrt().float()
+            new_std = (cfg.momentum * std + (1 - cfg.momentum) * new_std).clamp_min(cfg.min_std)
             summary = float(costs[idx].mean())
         else:
             w = mppi_weights(costs, cfg.temperature)
-            elites = actions.double()
-            summary = float((w * costs.double()).sum())
-        w = w[:, None, None]
-        new_mean = (w * elites).sum(0).float()  # [H, 7]
-        new_std = std
-        if cfg.optimizer == "cem":
-            new_std = (w * (elites - new_mean.double()) ** 2).sum(0).sqrt().float()
-            new_std = (cfg.momentum * std + (1 - cfg.momentum) * new_std).clamp_min(cfg.min_std)
+            new_mean = (w[:, None, None] * actions.double()).sum(0).float()
+            new_std, summary = std, float((w * costs.double()).sum())
         return cfg.momentum * mean + (1 - cfg.momentum) * new_mean, new_std, summary
 
     @torch.no_grad()
