@@ -86,7 +86,12 @@ def add_parser(subparsers) -> None:
     )
     p.add_argument("--image-size", type=int, default=None, help="render size for model-free baselines")
     p.add_argument("--shard", default=None, help="i/n: run only every n-th job starting at i (job arrays)")
-    p.add_argument("--workers", type=int, default=1, help="parallel episode processes on this machine")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="parallel episode processes on this machine (default: the usable CPU cores, at most 8, as duet study)",
+    )
     p.add_argument(
         "--video",
         nargs="?",
@@ -277,6 +282,10 @@ def _eval_main(args) -> int:
     if args.max_steps is None and args.plan in PLAN_PRESET_EPISODE_STEPS:
         args.max_steps = PLAN_PRESET_EPISODE_STEPS[args.plan]
     _check_device(args.device)
+    if args.workers is None:
+        from duetwm.eval.study import default_workers
+
+        args.workers = default_workers()
     if args.workers < 1:
         raise ConfigError(f"--workers {args.workers}: must be >= 1")
     if args.max_steps is not None and args.max_steps < 1:

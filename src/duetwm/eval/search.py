@@ -23,13 +23,16 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import re
 import statistics
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
+from duetwm.config import load_config, plan_preset, plan_presets
 from duetwm.core import atomic_path, write_json, write_text
 from duetwm.errors import ConfigError
-from duetwm.eval.runner import Entry, evaluate, run_path
+from duetwm.eval.runner import Entry, evaluate, load_records, run_path, suite_tasks, write_results
+from duetwm.eval.stats import paired_comparison
 from duetwm.plan.config import PlanConfig
 
 SUITES = ("reach", "angled_reach")
@@ -61,6 +64,18 @@ class SearchPoint:
             raise ConfigError(f"search point N={self.samples}, I={self.iterations}: both must be >= 1")
         if self.optimizer == "cem" and not (self.elite_fraction is not None and 0 < self.elite_fraction <= 1):
             raise ConfigError(f"search point elite_fraction={self.elite_fraction!r}: CEM needs a value in (0, 1]")
+
+    @classmethod
+    def parse(cls, name: str) -> SearchPoint:
+        """The point a :attr:`name` stands for (``cem-N64-I2-k8-warm``, ``mppi-N32-I1-cold``)."""
+        m = re.fullmatch(r"(cem|mppi)-N(\d+)-I(\d+)(?:-k(\d+))?-(warm|cold)", name)
+        if m is None or (m[1] == "cem") != (m[4] is not None):
+            raise ConfigError(
+                f"search point {name!r}: expected cem-N<samples>-I<iterations>-k<topk>-warm|cold "
+                "or mppi-N<samples>-I<iterations>-warm|cold"
+            )
+        n = int(m[2])
+        return cls(m[1], n, int(m[3]), m[5] == "warm", None if m[4] is None else int(m[4]) / max(n, 1))
 
     @property
     def topk(self) -> int | None:
@@ -123,11 +138,18 @@ def _plan_seconds(out: Path, entry: str, tasks: list[str], runs: int) -> float |
     return statistics.median(secs) if secs else None
 
 
-def summarize(results: dict, points: list[SearchPoint], reference: SearchPoint, seconds: dict) -> dict:
-    """One suite's rows (cheapest first) and the cheapest point within the reference point's interval."""
+def summarize(
+    results: dict, points: list[SearchPoint], reference: SearchPoint, seconds: dict, paired: dict | None = None
+) -> dict:
+    """One suite's rows (cheapest first) and the cheapest point within the reference point's interval.
+
+    ``paired``: ``{point: duetwm.eval.stats.paired_comparison(point, reference)}`` over the runs both have
+    (the same case, run and seed), reported with each row."""
     rows = []
+    paired = paired or {}
     for p in points:
         overall = results["entries"][p.name]["overall"]
+        vs = paired.get(p.name)
         rows.append(
             {
                 "point": p.name,
@@ -139,6 +161,9 @@ def summarize(results: dict, points: list[SearchPoint], reference: SearchPoint, 
                 "sr_lo": overall["sr_lo"],
                 "sr_hi": overall["sr_hi"],
                 "plan_seconds_median": seconds.get(p.name),
+                "vs_reference": None
+                if vs is None
+                else {k: vs[k] for k in ("pairs", "only_a", "only_b", "mcnemar_p", "fpe_wins", "fpe_losses")},
             }
         )
     rows.sort(key=lambda r: (r["rollouts_per_step"], r["point"]))
@@ -167,17 +192,25 @@ def markdown(summary: dict, checkpoint: str) -> str:
     for suite, s in summary["suites"].items():
         lines += [f"## {suite}" + ("" if s["complete"] else " (incomplete)"), ""]
         lines += [
-            "| setting | optimizer | N | I | warm start | top-k | rollouts / step | runs | SR % (95% CI) | s / step |",
-            "| --- | --- | ---: | ---: | --- | ---: | ---: | ---: | --- | ---: |",
+            "| setting | optimizer | N | I | warm start | top-k | rollouts / step | runs | SR % (95% CI) | s / step "
+            "| vs reference: only this / only ref (McNemar p), FPE W / L |",
+            "| --- | --- | ---: | ---: | --- | ---: | ---: | ---: | --- | ---: | --- |",
         ]
         for r in s["rows"]:
             sr = f"{r['sr']:.0f} ({r['sr_lo']:.0f}-{r['sr_hi']:.0f})" if r["runs"] else "--"
+            vs = r.get("vs_reference")
+            paired = (
+                f"{vs['only_a']} / {vs['only_b']} (p = {vs['mcnemar_p']:.3f}), {vs['fpe_wins']} / {vs['fpe_losses']} "
+                f"of {vs['pairs']}"
+                if vs and vs["pairs"] and r["point"] != s["reference"]
+                else "--"
+            )
             secs = f"{r['plan_seconds_median']:.2f}" if r["plan_seconds_median"] is not None else "--"
             mark = " (reference)" if r["point"] == s["reference"] else ""
             lines.append(
                 f"| {r['point']}{mark} | {r['optimizer']} | {r['samples']} | {r['iterations']} | "
                 f"{'on' if r['warm_start'] else 'off'} | {r['topk'] if r['topk'] is not None else '--'} | "
-                f"{r['rollouts_per_step']} | {r['runs']} | {sr} | {secs} |"
+                f"{r['rollouts_per_step']} | {r['runs']} | {sr} | {secs} | {paired} |"
             )
         c = s["cheapest_within_reference_interval"]
         lines.append("")
@@ -237,7 +270,7 @@ def run_search(
     out: str | Path,
     suites: dict[str, list[str]],
     points: list[SearchPoint],
-    runs: int,
+    runs: int | dict[str, int],
     base_plan: PlanConfig,
     views: list[str],
     image_size: int | None,
@@ -245,6 +278,7 @@ def run_search(
     workers: int = 1,
     max_steps: int | None = None,
     reference: SearchPoint = PAPER_POINT,
+    reference_runs: int | None = None,
     progress: bool = True,
     device: str = "cpu",
 ) -> dict:
@@ -255,37 +289,59 @@ def run_search(
         out: results directory; suite ``S`` goes to ``out/S`` (a ``duet eval`` results directory).
         suites: ``{suite: case names}`` (``duetwm.eval.runner.suite_tasks`` gives a suite's cases).
         points: the settings to run (:func:`grid`).
-        runs: runs per case.
+        runs: runs per case, for every suite or ``{suite: runs}``.
         base_plan: the plan config the points modify (horizon, temperature, std, bounds come from it).
         views, image_size: the model's views and render size (for the entries).
         reference: the point the cheapest setting is compared with (the paper's search by default).
+        reference_runs: runs per case of the reference point where it is too slow for ``runs`` (at most
+            ``runs``; its runs are the first ones of every other point, so the paired comparison uses them).
     """
     out = Path(out)
     names = [p.name for p in points]
     if len(set(names)) != len(names):
         raise ConfigError(f"search points must differ: {names}")
-    summary = {"checkpoint": str(checkpoint), "runs_per_case": runs, "seed": seed, "suites": {}}
+    per_suite = runs if isinstance(runs, dict) else {suite: runs for suite in suites}
+    if min(per_suite.values()) < 1 or (reference_runs is not None and reference_runs < 1):
+        raise ConfigError(f"runs {runs!r} / reference_runs {reference_runs!r}: must be >= 1")
+    summary = {
+        "checkpoint": str(checkpoint),
+        "runs_per_case": per_suite,
+        "reference_runs_per_case": reference_runs,
+        "seed": seed,
+        "suites": {},
+    }
     for suite, tasks in suites.items():
+        n = per_suite[suite]
+        counts = {p.name: min(n, reference_runs or n) if p.name == reference.name else n for p in points}
         entries = [
             Entry(
                 p.name, "cem", checkpoints=[str(checkpoint)], plan=p.plan(base_plan), views=views, image_size=image_size
             )
             for p in points
         ]
-        results = evaluate(
-            entries,
-            tasks,
-            runs,
-            seed,
-            out / suite,
-            workers=workers,
-            title=f"planner search, {suite}",
-            progress=progress,
-            max_steps=max_steps,
-            device=device,
-        )
-        seconds = {p.name: _plan_seconds(out / suite, p.name, tasks, runs) for p in points}
-        summary["suites"][suite] = summarize(results, points, reference, seconds)
+        for count in sorted(set(counts.values()), reverse=True):
+            evaluate(
+                [e for e in entries if counts[e.name] == count],
+                tasks,
+                count,
+                seed,
+                out / suite,
+                workers=workers,
+                title=f"planner search, {suite}",
+                progress=progress,
+                max_steps=max_steps,
+                device=device,
+            )
+        results = write_results(out / suite, entries, tasks, counts, title=f"planner search, {suite}")
+        seconds = {p.name: _plan_seconds(out / suite, p.name, tasks, counts[p.name]) for p in points}
+        paired = {}
+        if reference.name in counts:
+            keyed = {
+                name: {(r["task"], r["run"]): r for r in load_records(out / suite, name, tasks, c)}
+                for name, c in counts.items()
+            }
+            paired = {name: paired_comparison(keyed[name], keyed[reference.name]) for name in counts}
+        summary["suites"][suite] = summarize(results, points, reference, seconds, paired)
     write_json(out / "search.json", summary, indent=1)
     write_text(out / "search.md", markdown(summary, str(checkpoint)))
     plot(summary, out / "search.png")
@@ -298,7 +354,19 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", required=True, help="results directory (resumable)")
     ap.add_argument("--suites", nargs="+", default=list(SUITES), choices=SUITES)
     ap.add_argument("--tasks", default=None, help="comma-separated subset of each suite's cases")
-    ap.add_argument("--runs", type=int, default=1, help="runs per case (the paper: 10)")
+    ap.add_argument(
+        "--runs", type=int, nargs="+", default=[1], help="runs per case (the paper: 10), one value or one per --suites"
+    )
+    ap.add_argument(
+        "--reference-runs", type=int, default=None, help="fewer runs per case for the reference point (the slowest)"
+    )
+    ap.add_argument(
+        "--point",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="run these points (cem-N64-I2-k8-cold, mppi-N32-I1-warm) instead of the grid; repeatable",
+    )
     ap.add_argument("--samples", type=int, nargs="+", default=[16, 32, 64, 128, 256, 800])
     ap.add_argument("--iterations", type=int, nargs="+", default=[1, 2, 3])
     ap.add_argument("--warm-start", nargs="+", choices=("off", "on"), default=["off", "on"])
@@ -312,21 +380,24 @@ def main(argv=None) -> dict:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--list", action="store_true", help="print the points and their rollouts, run nothing")
     args = ap.parse_args(argv)
-    if args.runs < 1 or args.workers < 1:
+    if min(args.runs) < 1 or args.workers < 1:
         raise ConfigError(f"--runs {args.runs} and --workers {args.workers}: both must be >= 1")
-    points = grid(
-        args.samples, args.iterations, [w == "on" for w in args.warm_start], args.optimizers, args.elite_fractions
-    )
+    if len(args.runs) not in (1, len(args.suites)):
+        raise ConfigError(f"--runs {args.runs}: give one value or one per suite ({args.suites})")
+    runs = dict(zip(args.suites, args.runs * len(args.suites) if len(args.runs) == 1 else args.runs, strict=True))
+    if args.point:
+        points = sorted({SearchPoint.parse(n) for n in args.point}, key=lambda p: (p.rollouts, p.name))
+    else:
+        points = grid(
+            args.samples, args.iterations, [w == "on" for w in args.warm_start], args.optimizers, args.elite_fractions
+        )
     if not args.no_reference and PAPER_POINT.name not in {p.name for p in points}:
         points = sorted([*points, PAPER_POINT], key=lambda p: (p.rollouts, p.name))
     if args.list:
         for p in points:
             print(f"{p.name}: {p.rollouts} rollouts per planning step")
         return {"points": [p.name for p in points]}
-    from duetwm.config import load_config
-    from duetwm.eval.runner import suite_tasks
-    from duetwm.plan.config import plan_preset, plan_presets
-    from duetwm.train.checkpoint import load_world_model
+    from duetwm.train.checkpoint import load_world_model  # torch and the model code: not needed for --list
 
     cfg = load_world_model(args.checkpoint, device="cpu", with_encoder=False)[1]
     if args.plan is None:
@@ -349,13 +420,14 @@ def main(argv=None) -> dict:
         args.out,
         suites,
         points,
-        args.runs,
+        runs,
         base,
         list(cfg.model.views),
         cfg.encoder.image_size,
         seed=args.seed,
         workers=args.workers,
         max_steps=args.max_steps,
+        reference_runs=args.reference_runs,
         device=args.device,
     )
     print(Path(args.out, "search.md").read_text())
