@@ -6,7 +6,8 @@ Run by ``benchmarks/gpu_check.sh`` (which bounds it to 8 minutes) on a machine w
    of 1280) for ``--steps`` optimiser steps from synthetic features, bf16 autocast, SDPA attention,
    fused AdamW; reports clips/s, model TFLOP/s, MFU against the card's dense bf16 peak, peak memory;
 2. **plan**: one paper planning step (CEM N=800, top-50, I=2, H=1, both heads, KV-cached rollouts,
-   bf16) and one real-time step (the paper's hardware budget: N=500, I=1), eager and with
+   bf16), one step of the `realtime` preset (the serving default) and one of the paper's hardware budget
+   (N=500, I=1), eager and (paper and realtime) with
    ``torch.compile`` on the heads (compile time reported apart);
 3. **check**: a small model's rollouts on CUDA (fp32 and bf16) against the CPU in fp32, and one
    planning step's chosen actions from the same seed on both.
@@ -205,7 +206,7 @@ def main(argv=None) -> int:
     ap.add_argument("--dry-run", action="store_true", help="tiny sizes on the CPU: checks every stage runs")
     args = ap.parse_args(argv)
 
-    from duetwm.config import load_config, plan_preset
+    from duetwm.config import load_config, plan_preset, plan_preset_fields
     from duetwm.models.world_model import build_world_model
     from duetwm.plan.config import PlanConfig
 
@@ -217,15 +218,16 @@ def main(argv=None) -> int:
     torch.backends.cuda.matmul.allow_tf32 = True
     model_cfg = load_config("paper-duet-dino").model  # 2 x (24 x 1024) heads, 2 cross-view blocks per view
     enc_dim, grid = 1280, (14, 14)  # DINOv3 ViT-H+/16 at 224 px
-    sim, hw = (
-        PlanConfig(dtype="bfloat16", chunk_size=800),
-        replace(plan_preset("paper-hardware"), dtype="bfloat16", chunk_size=500),
-    )
+    sim = PlanConfig(dtype="bfloat16", chunk_size=800)
+    rt = replace(sim, **plan_preset_fields("realtime"))  # the serving default's search over the paper's std
+    rt = replace(rt, chunk_size=rt.samples)
+    hw = replace(plan_preset("paper-hardware"), dtype="bfloat16", chunk_size=500)
     steps, batch, repeats = args.steps, args.batch, args.repeats
     if args.dry_run:
         model_cfg = replace(model_cfg, depth=2, width=64, heads=4, xattn_depth=1, xattn_heads=4)
         enc_dim, grid = 32, (4, 4)
         sim, hw = replace(sim, samples=32, topk=4), replace(hw, samples=16, topk=4)
+        rt = replace(rt, samples=min(rt.samples, 8), topk=min(rt.topk, 2), chunk_size=min(rt.samples, 8))
         steps, batch, repeats = min(steps, 2), min(batch, 2), min(repeats, 1)
     result = {
         "ok": True,
@@ -250,7 +252,8 @@ def main(argv=None) -> int:
     P = grid[0] * grid[1]
     result["plan"] = {
         "paper_step": bench_plan(model, sim, P, enc_dim, device, repeats, "paper step (eager)"),
-        "realtime_step": bench_plan(model, hw, P, enc_dim, device, repeats, "real-time step (eager)"),
+        "realtime_step": bench_plan(model, rt, P, enc_dim, device, repeats, "realtime step (eager)"),
+        "hardware_step": bench_plan(model, hw, P, enc_dim, device, repeats, "hardware-budget step (eager)"),
     }
     elapsed = time.perf_counter() - t_start
     if args.dry_run:  # inductor's C++ compile of the heads takes many minutes on 2 CPU cores
@@ -264,7 +267,7 @@ def main(argv=None) -> int:
                 cm, sim, P, enc_dim, device, repeats, "paper step (compiled)"
             )
             result["plan"]["realtime_step_compiled"] = bench_plan(
-                cm, hw, P, enc_dim, device, repeats, "real-time step (compiled)"
+                cm, rt, P, enc_dim, device, repeats, "realtime step (compiled)"
             )
             del cm
         except Exception as e:  # a compiler failure is a finding, not a crash of the whole check

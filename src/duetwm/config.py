@@ -190,12 +190,21 @@ def plan_presets() -> list[str]:
     return sorted(p.stem for p in PLAN_PRESET_DIR.glob("*.yaml"))
 
 
-def plan_preset(name: str, **overrides) -> PlanConfig:
-    """A :class:`PlanConfig` from the preset ``configs/plan/NAME.yaml``, with field overrides."""
+def plan_preset_fields(name: str) -> dict:
+    """The fields the preset ``configs/plan/NAME.yaml`` sets (checked against :class:`PlanConfig`).
+
+    ``duet serve --plan NAME`` lays these over the checkpoint's own plan config, so that a search-only
+    preset (``realtime``: samples, top-k, iterations) keeps the model's sampling std and bounds."""
     if name not in plan_presets():
         raise ConfigError(f"config field 'plan' = {name!r}: unknown planner preset (known: {plan_presets()})")
     data = yaml.safe_load((PLAN_PRESET_DIR / f"{name}.yaml").read_text()) or {}
-    return dataclasses.replace(from_dict(PlanConfig, data, "plan"), **overrides)
+    from_dict(PlanConfig, data, "plan")  # unknown fields and bad values name the field
+    return data
+
+
+def plan_preset(name: str, **overrides) -> PlanConfig:
+    """A :class:`PlanConfig` from the preset ``configs/plan/NAME.yaml`` over the defaults, with field overrides."""
+    return dataclasses.replace(from_dict(PlanConfig, plan_preset_fields(name), "plan"), **overrides)
 
 
 def load_config(name_or_path: str | Path | dict, overrides: dict | None = None) -> Config:

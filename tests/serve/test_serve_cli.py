@@ -5,8 +5,9 @@ import pytest
 from serve_helpers import home_state, write_goal_dir
 
 from duetwm.cli import build_parser
+from duetwm.config import plan_preset_fields
 from duetwm.errors import ConfigError, DuetError
-from duetwm.serve.cli import _serve_config
+from duetwm.serve.cli import _serve_config, plan_flags
 from duetwm.serve.policy import build_policy, load_goal
 
 
@@ -69,3 +70,36 @@ def test_velocity_chunk_and_client_resize_options():
         _serve_config(None, None, False, chunk=0)
     with pytest.raises(SystemExit):
         build_parser().parse_args(["serve", "--client-resize", "crop"])
+
+
+def test_plan_preset_is_laid_over_the_models_own_plan(tmp_path):
+    assert build_parser().parse_args(["serve", "--demo"]).plan == "realtime"  # the serving default
+    search = {"optimizer", "samples", "topk", "iterations", "warm_start"}
+    realtime = plan_preset_fields("realtime")
+    assert realtime and set(realtime) <= search  # search size only: the model keeps its std and bounds
+    goal = [str(write_goal_dir(tmp_path / "g", state=home_state()))]
+    base = build_policy(goal=goal, demo=True, plan="checkpoint").plan_cfg
+    served = build_policy(goal=goal, demo=True).plan_cfg
+    for key in search:
+        assert getattr(served, key) == realtime.get(key, getattr(base, key))
+    assert (served.init_std, served.temperature, served.max_action) == (
+        base.init_std,
+        base.temperature,
+        base.max_action,
+    )
+    hardware = build_policy(goal=goal, demo=True, plan="paper-hardware").plan_cfg
+    assert (hardware.samples, hardware.iterations, hardware.temperature) == (500, 1, base.temperature)
+    # flags win over the preset; --samples keeps top-k valid, --horizon executes one step
+    flags = plan_flags(samples=40, iterations=None, horizon=3)
+    assert flags == {"samples": 40, "topk": 5, "horizon": 3, "execute": 1}
+    both = build_policy(goal=goal, demo=True, plan_overrides=flags).plan_cfg
+    assert (both.samples, both.topk, both.horizon, both.iterations) == (
+        40,
+        5,
+        3,
+        realtime.get("iterations", base.iterations),
+    )
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["serve", "--demo", "--plan", "fastest"])
+    with pytest.raises(ConfigError, match="fastest"):
+        build_policy(goal=goal, demo=True, plan="fastest")

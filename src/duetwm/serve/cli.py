@@ -20,7 +20,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from duetwm.config import add_command, add_set_argument
+from duetwm.config import add_command, add_set_argument, plan_presets
 
 
 def _serve_config(
@@ -72,13 +72,13 @@ def run(args: argparse.Namespace) -> int:
     api_key = args.api_key or os.environ.get("DUET_API_KEY") or None
     if args.host not in ("127.0.0.1", "localhost", "::1") and api_key is None and args.protocol == "openpi":
         print(f"duet serve: warning: listening on {args.host} without an API key", file=sys.stderr)
-    overrides = {"samples": args.samples, "iterations": args.iterations, "horizon": args.horizon}
     policy = build_policy(
         args.checkpoint,
         args.goal,
         demo=args.demo,
         serve_cfg=serve_cfg,
-        plan_overrides=_fit_topk(overrides),
+        plan=args.plan,
+        plan_overrides=plan_flags(samples=args.samples, iterations=args.iterations, horizon=args.horizon),
         device=args.device,
         log_path=args.log,
     )
@@ -121,14 +121,17 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _fit_topk(overrides: dict) -> dict:
-    """Keep ``topk <= samples`` when ``--samples`` shrinks the sample count."""
-    out = {k: v for k, v in overrides.items() if v is not None}
-    if "samples" in out:
-        out["topk"] = max(1, min(out["samples"] // 8, 50))
-    if "horizon" in out:
-        out["execute"] = 1
-    return out
+def plan_flags(**flags) -> dict:
+    """The ``--samples/--iterations/--horizon`` flags given (``None``: not given) as plan fields.
+
+    ``--samples`` also sets ``topk`` to an eighth of the samples (at most 50) so that it stays valid, and
+    ``--horizon`` sets ``execute`` to 1."""
+    given = {k: v for k, v in flags.items() if v is not None}
+    if "samples" in given:
+        given["topk"] = max(1, min(given["samples"] // 8, 50))
+    if "horizon" in given:
+        given["execute"] = 1
+    return given
 
 
 def add_parser(subparsers) -> None:
@@ -163,6 +166,13 @@ def add_parser(subparsers) -> None:
         "before the model's own data.resize",
     )
     p.add_argument("--config", metavar="YAML", help="serve settings (ServeConfig fields, safety: section)")
+    p.add_argument(
+        "--plan",
+        default="realtime",
+        choices=["checkpoint", *plan_presets()],
+        help="planner preset laid over the checkpoint's plan config (default realtime: the cheapest search that "
+        "planned as well as the paper's on the CPU study, docs/performance.md); checkpoint: its own settings",
+    )
     p.add_argument("--samples", type=int, default=None, help="CEM samples per iteration (paper hardware: 500)")
     p.add_argument("--iterations", type=int, default=None, help="CEM iterations (paper hardware: 1)")
     p.add_argument("--horizon", type=int, default=None, help="planning horizon H")

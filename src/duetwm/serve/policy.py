@@ -598,6 +598,7 @@ def build_policy(
     *,
     demo: bool = False,
     serve_cfg=None,
+    plan: str = "realtime",
     plan_overrides: dict | None = None,
     device: str = "cpu",
     log_path: str | None = None,
@@ -610,10 +611,15 @@ def build_policy(
         demo: use the analytic world model (privileged state, no images) instead of a checkpoint.
             For testing clients and the protocol only; it cannot see the scene.
         serve_cfg: :class:`~duetwm.serve.config.ServeConfig` (default: defaults).
-        plan_overrides: fields replaced in the planner config (``samples``, ``iterations``, ...).
+        plan: planner preset (``configs/plan/NAME.yaml``) whose fields replace the checkpoint's planner
+            settings, the rest staying the model's; ``realtime`` (the default) sets only the search size,
+            the cheapest that planned as well as the paper's search (docs/performance.md); ``checkpoint``
+            keeps the checkpoint's settings.
+        plan_overrides: fields replaced after the preset (``samples``, ``iterations``, ...).
         device: torch device.
         log_path: JSON-lines decision log.
     """
+    from duetwm.config import plan_preset_fields
     from duetwm.plan.config import PlanConfig
 
     serve_cfg = serve_cfg or ServeConfig()
@@ -629,8 +635,9 @@ def build_policy(
 
         model, cfg = load_world_model(checkpoint, device=device, with_encoder=True)
         plan_cfg, name, data_resize = cfg.plan, f"{cfg.name} ({Path(checkpoint).name})", cfg.data.resize
-    if plan_overrides:
-        plan_cfg = replace(plan_cfg, **{k: v for k, v in plan_overrides.items() if v is not None})
+    fields = {} if plan == "checkpoint" else dict(plan_preset_fields(plan))
+    fields.update({k: v for k, v in (plan_overrides or {}).items() if v is not None})
+    plan_cfg = replace(plan_cfg, **fields)
     goal_obj = load_goal(goal, tuple(model.views)) if goal else None
     return Policy(
         model,

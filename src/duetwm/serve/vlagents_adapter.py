@@ -55,6 +55,8 @@ class DuetAgent(Agent):
         action_mode: ``xyzrpy`` (absolute eef targets) or ``joints``.
         side_camera / wrist_camera: camera names in ``SingleObs.cameras``.
         device: torch device when building from a checkpoint.
+        plan: planner preset laid over the checkpoint's plan when building from it (``realtime``, the
+            serving default, or ``checkpoint``; see :func:`duetwm.serve.policy.build_policy`).
     """
 
     def __init__(
@@ -66,6 +68,7 @@ class DuetAgent(Agent):
         side_camera: str = "rgb_side",
         wrist_camera: str = "rgb_wrist",
         device: str = "cpu",
+        plan: str = "realtime",
         **kwargs: Any,
     ) -> None:
         super().__init__(
@@ -82,6 +85,7 @@ class DuetAgent(Agent):
         self.policy = policy
         self._goal = goal
         self._device = device
+        self._plan = plan
         self.action_mode = action_mode
         self.side_camera, self.wrist_camera = side_camera, wrist_camera
         self.session = None
@@ -92,7 +96,7 @@ class DuetAgent(Agent):
         """Heavy set-up (model, encoder, goal latents, robot model); VLAgents calls it in a thread."""
         if self.policy is None:
             goal = [self._goal] if isinstance(self._goal, str) else self._goal
-            self.policy = build_policy(checkpoint=self.checkpoint_path, goal=goal, device=self._device)
+            self.policy = build_policy(checkpoint=self.checkpoint_path, goal=goal, plan=self._plan, device=self._device)
         want = "joint" if self.action_mode == "joints" else "eef"
         if self.policy.cfg.action_space != want:
             from dataclasses import replace
