@@ -5,6 +5,7 @@ import json
 import pytest
 
 from duetwm.cli import main
+from duetwm.eval.runner import run_seed, suite_tasks
 
 
 @pytest.mark.slow
@@ -35,7 +36,8 @@ def test_duet_eval_baselines_on_real_sim(tmp_path, capsys):
     assert ent["oracle"]["overall"]["fpe_mean"] < 5.0 < ent["zero"]["overall"]["fpe_mean"]
     assert "| -- | -- | oracle | 1 | 100.0% [21, 100] |" in (out / "results.md").read_text()
     run = json.loads((out / "runs" / "oracle" / "reach_apple" / "run0000.json").read_text())
-    assert run["steps"] == 8 and run["seed"] == 0
+    # a --tasks subset replays the whole suite's runs: reach_apple keeps its seed from the suite
+    assert run["steps"] == 8 and run["seed"] == run_seed(0, suite_tasks("reach").index("reach_apple"), 0) > 0
 
 
 @pytest.mark.parametrize(

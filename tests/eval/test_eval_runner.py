@@ -92,6 +92,28 @@ def test_resume_with_different_settings_is_refused(point_env, tmp_path):
     assert [e["name"] for e in saved["entries"]] == ["zero", "random"]
 
 
+def test_task_subset_replays_the_suites_seeds_and_refuses_old_subset_seeds(point_env, tmp_path):
+    whole = {j["task"]: j["seed"] for j in build_jobs(_entries()[:1], ["t0", "t1", "t2"], runs=1, seed=3)}
+    sub = build_jobs(_entries()[:1], ["t2"], runs=1, seed=3, task_indices=[2])
+    assert [j["seed"] for j in sub] == [whole["t2"]]
+    with pytest.raises(ConfigError, match="task_indices"):
+        build_jobs(_entries()[:1], ["t1", "t2"], runs=1, seed=3, task_indices=[2])
+    evaluate([Entry("zero", "zero")], ["t1"], runs=1, seed=0, out=tmp_path, progress=False)  # t1 at position 0
+    with pytest.raises(ConfigError, match=r"\['t1'\] resume with other seeds"):
+        evaluate([Entry("zero", "zero")], ["t1"], runs=1, seed=0, out=tmp_path, progress=False, task_indices=[1])
+
+
+def test_resume_accepts_runs_saved_before_a_plan_field_existed(point_env, tmp_path):
+    evaluate([Entry("random", "random")], ["t0"], runs=1, seed=0, out=tmp_path, progress=False)
+    path = tmp_path / "eval_config.json"
+    saved = json.loads(path.read_text())
+    del saved["entries"][0]["plan"]["select"]  # as written before plan.select was added
+    path.write_text(json.dumps(saved))
+    evaluate([Entry("random", "random")], ["t0"], runs=1, seed=0, out=tmp_path, progress=False)  # its default
+    with pytest.raises(ConfigError, match="different plan"):
+        evaluate([Entry("random", "random", plan=PlanConfig(select="best"))], ["t0"], runs=1, seed=0, out=tmp_path)
+
+
 def test_joining_two_models_of_one_view_is_refused(monkeypatch):
     import duetwm.train.checkpoint
 

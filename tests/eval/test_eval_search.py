@@ -6,7 +6,7 @@ import pytest
 
 from duetwm.errors import ConfigError
 from duetwm.eval import runner
-from duetwm.eval.runner import run_path
+from duetwm.eval.runner import run_path, suite_tasks
 from duetwm.eval.search import PAPER_POINT, SearchPoint, grid, run_search
 from duetwm.eval.stats import wilson_interval
 from duetwm.plan.analytic import AnalyticWorldModel
@@ -180,6 +180,7 @@ def test_command_line_runs_the_named_points_over_the_checkpoints_plan(point_env,
     plans = {e["name"]: e["plan"] for e in saved["entries"]}
     assert plans["mppi-N8-I1-warm"]["init_std"] == list(cfg.plan.init_std)  # over the checkpoint's own plan
     assert saved["max_steps"] == 3 and "## reach" in capsys.readouterr().out
+    assert saved["task_indices"] == [suite_tasks("reach").index("reach_apple")]  # the suite's seeds
     with pytest.raises(ConfigError, match="one value or one per suite"):
         main([*argv[:6], "--runs", "1", "2", "3"])
     with pytest.raises(ConfigError, match="search point"):

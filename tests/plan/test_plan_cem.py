@@ -101,6 +101,24 @@ def test_per_view_rule_sums_normalised_view_costs():
     assert 0 < costs["joint"] < 1 and 0 < costs["per_view"] < 2 and costs["joint"] != costs["per_view"]
 
 
+def test_plan_normalization_overrides_the_models_rule():
+    s = torch.tensor([0.5, 0.0, 0.3, 3.1, 0.0, 0.2, 0.0])
+    g = geometry.apply_action(s, torch.tensor([0.04, 0.0, 0.0, 0.0, 0.0, 0.3, 0.0]))
+    joint, per_view = AnalyticWorldModel(cost_normalization="joint"), AnalyticWorldModel(cost_normalization="per_view")
+
+    def plan(model, **over):
+        cfg = PlanConfig(samples=32, topk=4, iterations=2, **over)
+        z, goal = model.latents_from_states(s), model.latents_from_states(g)
+        return CEMPlanner(cfg).plan(model, z, s, goal, torch.Generator().manual_seed(0))
+
+    imposed, own, default = plan(joint, normalization="per_view"), plan(per_view), plan(joint)
+    assert torch.equal(imposed.actions, own.actions) and imposed.cost == own.cost
+    assert not torch.equal(default.actions, own.actions)
+    assert torch.equal(plan(per_view, normalization="joint").actions, default.actions)
+    with pytest.raises(ConfigError, match="plan.normalization"):
+        PlanConfig(normalization="sum")
+
+
 def test_topk_weights_sum_to_one_and_favour_low_costs():
     costs = torch.tensor([5.0, 0.1, 3.0, 0.2, 9.0, 0.3])
     idx, w = topk_weights(costs, 3, temperature=0.1)
@@ -125,6 +143,50 @@ def test_analytic_model_plans_toward_goal_pose():
     before = float(geometry.position_error(s[:3], g[:3]))
     after = float(geometry.position_error(geometry.apply_action(s, res.actions[0])[:3], g[:3]))
     assert after < 0.3 * before and res.cost < 0.5
+
+
+class StayModel(SequenceModel):
+    """Every move takes the prediction away from the goal: not moving is the optimum."""
+
+    def rollout(self, z0, s0, actions):
+        B, H, _ = actions.shape
+        return {"side": (1.0 + (actions / self.scale).abs()).unsqueeze(1).expand(B, H, H, 7)}
+
+
+def test_select_best_does_not_move_when_every_move_is_worse():
+    goal = {"side": torch.zeros(2, 7)}
+    cfg = dict(samples=16, topk=4, iterations=2, horizon=2)
+    mean = _plan(PlanConfig(**cfg), model=StayModel(), goal=goal)
+    best = _plan(PlanConfig(**cfg, select="best"), model=StayModel(), goal=goal)
+    assert mean.cost > 1.0 and float(mean.actions.abs().max()) > 0  # the paper's mean moves anyway
+    assert best.cost == 1.0 and torch.equal(best.actions, torch.zeros(2, 7))
+    assert best.info["view_costs"] == best.info["baseline"]
+
+
+def test_select_best_stays_under_the_per_view_rule_too():
+    # not moving costs one per view there (2 for two views), not 1: a far move scoring 1.5 must still win
+    s = torch.tensor([0.5, 0.0, 0.3, 3.1, 0.0, 0.2, 0.0])
+    g = geometry.apply_action(s, torch.tensor([0.2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]))  # beyond one 6 cm step
+    model = AnalyticWorldModel(cost_normalization="per_view")
+    cfg = PlanConfig(samples=32, topk=4, iterations=2, select="best")
+    res = CEMPlanner(cfg).plan(
+        model, model.latents_from_states(s), s, model.latents_from_states(g), torch.Generator().manual_seed(0)
+    )
+    assert float(res.actions[0, 0]) > 0.01 and 1.0 < res.cost < 2.0
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_select_best_returns_the_lowest_scored_candidate(seed):
+    cfg = dict(samples=12, topk=3, iterations=2, horizon=2, temperature=0.1)
+    mean, best = _plan(PlanConfig(**cfg), seed), _plan(PlanConfig(**cfg, select="best"), seed)
+    assert best.cost <= min(mean.cost, mean.info["best_sample_cost"], 1.0)
+    assert best.cost in (mean.cost, mean.info["best_sample_cost"], 1.0)
+    # the reported cost is the returned sequence's own
+    z, goal = {"side": torch.zeros(2, 7)}, {"side": TARGET / SequenceModel.scale}
+    again, _ = PlanningCost(SequenceModel(), z, torch.zeros(7), goal, 2)(best.actions.unsqueeze(0))
+    assert abs(float(again[0]) - best.cost) < 1e-6
+    with pytest.raises(ConfigError, match="plan.select"):
+        PlanConfig(select="last")
 
 
 def test_warm_start_shift_and_bad_init_mean():

@@ -44,7 +44,11 @@ def add_parser(subparsers) -> None:
         "(repeatable; default: cem if checkpoints are given)",
     )
     p.add_argument("--suite", required=True, choices=SUITES)
-    p.add_argument("--tasks", default=None, help="comma-separated subset of the suite's tasks")
+    p.add_argument(
+        "--tasks",
+        default=None,
+        help="comma-separated subset of the suite's tasks (each keeps its seeds from the whole suite)",
+    )
     p.add_argument(
         "--runs",
         type=int,
@@ -291,11 +295,13 @@ def _eval_main(args) -> int:
     if args.max_steps is not None and args.max_steps < 1:
         raise ConfigError(f"--max-steps {args.max_steps}: must be >= 1")
     tasks = suite_tasks(args.suite)  # case names; runner.case_of parses them back
+    task_indices = None
     if args.tasks:
         wanted = [t.strip() for t in args.tasks.split(",") if t.strip()]
         unknown = [t for t in wanted if t not in tasks]
         if unknown:
             raise ConfigError(f"--tasks: {unknown} not in suite {args.suite!r} (tasks: {tasks})")
+        task_indices = [tasks.index(t) for t in wanted]  # the suite's seeds: a subset replays its runs
         tasks = wanted
     entries = build_entries(args)
     results = evaluate(
@@ -311,6 +317,7 @@ def _eval_main(args) -> int:
         max_steps=args.max_steps,
         stop_on_success=args.stop_on_success,
         device=args.device,
+        task_indices=task_indices,
     )
     out = Path(args.out)
     if args.json:

@@ -116,11 +116,25 @@ def case_of(task) -> dict:
     return {"task": task.task, "background": task.background, "layout": task.layout, "camera_seed": task.camera_seed}
 
 
-def build_jobs(entries: list[Entry], tasks: list, runs: int, seed: int, shard: tuple[int, int] = (0, 1)) -> list[dict]:
-    """All ``(entry, task, run)`` jobs in a fixed order, then this shard's share of them."""
+def build_jobs(
+    entries: list[Entry],
+    tasks: list,
+    runs: int,
+    seed: int,
+    shard: tuple[int, int] = (0, 1),
+    task_indices: list[int] | None = None,
+) -> list[dict]:
+    """All ``(entry, task, run)`` jobs in a fixed order, then this shard's share of them.
+
+    ``task_indices`` gives each task's index for its seeds (default: its position in ``tasks``), so
+    that a subset of a suite replays the very runs of the whole suite."""
+    if task_indices is None:
+        task_indices = list(range(len(tasks)))
+    if len(task_indices) != len(tasks):
+        raise ConfigError(f"task_indices has {len(task_indices)} entries for {len(tasks)} tasks")
     jobs = []
     for e in entries:
-        for t_idx, task in enumerate(tasks):
+        for t_idx, task in zip(task_indices, tasks):
             name = task if isinstance(task, str) else task.name
             for r in range(runs):
                 jobs.append(
@@ -283,12 +297,14 @@ def evaluate(
     max_steps: int | None = None,
     stop_on_success: bool = False,
     device: str = "cpu",
+    task_indices: list[int] | None = None,
 ) -> dict:
     """Run the (remaining) jobs of this shard, then aggregate everything finished into results files.
 
     ``device`` is where world models and encoders run (``cuda``, ``cuda:1``, ``cpu``); results do not
     depend on it beyond rounding (CEM samples are drawn on the CPU from the per-run seed). ``video``:
     ``none``, ``first`` (an MP4 of run 0 of each task and entry) or ``all`` (of every run).
+    ``task_indices``: each task's index for its seeds (:func:`build_jobs`).
     """
     if video not in VIDEO_MODES:
         raise ConfigError(f"video {video!r}: must be one of {list(VIDEO_MODES)}")
@@ -300,13 +316,14 @@ def evaluate(
         raise ConfigError(f"entry names must be unique: {[e.name for e in entries]}")
     by_name = {e.name: e for e in entries}
     names = [t if isinstance(t, str) else t.name for t in tasks]
-    jobs = build_jobs(entries, tasks, runs, seed, shard)
+    jobs = build_jobs(entries, tasks, runs, seed, shard, task_indices)
     todo = [j for j in jobs if not run_path(out, j["entry"], j["task"], j["run"]).is_file()]
     config = {
         "entries": [_entry_dict(e) for e in entries],
         "tasks": names,
         "runs": runs,
         "seed": seed,
+        **({"task_indices": list(task_indices)} if task_indices is not None else {}),
         "shard": list(shard),
         "max_steps": max_steps,
         "stop_on_success": stop_on_success,
@@ -369,9 +386,18 @@ def _check_resume(path: Path, config: dict) -> list[dict]:
                 f"{path.parent}: resuming with {key}={config[key]!r}, but its finished runs used "
                 f"{key}={old[key]!r}; use a new --out or the same settings"
             )
+    old_index, new_index = _seed_indices(old), _seed_indices(config)
+    moved = [t for t in new_index if t in old_index and old_index[t] != new_index[t]]
+    if moved:
+        raise ConfigError(
+            f"{path.parent}: task(s) {moved} resume with other seeds than their finished runs (a --tasks subset "
+            "written before subsets kept the suite's seeds); use a new --out"
+        )
     saved = {e["name"]: e for e in old.get("entries", [])}
     for e in config["entries"]:
         o = saved.get(e["name"])
+        if o is not None and "plan" in o:
+            o = {**o, "plan": _with_plan_defaults(o["plan"])}
         for key in ("planner", "plan", "image_size"):
             if o is not None and o.get(key) != e[key]:
                 raise ConfigError(
@@ -380,6 +406,18 @@ def _check_resume(path: Path, config: dict) -> list[dict]:
                 )
     saved.update({e["name"]: e for e in config["entries"]})
     return list(saved.values())
+
+
+def _seed_indices(config: dict) -> dict[str, int]:
+    """Task name -> the index its seeds are drawn with (``task_indices``, else its position)."""
+    tasks = config.get("tasks", [])
+    return dict(zip(tasks, config.get("task_indices") or range(len(tasks))))
+
+
+def _with_plan_defaults(plan: dict) -> dict:
+    """A saved plan with the fields added since it was written set to their defaults (which reproduce the
+    behaviour of the code that wrote it), so that adding a plan option does not block resuming."""
+    return {**json.loads(json.dumps(asdict(PlanConfig()))), **plan}
 
 
 def _entry_dict(e: Entry) -> dict:

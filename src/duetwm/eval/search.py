@@ -281,6 +281,7 @@ def run_search(
     reference_runs: int | None = None,
     progress: bool = True,
     device: str = "cpu",
+    task_indices: dict[str, list[int]] | None = None,
 ) -> dict:
     """Evaluate every point on every suite (resumable), then write ``search.json``, ``search.md``, ``search.png``.
 
@@ -288,6 +289,8 @@ def run_search(
         checkpoint: the world model's run directory (planner ``cem`` entries, as ``duet eval --checkpoint``).
         out: results directory; suite ``S`` goes to ``out/S`` (a ``duet eval`` results directory).
         suites: ``{suite: case names}`` (``duetwm.eval.runner.suite_tasks`` gives a suite's cases).
+        task_indices: ``{suite: each case's index for its seeds}`` where ``suites`` holds a subset (default:
+            the cases' positions), as ``duetwm.eval.runner.build_jobs`` takes them.
         points: the settings to run (:func:`grid`).
         runs: runs per case, for every suite or ``{suite: runs}``.
         base_plan: the plan config the points modify (horizon, temperature, std, bounds come from it).
@@ -331,6 +334,7 @@ def run_search(
                 progress=progress,
                 max_steps=max_steps,
                 device=device,
+                task_indices=(task_indices or {}).get(suite),
             )
         results = write_results(out / suite, entries, tasks, counts, title=f"planner search, {suite}")
         seconds = {p.name: _plan_seconds(out / suite, p.name, tasks, counts[p.name]) for p in points}
@@ -406,15 +410,15 @@ def main(argv=None) -> dict:
         base = plan_preset(args.plan)
     else:
         base = load_config(args.plan).plan
-    suites = {}
+    suites, indices = {}, {}
     for s in args.suites:
-        tasks = suite_tasks(s)
+        everything = tasks = suite_tasks(s)
         if args.tasks:
             wanted = [t.strip() for t in args.tasks.split(",") if t.strip()]
             tasks = [t for t in tasks if t in wanted]
             if not tasks:
                 raise ConfigError(f"--tasks {args.tasks!r}: none of them is in suite {s!r}")
-        suites[s] = tasks
+        suites[s], indices[s] = tasks, [everything.index(t) for t in tasks]  # a subset keeps the suite's seeds
     summary = run_search(
         args.checkpoint,
         args.out,
@@ -429,6 +433,7 @@ def main(argv=None) -> dict:
         max_steps=args.max_steps,
         reference_runs=args.reference_runs,
         device=args.device,
+        task_indices=indices,
     )
     print(Path(args.out, "search.md").read_text())
     return summary

@@ -27,7 +27,7 @@ from torch.profiler import record_function
 from duetwm.core import WorldModel
 from duetwm.errors import ConfigError
 from duetwm.plan.config import PlanConfig
-from duetwm.plan.costs import PlanningCost
+from duetwm.plan.costs import PlanningCost, combine
 
 
 @dataclass
@@ -127,7 +127,14 @@ class CEMPlanner:
             generator = torch.Generator().manual_seed(cfg.seed)
         H = cfg.horizon
         cost = PlanningCost(
-            model, z, torch.as_tensor(state, dtype=torch.float32), goal, H, chunk_size=cfg.chunk_size, dtype=cfg.dtype
+            model,
+            z,
+            torch.as_tensor(state, dtype=torch.float32),
+            goal,
+            H,
+            chunk_size=cfg.chunk_size,
+            dtype=cfg.dtype,
+            normalization=None if cfg.normalization == "model" else cfg.normalization,
         )
         if init_mean is None:
             mean = torch.zeros(H, 7)
@@ -141,20 +148,34 @@ class CEMPlanner:
         for _ in range(cfg.iterations):
             with record_function("plan/sample"):
                 actions = self.sample(mean, std, generator)  # [N, H, 7]
-            costs, _ = cost(actions)  # [N]
+            costs, raw = cost(actions)  # [N], {v: [N]}
             with record_function("plan/update"):
                 i_best = int(torch.argmin(costs))
                 if float(costs[i_best]) < best_cost:
                     best_cost, best_actions = float(costs[i_best]), actions[i_best]
+                    best_raw = {v: float(c[i_best]) for v, c in raw.items()}
                 mean, std, summary = self.update(actions, costs, mean, std)
                 iteration_costs.append(summary)
         plan = self.clip(mean)
         final, raw = cost(plan.unsqueeze(0))
+        plan_cost, plan_raw = float(final[0]), {v: float(c[0]) for v, c in raw.items()}
+        if cfg.select == "best":
+            # Every candidate already has its cost: the final mean, the best sample, and not moving (the
+            # baseline itself: 1 under the joint rule, one per view under per_view).
+            stay = float(
+                combine({v: c.reshape(1) for v, c in cost.baseline.items()}, cost.baseline, cost.normalization)
+            )
+            options = [
+                (plan_cost, plan, plan_raw),
+                (best_cost, best_actions, best_raw),
+                (stay, torch.zeros(H, 7), {v: float(c) for v, c in cost.baseline.items()}),
+            ]
+            plan_cost, plan, plan_raw = min(options, key=lambda o: o[0])
         return PlanResult(
             actions=plan,
-            cost=float(final[0]),
+            cost=plan_cost,
             info={
-                "view_costs": {v: float(c[0]) for v, c in raw.items()},
+                "view_costs": plan_raw,
                 "baseline": {v: float(c) for v, c in cost.baseline.items()},
                 "best_sample_cost": best_cost,
                 "best_sample_actions": best_actions.tolist(),

@@ -30,6 +30,16 @@ class PlanConfig:
             are clipped to ``[-max_action, +max_action]``. The default is the simulator's per-step limit
             (6 cm, 0.3 rad per axis per 0.25 s step), which also passes the server's default safety
             limits (12 cm, 0.6 rad per step) on every diagonal.
+        normalization: how the per-view goal costs combine (:mod:`duetwm.plan.costs`). ``model``: the
+            model's own rule (``joint`` for DUET, the paper's eq. 7: the views' summed costs over the
+            zero-action rollout's; ``per_view`` for the independent baseline). ``joint`` / ``per_view``
+            impose one; ``per_view`` weighs each view by its own zero-action cost, so a view whose
+            features differ more from the goal in every pose (a wrist camera) does not drown the other.
+            Ours.
+        select: which sequence a planning step returns. ``mean``: the final CEM / MPPI mean (the paper's).
+            ``best``: the lowest-cost of the final mean, the best sequence sampled in any iteration and
+            the zero-action sequence (the normaliser itself), so a step never executes a plan its own cost
+            scores worse than not moving. Ours; it costs no extra rollouts.
         min_std: floor on the proposal standard deviation.
         momentum: blend of the previous mean/std into each update (0 = paper).
         warm_start: initialise the mean from the previous step's plan shifted by ``execute``.
@@ -47,6 +57,8 @@ class PlanConfig:
     temperature: float = 1.0
     init_std: tuple[float, ...] = (0.05, 0.05, 0.05, 0.2, 0.2, 0.2, 0.5)
     max_action: tuple[float, ...] = (0.06, 0.06, 0.06, 0.3, 0.3, 0.3, 1.0)
+    normalization: Literal["model", "joint", "per_view"] = "model"
+    select: Literal["mean", "best"] = "mean"
     min_std: float = 1e-3
     momentum: float = 0.0
     warm_start: bool = False
@@ -74,4 +86,11 @@ class PlanConfig:
             self.execute,
             f"must be in [1, plan.horizon={self.horizon}]",
         )
+        check(
+            self.normalization in ("model", "joint", "per_view"),
+            "plan.normalization",
+            self.normalization,
+            "must be 'model', 'joint' or 'per_view'",
+        )
+        check(self.select in ("mean", "best"), "plan.select", self.select, "must be 'mean' or 'best'")
         check(self.dtype in ("float32", "bfloat16"), "plan.dtype", self.dtype, "must be 'float32' or 'bfloat16'")

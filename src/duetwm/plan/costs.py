@@ -64,6 +64,7 @@ class PlanningCost:
         horizon: H.
         chunk_size: samples per rollout call.
         dtype: ``float32`` or ``bfloat16`` autocast of the rollouts.
+        normalization: ``joint`` or ``per_view`` instead of the model's own rule (``None``: the model's).
     """
 
     def __init__(
@@ -75,6 +76,7 @@ class PlanningCost:
         horizon: int,
         chunk_size: int = 1024,
         dtype: str = "float32",
+        normalization: str | None = None,
     ):
         self.model = model
         self.views = tuple(model.views)
@@ -103,7 +105,7 @@ class PlanningCost:
         self.horizon = horizon
         self.chunk_size = chunk_size
         self.dtype = dtype
-        self.normalization = model.cost_normalization
+        self.normalization = normalization or model.cost_normalization
         zero = torch.zeros(1, horizon, 7, dtype=torch.float32)
         self.baseline = {v: c[0] for v, c in self.raw(zero).items()}  # {v: scalar}
         self.rollouts = 0  # number of sampled sequences scored (for FLOP accounting)
