@@ -86,31 +86,44 @@ def render(size: int, anchors: int, neighbours: int, seed: int) -> dict:
 
 
 def view_costs(data: dict, size: int, block: int) -> dict[str, np.ndarray]:
-    """Per view, every pose's L1 distance to its task's goal in layer-normalised features of ``block``."""
+    """Per view, every pose's L1 distance to its task's goal in layer-normalised features of ``block``
+    (the planner's :func:`duetwm.plan.costs.view_costs`)."""
     import torch
     import torch.nn.functional as F
 
     from duetwm.encoders.build import build_encoder
     from duetwm.encoders.config import EncoderConfig
+    from duetwm.plan import costs
 
     enc = build_encoder(EncoderConfig(image_size=size, block=block))
-    goal_of = {int(t): i for i, (t, a) in enumerate(zip(data["task"], data["anchor"])) if a == -1}
-    out = {}
+    feats = {}
     for v in ("side", "wrist"):
         f = enc.encode(torch.from_numpy(data[v]).permute(0, 3, 1, 2)).float()  # [N, P, D]
-        f = F.layer_norm(f, (f.shape[-1],))
-        g = f[[goal_of[int(t)] for t in data["task"]]]
-        out[v] = (f - g).abs().mean(dim=(1, 2)).numpy()
+        feats[v] = F.layer_norm(f, (f.shape[-1],))
+    out = {v: np.zeros(len(data["task"])) for v in feats}
+    for i in np.flatnonzero(data["anchor"] == -1):  # each task's goal
+        rows = np.flatnonzero(data["task"] == data["task"][i])
+        for v, c in costs.view_costs(
+            {v: f[rows] for v, f in feats.items()}, {v: f[i] for v, f in feats.items()}
+        ).items():
+            out[v][rows] = c.numpy()
     return out
 
 
 def rule_costs(c: dict[str, np.ndarray], idx: list[int], anchor: int) -> dict[str, np.ndarray]:
-    s, w = c["side"][idx], c["wrist"][idx]
+    """Each rule's cost of the poses ``idx``, normalised at ``anchor`` as the planner normalises at its
+    current pose (:func:`duetwm.plan.costs.combine`)."""
+    import torch
+
+    from duetwm.plan.costs import combine
+
+    now = {v: torch.from_numpy(c[v][idx]) for v in ("side", "wrist")}
+    base = {v: torch.tensor(c[v][anchor]) for v in ("side", "wrist")}
     return {
-        "joint": s + w,
-        "per_view": s / c["side"][anchor] + w / c["wrist"][anchor],
-        "side": s,
-        "wrist": w,
+        "joint": combine(now, base, "joint").numpy(),
+        "per_view": combine(now, base, "per_view").numpy(),
+        "side": c["side"][idx],
+        "wrist": c["wrist"][idx],
     }
 
 

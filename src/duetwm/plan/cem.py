@@ -27,7 +27,7 @@ from torch.profiler import record_function
 from duetwm.core import WorldModel
 from duetwm.errors import ConfigError
 from duetwm.plan.config import PlanConfig
-from duetwm.plan.costs import PlanningCost, combine
+from duetwm.plan.costs import PlanningCost
 
 
 @dataclass
@@ -160,15 +160,11 @@ class CEMPlanner:
         final, raw = cost(plan.unsqueeze(0))
         plan_cost, plan_raw = float(final[0]), {v: float(c[0]) for v, c in raw.items()}
         if cfg.select == "best":
-            # Every candidate already has its cost: the final mean, the best sample, and not moving (the
-            # baseline itself: 1 under the joint rule, one per view under per_view).
-            stay = float(
-                combine({v: c.reshape(1) for v, c in cost.baseline.items()}, cost.baseline, cost.normalization)
-            )
+            # Every candidate already has its cost: the final mean, the best sample, and not moving.
             options = [
                 (plan_cost, plan, plan_raw),
                 (best_cost, best_actions, best_raw),
-                (stay, torch.zeros(H, 7), {v: float(c) for v, c in cost.baseline.items()}),
+                (cost.zero_cost, torch.zeros(H, 7), {v: float(c) for v, c in cost.baseline.items()}),
             ]
             plan_cost, plan, plan_raw = min(options, key=lambda o: o[0])
         return PlanResult(

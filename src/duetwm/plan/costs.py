@@ -11,7 +11,7 @@ patches and channels, i.e. the L1 norm divided by ``P * D``; the normalisation c
   ``J = sum_v l_v / l_v^0``, the sum of the single-view models' own normalised costs.
 
 A single-view model's two formulas agree: its own normalised cost. The zero-action sequence scores
-exactly 1 under either rule (it is the baseline itself).
+exactly 1 under ``joint`` and one per view under ``per_view`` (:attr:`PlanningCost.zero_cost`).
 """
 
 from __future__ import annotations
@@ -126,6 +126,12 @@ class PlanningCost:
                 for v, c in view_costs(last, self.goal).items():
                     out[v].append(c.float().cpu())
         return {v: torch.cat(cs) for v, cs in out.items()}
+
+    @property
+    def zero_cost(self) -> float:
+        """The normalised cost of not moving (the baseline itself): 1 under ``joint``, one per view under
+        ``per_view``."""
+        return float(combine({v: c.reshape(1) for v, c in self.baseline.items()}, self.baseline, self.normalization))
 
     def __call__(self, actions: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Normalised costs ``[B]`` and the raw per-view costs ``{v: [B]}`` of ``actions [B, H, 7]``."""
