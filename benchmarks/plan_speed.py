@@ -362,11 +362,14 @@ def main(argv=None) -> dict:
     ap.add_argument("--no-naive", action="store_true", help="skip the naive rollout (no plans_match)")
     ap.add_argument("--no-profile", action="store_true", help="skip the torch.profiler breakdown")
     ap.add_argument("--compile", action="store_true", help="plan with torch.compile on the heads and cross-view blocks")
+    ap.add_argument("--freeze", action="store_true", help="with --compile: inductor freezing (weights as constants)")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: leave the default)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     if args.repeats < 1 or args.inner < 1 or args.naive_repeats < 1:
         ap.error("--repeats, --inner and --naive-repeats must be >= 1")
+    if args.freeze and not args.compile:
+        ap.error("--freeze needs --compile")
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -381,7 +384,7 @@ def main(argv=None) -> dict:
     if args.compile:
         from duetwm.models.world_model import compile_rollout  # (absent from older trees measured as "before")
 
-        model = compile_rollout(model)
+        model = compile_rollout(model, freeze=True) if args.freeze else compile_rollout(model)
     P = grid[0] * grid[1]
     z = {v: torch.randn(P, dim) for v in model.views}
     goal = {v: torch.randn(P, dim) for v in model.views}
@@ -393,6 +396,7 @@ def main(argv=None) -> dict:
         "chunk_size": args.chunk_size,
         "dtype": args.dtype,
         "compile": args.compile,
+        "freeze": args.freeze,
         "threads": torch.get_num_threads(),
         "cpu": cpu_support(),
         "square_1024_matmul_flops_per_s": square_matmul_rate(),

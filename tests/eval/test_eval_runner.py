@@ -62,6 +62,21 @@ def test_sharded_runs_fill_one_results_dir(point_env, tmp_path):
     assert r1["complete"] and all(e["overall"]["runs"] == 3 for e in r1["entries"].values())
 
 
+def test_separate_calls_into_one_directory_share_one_table(point_env, tmp_path):
+    # duet eval --name A ...; duet eval --name B ... --out same: the table holds both, each over its own runs
+    evaluate([Entry("zero", "zero")], ["t0", "t1"], runs=2, seed=0, out=tmp_path, progress=False)
+    res = evaluate([Entry("oracle", "oracle")], ["t0"], runs=1, seed=0, out=tmp_path, progress=False)
+    ent = res["entries"]
+    assert set(ent) == {"zero", "oracle"} and res["complete"]
+    assert (ent["zero"]["overall"]["runs"], ent["oracle"]["overall"]["runs"]) == (4, 1)
+    assert set(ent["zero"]["tasks"]) == {"t0", "t1"} and set(ent["oracle"]["tasks"]) == {"t0"}
+    md = (tmp_path / "results.md").read_text()
+    assert "| zero |" in md and "| oracle |" in md
+    # an entry resumed with more runs is aggregated over them, the other keeps its own
+    res = evaluate([Entry("oracle", "oracle")], ["t0"], runs=3, seed=0, out=tmp_path, progress=False)
+    assert (res["entries"]["zero"]["overall"]["runs"], res["entries"]["oracle"]["overall"]["runs"]) == (4, 3)
+
+
 def test_corrupt_run_file_is_named(point_env, tmp_path):
     evaluate([Entry("zero", "zero")], ["t0"], runs=1, seed=0, out=tmp_path, progress=False)
     p = run_path(tmp_path, "zero", "t0", 0)

@@ -63,6 +63,39 @@ def test_the_presets_shared_plan_reaches_every_entry(tmp_path, monkeypatch):
     assert entries["cem-sim"].plan.samples == cpu.sim_plan["samples"]
 
 
+def test_study_plan_settings_reach_every_entry_and_name_their_directory(tmp_path, monkeypatch):
+    # duet study --set plan.select=best: every row searches alike, cem-sim and baselines included
+    import duetwm.train.checkpoint as ck
+    from duetwm.config import load_config
+
+    monkeypatch.setattr(
+        ck, "load_world_model", lambda path, with_encoder=False, **kw: (None, load_config("study-duet"))
+    )
+    cpu = S.with_plan(S.PRESETS["cpu"], {"select": "best", "normalization": "per_view", "init_std": [0.1] * 7})
+    reach = next(s for s in cpu.suites if s.suite == "reach")
+    entries = S.study_entries(cpu, tmp_path, reach)
+    assert len(entries) == 9
+    for e in entries:
+        assert (e.plan.select, e.plan.normalization, e.plan.init_std) == ("best", "per_view", (0.1,) * 7), e.name
+    assert S.plan_tag({"select": "best", "normalization": "per_view"}) == "plan-normalization-per_view-select-best"
+    assert S.plan_tag({"init_std": [0.1, 0.2]}) == "plan-init_std-0.1_0.2"
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        ({"plan": {"bogus": 1}}, r"plan\.bogus"),
+        ({"plan": {"select": "worst"}}, r"plan\.select.*worst"),
+        ({"plan": {"samples": 2}}, r"plan\.topk"),  # 8 elites of 2 samples: the combination is checked too
+        ({"suites": ["reach", "pouring"]}, r"pouring"),
+    ],
+)
+def test_bad_study_plan_or_suite_fails_before_any_stage(tmp_path, kw, match):
+    with pytest.raises(ConfigError, match=match):
+        S.run_study("cpu", tmp_path / "s", **kw)
+    assert not (tmp_path / "s").exists()
+
+
 def test_evenly_spaced_subsets():
     items = list(range(10))
     assert S.evenly_spaced(items, None) == items and S.evenly_spaced(items, 20) == items
@@ -184,6 +217,15 @@ def test_quick_study_runs_every_stage_and_resumes(tmp_path):
         for d in (out, out / "seed-5")
     }
     assert seeds[out] and seeds[out / "seed-5"] and not seeds[out] & seeds[out / "seed-5"]
+
+    # plan.* of --set plans every entry of the same models otherwise, next to the preset's own tables
+    tuned = run_quick(out, "--set", "plan.select=best", "--suites", "reach")
+    assert Path(tuned["study"]) == out / "plan-select-best" / "study.json"
+    study4 = json.loads(Path(tuned["study"]).read_text())
+    assert all(t["skipped"] for t in study4["train"].values()) and study4["plan"] == {"select": "best"}
+    saved = json.loads((out / "plan-select-best" / "eval" / "reach" / "eval_config.json").read_text())
+    assert {e["plan"]["select"] for e in saved["entries"]} == {"best"}
+    assert "plan.select" not in (out / "train" / "DUET" / "config.yaml").read_text()
 
 
 def test_eval_shards_need_trained_models(tmp_path):

@@ -30,6 +30,26 @@ def test_summarize_known_numbers():
     assert m["fae_mean"] == pytest.approx(20.0) and m["fae_std"] == pytest.approx(math.sqrt(50))
 
 
+def test_held_counts_the_runs_that_end_within_their_tolerances():
+    # SR latches at the first arrival; Held is the pose a run ends in (reach: 5 cm; angled reach: 5 cm, 12 deg)
+    recs = [
+        _rec("reach_milk", True, 0.02, 90.0),  # reach has no orientation tolerance
+        _rec("reach_milk/bg=wood", True, 0.20, 0.0),  # arrived, then drifted away
+        _rec("angled_down_cw", True, 0.03, 11.0),
+        _rec("angled_down_cw", True, 0.03, 13.0),  # within 5 cm, but turned too far at the end
+    ]
+    assert [tables.held_at_end(r) for r in recs] == [True, False, True, False]
+    m = tables.summarize(recs)
+    assert (m["sr"], m["held"]) == (100.0, 50.0)
+    assert tables.held_at_end({**recs[0], "unstable_step": 7}) is False
+    assert tables.held_at_end(_rec("lift_cube_cw", True, 0.0, 0.0)) is None  # lift's last stage needs the object
+    assert math.isnan(tables.summarize([recs[0], _rec("lift_cube_cw", True, 0.0, 0.0)])["held"])
+    res = tables.aggregate({"DUET": recs})
+    assert "| Held (%) ↑ |" in tables.markdown_tables(res) and "| 100.0% [51, 100] | 50.0% |" in tables.markdown_tables(
+        res
+    )
+
+
 def test_aggregate_and_markdown_layout():
     recs = {
         "DUET": [

@@ -163,9 +163,18 @@ def _study_args(p, default_out: str | None) -> None:
         help="where encoding, training and the learned models' planning run: cpu, cuda, cuda:N "
         "(default: cuda where available, else cpu)",
     )
+    p.add_argument(
+        "--suites",
+        default=None,
+        metavar="A,B",
+        help="evaluate only these suites of the preset (e.g. reach,angled_reach); the same command without "
+        "it later adds the others",
+    )
     p.add_argument("--json", action="store_true", help="print only the final tables as one JSON object")
     p.add_argument("--force", action="store_true", help="delete --out and redo every stage")
-    add_set_argument(p)  # applied to every entry's model config (the trained runs' config.yaml records it)
+    # model.* / train.* go to every entry's model config (the trained runs' config.yaml records them);
+    # plan.* go to every entry's evaluation, whose tables then land in OUT/plan-KEY-VALUE.../
+    add_set_argument(p, example="train.lr=3e-4 --set plan.select=best (plan.*: every entry's search, OUT/plan-...)")
 
 
 def _plan_config(args, base):
@@ -349,16 +358,21 @@ def _study_main(args) -> int:
     from duetwm.eval.runner import parse_shard
     from duetwm.eval.study import run_study
 
+    overrides = parse_overrides(args.overrides)
+    plan = overrides.pop("plan", None)  # the planner: every entry's evaluation, not the models' training
+    suites = [s for s in (args.suites or "").split(",") if s]
     run_study(
         args.preset,
         args.out,
         seed=args.seed,
+        plan=plan,
+        suites=suites or None,
         workers=args.workers,
         shard=parse_shard(args.shard),
         smoke=args.quick,
         force=args.force,
         as_json=args.json,
-        overrides=parse_overrides(args.overrides),
+        overrides=overrides,
         device=args.device,
     )
     return 0

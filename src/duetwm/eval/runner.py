@@ -319,7 +319,9 @@ def evaluate(
     jobs = build_jobs(entries, tasks, runs, seed, shard, task_indices)
     todo = [j for j in jobs if not run_path(out, j["entry"], j["task"], j["run"]).is_file()]
     config = {
-        "entries": [_entry_dict(e) for e in entries],
+        # each entry keeps the tasks and runs it was asked for, so that a later call into the same --out
+        # (another --name) can still aggregate it
+        "entries": [{**_entry_dict(e), "tasks": names, "runs": runs} for e in entries],
         "tasks": names,
         "runs": runs,
         "seed": seed,
@@ -328,7 +330,7 @@ def evaluate(
         "max_steps": max_steps,
         "stop_on_success": stop_on_success,
     }
-    record_eval_config(out, config)
+    saved = record_eval_config(out, config)["entries"]
     bar = tqdm(total=len(todo), desc="eval", disable=not progress)
     if workers <= 1 or len(todo) <= 1:
         for j in todo:
@@ -349,7 +351,15 @@ def evaluate(
                 f.result()
                 bar.update(1)
     bar.close()
-    return write_results(out, entries, names, runs, title=title)
+    # the table holds every entry evaluated into ``out``: this call's, and earlier calls' over their own
+    # tasks and runs (entries saved before they recorded them cannot be aggregated and are left out)
+    earlier = [d for d in saved if d["name"] not in by_name and "tasks" in d and "runs" in d]
+    if not earlier:
+        return write_results(out, entries, names, runs, title=title)
+    rows = entries + [Entry(name=d["name"], planner=d["planner"], views=d.get("views", [])) for d in earlier]
+    runs_of = {**{d["name"]: d["runs"] for d in earlier}, **{e.name: runs for e in entries}}
+    tasks_of = {**{d["name"]: d["tasks"] for d in earlier}, **{e.name: names for e in entries}}
+    return write_results(out, rows, tasks_of, runs_of, title=title)
 
 
 def record_eval_config(out: Path, config: dict) -> dict:
@@ -446,19 +456,25 @@ def load_records(out: Path, entry: str, tasks: list[str], runs: int) -> list[dic
 
 
 def write_results(
-    out: Path, entries: list[Entry], tasks: list[str], runs: int | dict[str, int], title: str = ""
+    out: Path,
+    entries: list[Entry],
+    tasks: list[str] | dict[str, list[str]],
+    runs: int | dict[str, int],
+    title: str = "",
 ) -> dict:
     """Aggregate per-run files into ``results.json`` / ``results.md`` / ``results.png``.
 
     ``runs`` is runs per task for every entry, or ``{entry: runs}`` where entries ran different counts
-    (the study's ``cem-sim`` row).
+    (the study's ``cem-sim`` row); ``tasks`` likewise the tasks of every entry, or ``{entry: tasks}``
+    (entries of separate ``duet eval`` calls into one directory).
     """
     out = Path(out)
     per_entry = runs if isinstance(runs, dict) else {e.name: runs for e in entries}
-    recs = {e.name: load_records(out, e.name, tasks, per_entry[e.name]) for e in entries}
+    tasks_of = tasks if isinstance(tasks, dict) else {e.name: tasks for e in entries}
+    recs = {e.name: load_records(out, e.name, tasks_of[e.name], per_entry[e.name]) for e in entries}
     meta = {e.name: {"views": e.views, "kind": e.planner} for e in entries}
     results = tables.aggregate(recs, meta)
-    expected = {name: len(tasks) * n for name, n in per_entry.items()}
+    expected = {e.name: len(tasks_of[e.name]) * per_entry[e.name] for e in entries}
     results.update(
         {
             "tasks": tasks,

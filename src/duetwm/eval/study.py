@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import shutil
 import sys
 import time
@@ -343,6 +344,9 @@ def _fmt_p(p: float) -> str:
 def study_markdown(study: dict) -> str:
     """``study.md``: data, proxies, every suite's table and its paired comparisons, stage times."""
     lines = [f"# Study `{study['preset']}`", ""]
+    if study.get("plan"):
+        cells = ", ".join(f"`{k}: {v}`" for k, v in sorted(study["plan"].items()))
+        lines += [f"Every entry planned with {cells} over the preset's planner settings.", ""]
     d = study.get("data") or {}
     lines += [
         f"Data: {d.get('episodes')} goal-free episodes, {d.get('frames')} frames at 4 FPS "
@@ -448,11 +452,44 @@ def default_workers(cap: int = 8) -> int:
     return max(1, min(cap, cores))
 
 
+def plan_tag(plan: dict) -> str:
+    """The directory of a study evaluated with planner settings ``plan`` over the preset's:
+    ``{"select": "best", "normalization": "per_view"}`` -> ``plan-normalization-per_view-select-best``."""
+
+    def word(v) -> str:
+        v = "_".join(map(str, v)) if isinstance(v, (list, tuple)) else str(v)
+        return re.sub(r"[^A-Za-z0-9_.]+", "_", v)
+
+    return "plan-" + "-".join(f"{k}-{word(v)}" for k, v in sorted(plan.items()))
+
+
+def with_plan(preset: StudyPreset, plan: dict) -> StudyPreset:
+    """``preset`` with the planner settings ``plan`` laid over its shared ones, checked against its first
+    model's plan (an unknown field or a bad value fails here, before any stage runs)."""
+    from duetwm.config import from_dict, merge, to_dict
+    from duetwm.plan.config import PlanConfig
+
+    base = model_config(preset.models[0].config, Path("."), preset.models[0].steps).plan
+    cfg = from_dict(PlanConfig, merge(to_dict(base), {**to_dict(preset.plan), **plan}), "plan")
+    return replace(preset, plan={**preset.plan, **{k: getattr(cfg, k) for k in plan}})
+
+
+def only_suites(preset: StudyPreset, names: list[str]) -> StudyPreset:
+    """``preset`` evaluated on the suites ``names`` only (in the preset's order)."""
+    known = [s.suite for s in preset.suites]
+    unknown = sorted(set(names) - set(known))
+    if unknown:
+        raise ConfigError(f"--suites {','.join(names)}: {unknown} not in preset {preset.name!r} (it has {known})")
+    return replace(preset, suites=tuple(s for s in preset.suites if s.suite in names))
+
+
 def run_study(
     preset: str | StudyPreset,
     out: str | Path,
     *,
     seed: int = 0,
+    plan: dict | None = None,
+    suites: list[str] | None = None,
     workers: int | None = None,
     shard: tuple[int, int] = (0, 1),
     smoke: bool = False,
@@ -466,6 +503,12 @@ def run_study(
     The data and the trained models do not depend on ``seed``, which moves only the evaluation seeds:
     another seed reuses them and writes its evaluation and tables under ``OUT/seed-S/``, next to seed
     0's, so that the spread over seeds is a few more evaluations, not a new study.
+
+    ``plan`` (``duet study --set plan.KEY=VALUE``): planner settings laid over the preset's for every
+    entry, cem-sim and the baselines included, so that the rows stay comparable. The models do not depend
+    on them either: the evaluation and tables go to ``OUT/[seed-S/]plan-KEY-VALUE.../``
+    (:func:`plan_tag`), next to the preset's own. ``suites``: evaluate only these (the tables hold them
+    only; the same command without it later adds the others, finished runs being skipped).
 
     ``overrides`` (a nested mapping, ``duet study --set``) go on top of every entry's model config.
     ``workers`` (collection and evaluation processes): ``None`` is :func:`default_workers`. ``device``
@@ -482,6 +525,10 @@ def run_study(
         preset = PRESETS[preset]
     if smoke:
         preset = quick(preset)
+    if plan:
+        preset = with_plan(preset, plan)
+    if suites:
+        preset = only_suites(preset, suites)
     workers = default_workers() if workers is None else workers
     device = str(resolve_device(device))
     if workers < 1:
@@ -492,7 +539,9 @@ def run_study(
     out.mkdir(parents=True, exist_ok=True)
     data_dir, cache_dir, train_dir = out / "data", out / "cache", out / "train"
     results = out if seed == 0 else out / f"seed-{seed}"
-    results.mkdir(exist_ok=True)
+    if plan:
+        results = results / plan_tag(plan)
+    results.mkdir(parents=True, exist_ok=True)
     progress = not as_json
     log = (lambda *a: print(*a, file=sys.stderr)) if as_json else print
     timings: dict[str, float] = {}
@@ -573,6 +622,7 @@ def run_study(
         "preset": preset.name,
         "seed": seed,
         "smoke": smoke,
+        "plan": plan or {},
         "reference": preset.reference,
         "data": data,
         "train": {

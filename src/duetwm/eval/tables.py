@@ -34,12 +34,32 @@ def run_path(out: Path, entry: str, task: str, run: int) -> Path:
     return Path(out) / "runs" / entry / case_dir(task) / f"run{run:04d}.json"
 
 
+def held_at_end(record: dict) -> bool | None:
+    """Whether a run ends within its task's tolerances. SR latches at the first arrival and the run goes
+    on to its budget, so a run can succeed and end far from the goal. ``None`` where the final errors
+    cannot tell: a multi-stage task (its last stage also needs the object held) or a task this package
+    does not define. An unstable run is not held."""
+    from duetwm.eval.runner import case_of
+    from duetwm.sim.metrics import within
+    from duetwm.sim.tasks import TASKS
+
+    task = TASKS.get(case_of(record["task"])["task"]) if "task" in record else None
+    if task is None or len(task.stages) != 1:
+        return None
+    if record.get("unstable_step") is not None:
+        return False
+    stage = task.stages[0]
+    ori = math.radians(float(record["final_orientation_error"]))  # records keep degrees, tolerances radians
+    return within(float(record["final_position_error"]), ori, stage.pos_tol, stage.ori_tol)
+
+
 def summarize(records: list[dict]) -> dict:
     """Metrics of a list of per-run records (``success``, ``final_position_error`` m, ``final_orientation_error`` deg).
 
     ``sr_lo``/``sr_hi`` are the 95% Wilson interval of SR. A run the simulator reported unstable
     (``unstable_step`` set) counts as a failure in SR, is left out of FPE and FAE (its final pose is
-    the physics' blow-up, not the planner's), and is counted in ``unstable``.
+    the physics' blow-up, not the planner's), and is counted in ``unstable``. ``held``: the percentage of
+    runs that end within their task's tolerances (:func:`held_at_end`; NaN unless every run can tell).
     """
     from duetwm.eval.stats import wilson_interval
 
@@ -56,6 +76,7 @@ def summarize(records: list[dict]) -> dict:
             "fae_std": math.nan,
             "stage_sr": {},
             "unstable": 0,
+            "held": math.nan,
         }
     succ = np.array([bool(r["success"]) for r in records], dtype=np.float64)
     stable = [r for r in records if r.get("unstable_step") is None]
@@ -67,6 +88,7 @@ def summarize(records: list[dict]) -> dict:
             stages.setdefault(name, []).append(float(bool(ok) and r.get("unstable_step") is None))
     lo, hi = wilson_interval(int(succ.sum()), n)
     nan = math.nan
+    held = [h for h in map(held_at_end, records) if h is not None]
     return {
         "runs": n,
         "sr": 100.0 * float(succ.mean()),
@@ -78,6 +100,7 @@ def summarize(records: list[dict]) -> dict:
         "fae_std": float(fae.std()) if len(fae) else nan,
         "stage_sr": {k: 100.0 * float(np.mean(v)) for k, v in stages.items()},
         "unstable": n - len(stable),
+        "held": 100.0 * float(np.mean(held)) if len(held) == n else nan,
     }
 
 
@@ -125,8 +148,9 @@ def markdown_tables(results: dict, title: str = "") -> str:
     lines = []
     if title:
         lines += [f"## {title}", ""]
-    head = ["Side", "Wrist", "Predictor", "Runs", "SR (%) [95% CI] ↑", "FPE (cm) ↓", "FAE (°) ↓", "Unstable"]
-    head += [f"{s} SR (%) ↑" for s in stage_names]
+    with_held = any(not math.isnan(e["overall"].get("held", math.nan)) for e in entries.values())
+    head = ["Side", "Wrist", "Predictor", "Runs", "SR (%) [95% CI] ↑"] + ["Held (%) ↑"] * with_held
+    head += ["FPE (cm) ↓", "FAE (°) ↓", "Unstable"] + [f"{s} SR (%) ↑" for s in stage_names]
     lines += ["| " + " | ".join(head) + " |", "|" + "|".join([":-:", ":-:", ":--"] + [":-:"] * (len(head) - 3)) + "|"]
     unstable_runs = []
     for name, e in entries.items():
@@ -138,6 +162,7 @@ def markdown_tables(results: dict, title: str = "") -> str:
             name,
             str(m["runs"]),
             _sr_ci(m),
+            *([_sr(m.get("held", math.nan))] * with_held),
             _pm(m["fpe_mean"], m["fpe_std"]),
             _pm(m["fae_mean"], m["fae_std"]),
             str(m.get("unstable", 0)),
@@ -147,7 +172,12 @@ def markdown_tables(results: dict, title: str = "") -> str:
         unstable_runs += [f"{name}: {r}" for r in e.get("unstable_runs", [])]
     lines.append("")
     lines.append(
-        "SR counts a run the simulator reported unstable as a failure; FPE and FAE leave such runs out. "
+        (
+            "SR counts a run that came within the tolerances at any step; Held, one that ends within them. "
+            if with_held
+            else ""
+        )
+        + "SR counts a run the simulator reported unstable as a failure; FPE and FAE leave such runs out. "
         + ("Unstable runs: " + "; ".join(unstable_runs) + "." if unstable_runs else "No run was unstable.")
     )
     lines.append("")

@@ -335,21 +335,25 @@ def build_world_model(cfg: ModelConfig, enc_dim: int, patch_grid: tuple[int, int
     return model
 
 
-def compile_rollout(model: WorldModel, dynamic: bool | None = None) -> WorldModel:
+def compile_rollout(model: WorldModel, dynamic: bool | None = None, freeze: bool = False) -> WorldModel:
     """A copy of ``model`` whose predictor heads and cross-view stacks run under ``torch.compile`` (inductor).
 
     Predictions equal the eager model's up to float rounding (tests check the compiled KV-cached rollout
     against ``rollout_naive`` in fp32). The first call of every new input shape compiles (planning meets a
     few: the one-sample baseline and final plan, the sample chunks, each cache length); ``dynamic`` is
-    passed to ``torch.compile``. ``docs/performance.md`` has the first-call cost and the speed on a CPU.
+    passed to ``torch.compile``. ``freeze``: inductor's freezing, which folds the weights into the graph
+    as constants (on a CPU, oneDNN pre-packs the linear layers' weights); the weights must not change
+    afterwards, and the calls must run under ``torch.no_grad``, as planning does.
+    ``docs/performance.md`` has the first-call cost and the speed on a CPU.
     """
     import copy
 
+    options = {"freezing": True} if freeze else None
     compiled = copy.deepcopy(model)
     for v in compiled.views:
-        compiled.predictors[v] = torch.compile(compiled.predictors[v], dynamic=dynamic)
+        compiled.predictors[v] = torch.compile(compiled.predictors[v], dynamic=dynamic, options=options)
     if compiled.crossview is not None:
-        compiled.crossview = torch.compile(compiled.crossview, dynamic=dynamic)
+        compiled.crossview = torch.compile(compiled.crossview, dynamic=dynamic, options=options)
     compiled.attach_encoder(model.encoder)
     return compiled
 
