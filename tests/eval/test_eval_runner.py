@@ -77,6 +77,15 @@ def test_separate_calls_into_one_directory_share_one_table(point_env, tmp_path):
     assert (res["entries"]["zero"]["overall"]["runs"], res["entries"]["oracle"]["overall"]["runs"]) == (4, 3)
 
 
+def test_a_saved_cem_sim_entry_rebuilds_as_a_table_row():
+    # a resumed study meets its cem-sim row in eval_config.json before evaluating it again
+    from duetwm.encoders.config import EncoderConfig
+
+    e = Entry("cem-sim", "cem-sim", views=["side", "wrist"], image_size=128, encoder=EncoderConfig())
+    row = runner._saved_entry(json.loads(json.dumps(runner._entry_dict(e))))
+    assert (row.name, row.planner, row.views, row.encoder) == ("cem-sim", "cem-sim", ["side", "wrist"], e.encoder)
+
+
 def test_corrupt_run_file_is_named(point_env, tmp_path):
     evaluate([Entry("zero", "zero")], ["t0"], runs=1, seed=0, out=tmp_path, progress=False)
     p = run_path(tmp_path, "zero", "t0", 0)

@@ -20,6 +20,7 @@ import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from duetwm.config import from_dict
 from duetwm.core import write_json, write_text
 from duetwm.encoders.config import EncoderConfig
 from duetwm.errors import ConfigError, DataError
@@ -102,17 +103,11 @@ def suite_tasks(suite: str) -> list[str]:
 def case_of(task) -> dict:
     """``make_env`` keyword arguments of a case (an ``EvalCase``, or a plain task name)."""
     if isinstance(task, str):
-        if "/" not in task:
-            return {"task": task}
-        name, *parts = task.split("/")
-        out = {"task": name}
-        keys = {"bg": "background", "layout": "layout", "cam": "camera_seed"}
-        for part in parts:
-            k, _, v = part.partition("=")
-            if k not in keys:
-                raise ConfigError(f"suite case {task!r}: unknown part {part!r} (expected bg=, layout=, cam=)")
-            out[keys[k]] = int(v) if k == "cam" else v
-        return out
+        from duetwm.sim.tasks import EvalCase
+
+        case = EvalCase.from_name(task)
+        parts = {"background": case.background, "layout": case.layout, "camera_seed": case.camera_seed}
+        return {"task": case.task, **{k: v for k, v in parts.items() if v is not None}}
     return {"task": task.task, "background": task.background, "layout": task.layout, "camera_seed": task.camera_seed}
 
 
@@ -356,7 +351,7 @@ def evaluate(
     earlier = [d for d in saved if d["name"] not in by_name and "tasks" in d and "runs" in d]
     if not earlier:
         return write_results(out, entries, names, runs, title=title)
-    rows = entries + [Entry(name=d["name"], planner=d["planner"], views=d.get("views", [])) for d in earlier]
+    rows = entries + [_saved_entry(d) for d in earlier]
     runs_of = {**{d["name"]: d["runs"] for d in earlier}, **{e.name: runs for e in entries}}
     tasks_of = {**{d["name"]: d["tasks"] for d in earlier}, **{e.name: names for e in entries}}
     return write_results(out, rows, tasks_of, runs_of, title=title)
@@ -428,6 +423,18 @@ def _with_plan_defaults(plan: dict) -> dict:
     """A saved plan with the fields added since it was written set to their defaults (which reproduce the
     behaviour of the code that wrote it), so that adding a plan option does not block resuming."""
     return {**json.loads(json.dumps(asdict(PlanConfig()))), **plan}
+
+
+def _saved_entry(d: dict) -> Entry:
+    """The table row of an entry saved in ``eval_config.json`` (name, planner, views; a cem-sim entry's
+    encoder, which it cannot be built without)."""
+    enc = d.get("encoder")
+    return Entry(
+        name=d["name"],
+        planner=d["planner"],
+        views=d.get("views", []),
+        encoder=from_dict(EncoderConfig, enc, "encoder") if enc else None,
+    )
 
 
 def _entry_dict(e: Entry) -> dict:

@@ -39,11 +39,10 @@ def held_at_end(record: dict) -> bool | None:
     on to its budget, so a run can succeed and end far from the goal. ``None`` where the final errors
     cannot tell: a multi-stage task (its last stage also needs the object held) or a task this package
     does not define. An unstable run is not held."""
-    from duetwm.eval.runner import case_of
     from duetwm.sim.metrics import within
-    from duetwm.sim.tasks import TASKS
+    from duetwm.sim.tasks import TASKS, EvalCase
 
-    task = TASKS.get(case_of(record["task"])["task"]) if "task" in record else None
+    task = TASKS.get(EvalCase.from_name(record["task"]).task) if "task" in record else None
     if task is None or len(task.stages) != 1:
         return None
     if record.get("unstable_step") is not None:

@@ -89,6 +89,19 @@ class EvalCase:
             parts.append(f"cam={self.camera_seed}")
         return "/".join(parts)
 
+    @classmethod
+    def from_name(cls, name: str) -> EvalCase:
+        """The case a :attr:`name` names (``reach_milk/bg=wood/layout=L2`` -> task, background, layout)."""
+        task, *parts = name.split("/")
+        fields: dict = {}
+        keys = {"bg": "background", "layout": "layout", "cam": "camera_seed"}
+        for part in parts:
+            k, _, v = part.partition("=")
+            if k not in keys:
+                raise ConfigError(f"suite case {name!r}: unknown part {part!r} (expected bg=, layout=, cam=)")
+            fields[keys[k]] = int(v) if k == "cam" else v
+        return cls(task, **fields)
+
 
 # --------------------------------------------------------------------------- scenes
 # The breakfast table: ten semantically distinct objects at nominal world positions (x, y).
