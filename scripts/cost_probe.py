@@ -26,8 +26,6 @@ import sys
 import numpy as np
 
 BANDS = ((0.04, 0.08), (0.08, 0.12), (0.12, 0.16), (0.16, 0.25))
-STEP_STD = np.array([0.03, 0.03, 0.03, 0.1, 0.1, 0.1, 0.2])
-STEP_MAX = np.array([0.06, 0.06, 0.06, 0.3, 0.3, 0.3, 1.0])
 
 
 def render(size: int, anchors: int, neighbours: int, seed: int) -> dict:
@@ -35,10 +33,13 @@ def render(size: int, anchors: int, neighbours: int, seed: int) -> dict:
     import torch
 
     from duetwm import geometry as G
+    from duetwm.config import load_config
     from duetwm.eval.runner import run_seed
     from duetwm.sim import tasks as T
     from duetwm.sim.env import make_env
 
+    plan = load_config("study-duet").plan  # one step drawn as the study's planner draws its samples
+    step_std, step_max = np.array(plan.init_std), np.array(plan.max_action)
     rng = np.random.default_rng(seed)
     rec = {"side": [], "wrist": [], "pos": [], "task": [], "anchor": []}  # anchor: -1 goal, else its number
 
@@ -69,7 +70,7 @@ def render(size: int, anchors: int, neighbours: int, seed: int) -> dict:
             o = obs if a == 0 else env.observe_at(p)
             ia = len(rec["task"])
             add(o, t, a)
-            steps = np.clip(rng.normal(size=(neighbours, 7)) * STEP_STD, -STEP_MAX, STEP_MAX)
+            steps = np.clip(rng.normal(size=(neighbours, 7)) * step_std, -step_max, step_max)
             s0 = torch.tensor(o["state"], dtype=torch.float64).expand(neighbours, 7)
             ends = G.rollout_states(s0, torch.tensor(steps)[:, None])[:, -1].numpy()
             nb = []

@@ -351,10 +351,9 @@ def evaluate(
     earlier = [d for d in saved if d["name"] not in by_name and "tasks" in d and "runs" in d]
     if not earlier:
         return write_results(out, entries, names, runs, title=title)
-    rows = entries + [_saved_entry(d) for d in earlier]
-    runs_of = {**{d["name"]: d["runs"] for d in earlier}, **{e.name: runs for e in entries}}
-    tasks_of = {**{d["name"]: d["tasks"] for d in earlier}, **{e.name: names for e in entries}}
-    return write_results(out, rows, tasks_of, runs_of, title=title)
+    rows, asked = entries + [_saved_entry(d) for d in earlier], {d["name"]: d for d in saved}
+    tasks_of = {e.name: asked[e.name]["tasks"] for e in rows}  # this call's entries were saved with its own
+    return write_results(out, rows, tasks_of, {e.name: asked[e.name]["runs"] for e in rows}, title=title)
 
 
 def record_eval_config(out: Path, config: dict) -> dict:

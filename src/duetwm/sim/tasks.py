@@ -69,6 +69,10 @@ class TaskSpec:
         return sum(s.steps for s in self.stages)
 
 
+# The parts of a case name after its task, in order: (prefix in the name, EvalCase field).
+_CASE_PARTS = (("bg", "background"), ("layout", "layout"), ("cam", "camera_seed"))
+
+
 @dataclass(frozen=True)
 class EvalCase:
     """One entry of a suite: which task under which background / layout / side-camera perturbation."""
@@ -80,21 +84,16 @@ class EvalCase:
 
     @property
     def name(self) -> str:
-        parts = [self.task]
-        if self.background is not None:
-            parts.append(f"bg={self.background}")
-        if self.layout is not None:
-            parts.append(f"layout={self.layout}")
-        if self.camera_seed is not None:
-            parts.append(f"cam={self.camera_seed}")
-        return "/".join(parts)
+        """``reach_milk/bg=wood/layout=L2``: the task, then each part that is set."""
+        parts = [f"{key}={getattr(self, f)}" for key, f in _CASE_PARTS if getattr(self, f) is not None]
+        return "/".join([self.task, *parts])
 
     @classmethod
     def from_name(cls, name: str) -> EvalCase:
         """The case a :attr:`name` names (``reach_milk/bg=wood/layout=L2`` -> task, background, layout)."""
         task, *parts = name.split("/")
+        keys = dict(_CASE_PARTS)
         fields: dict = {}
-        keys = {"bg": "background", "layout": "layout", "cam": "camera_seed"}
         for part in parts:
             k, _, v = part.partition("=")
             if k not in keys:
