@@ -39,6 +39,7 @@ def test_every_preset_config_loads():
         for m in p.models:
             cfg = load_config(m.config)
             assert cfg.model.variant in ("duet", "noxattn", "single")
+        S.with_plan(p, {})  # the preset's shared planner settings are valid PlanConfig fields and values
 
 
 def test_the_presets_shared_plan_reaches_every_entry(tmp_path, monkeypatch):

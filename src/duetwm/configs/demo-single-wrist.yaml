@@ -1,8 +1,8 @@
 # Single-view wrist baseline for `duet demo` (same sizes as demo-duet, one head).
-# Sized so that the whole demo (collect, encode, train two models, evaluate) fits about 20 minutes on
+# Sized so that the whole demo (collect, encode, train two models, evaluate) fits 15 minutes on
 # 2 CPU cores: EfficientNet-Lite0 block 10 at 128 px (8x8 patches x 112), depth-2 width-64 heads,
-# 4-frame clips of 4 FPS data, batch 16, 600 steps (~15 GFLOP per DUET step); planning 64 samples
-# x 2 iterations, horizon 1 (~7.4 GFLOP per DUET planning step).
+# 4-frame clips of 4 FPS data, batch 16, 1200 steps (the demo preset's; ~15 GFLOP per DUET step);
+# planning 64 samples x 2 iterations, horizon 1 (~7.4 GFLOP per DUET planning step).
 # `duet demo` sets data.sources to the dataset it collects and may shorten train.steps (--quick).
 name: demo-single-wrist
 encoder:
@@ -31,15 +31,15 @@ data:
   val_fraction: 0.05
   num_workers: 0
 train:
-  steps: 600
+  steps: 1200
   batch_size: 16
-  lr: 1.5e-3
+  lr: 3.0e-3   # twice the study's: the demo's heads then move more with the action (docs/results.md)
   warmup_start_lr: 1.0e-4
-  warmup_steps: 20
-  anneal_steps: 100
-  val_every: 100
+  warmup_steps: 60
+  anneal_steps: 300
+  val_every: 300
   log_every: 20
-  ckpt_every: 100
+  ckpt_every: 300
   keep_last: 1
 plan:
   samples: 64
@@ -47,7 +47,8 @@ plan:
   iterations: 2
   horizon: 1
   temperature: 0.1
-  # full 7-DoF sampling, as the study presets
-  init_std: [0.03, 0.03, 0.03, 0.1, 0.1, 0.1, 0.2]
+  # full 7-DoF sampling; rotations std 0.05 rad, half the study's: with 0.1 the demo's weakly
+  # action-sensitive heads let the yaw random-walk after arrival (docs/results.md, "The demo preset")
+  init_std: [0.03, 0.03, 0.03, 0.05, 0.05, 0.05, 0.2]
   max_action: [0.06, 0.06, 0.06, 0.3, 0.3, 0.3, 1.0]   # the simulator's per-step limits
   chunk_size: 256

@@ -129,7 +129,7 @@ PRESETS: dict[str, StudyPreset] = {
         episodes=60,
         steps=40,
         image_size=128,
-        models=(ModelEntry("DUET", "demo-duet", 600), ModelEntry("wrist", "demo-single-wrist", 600)),
+        models=(ModelEntry("DUET", "demo-duet", 1200), ModelEntry("wrist", "demo-single-wrist", 1200)),
         independent=False,
         baselines=("random", "zero"),
         suites=(SuiteRun("reach", runs=2, max_steps=40), SuiteRun("angled_reach", runs=1, max_steps=30)),
