@@ -218,6 +218,8 @@ def test_quick_study_runs_every_stage_and_resumes(tmp_path):
         for d in (out, out / "seed-5")
     }
     assert seeds[out] and seeds[out / "seed-5"] and not seeds[out] & seeds[out / "seed-5"]
+    # its tables say how long the data it reuses took to collect, not the moment its skipped collection took
+    assert study3["data"]["minutes"] == study2["data"]["minutes"] > 0
 
     # plan.* of --set plans every entry of the same models otherwise, next to the preset's own tables
     tuned = run_quick(out, "--set", "plan.select=best", "--suites", "reach")
