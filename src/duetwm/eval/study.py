@@ -617,10 +617,9 @@ def run_study(
         }
     for k, v in old.get("timings", {}).items():  # a resumed study adds the time its earlier runs took
         timings[k] = timings.get(k, 0.0) + v
-    data["minutes"] = timings.get("collect", 0.0) / 60
-    base = out / "study.json"
-    if results != out and base.is_file():  # a seed or plan run reuses the data that the preset's own run collected
-        data["minutes"] = json.loads(base.read_text())["data"]["minutes"]
+    base = out / "study.json"  # a seed or plan run reuses the data that the preset's own run collected
+    reused = results != out and base.is_file()
+    data["minutes"] = json.loads(base.read_text())["data"]["minutes"] if reused else timings.get("collect", 0.0) / 60
     study = {
         "preset": preset.name,
         "seed": seed,
