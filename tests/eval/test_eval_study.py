@@ -186,7 +186,9 @@ def run_quick(out: Path, *extra: str) -> dict:
 @pytest.mark.slow
 def test_quick_study_runs_every_stage_and_resumes(tmp_path):
     out = tmp_path / "study"
+    q = out / "quick"  # a smoke test never mixes into the real study's directories
     first = run_quick(out)
+    assert Path(first["study"]) == q / "study.json" and not (out / "train").exists()
     rows = first["tables"]["reach"]
     assert {"DUET", "noxattn", "cem-sim", "random", "zero"} <= set(rows)
     for row in rows.values():
@@ -198,10 +200,10 @@ def test_quick_study_runs_every_stage_and_resumes(tmp_path):
     assert set(study["proxy"]["DUET"]) >= {"side/error_over_copy", "wrist/action_over_world"}
     for name in ("DUET", "noxattn"):
         # the loss falls even in a 30-step run: the pipeline learns, not only writes files
-        lines = [json.loads(x) for x in (out / "train" / name / "metrics.jsonl").read_text().splitlines()]
+        lines = [json.loads(x) for x in (q / "train" / name / "metrics.jsonl").read_text().splitlines()]
         train = [x["loss/total"] for x in lines if x["kind"] == "train"]
         assert train[-1] < train[0]
-    assert (out / "study.md").read_text().count("McNemar") >= 1 and (out / "study.png").is_file()
+    assert (q / "study.md").read_text().count("McNemar") >= 1 and (q / "study.png").is_file()
 
     again = run_quick(out)  # everything is done: every stage is skipped and the tables are the same
     assert again["tables"] == first["tables"]
@@ -210,27 +212,153 @@ def test_quick_study_runs_every_stage_and_resumes(tmp_path):
 
     # another seed reuses the data and models and evaluates other scenes, next to seed 0's results
     other = run_quick(out, "--seed", "5")
-    assert Path(other["study"]) == out / "seed-5" / "study.json"
+    assert Path(other["study"]) == q / "seed-5" / "study.json"
     study3 = json.loads(Path(other["study"]).read_text())
     assert all(t["skipped"] for t in study3["train"].values())
     seeds = {
         d: {json.loads(p.read_text())["seed"] for p in (d / "eval" / "reach" / "runs" / "DUET").rglob("run*.json")}
-        for d in (out, out / "seed-5")
+        for d in (q, q / "seed-5")
     }
-    assert seeds[out] and seeds[out / "seed-5"] and not seeds[out] & seeds[out / "seed-5"]
+    assert seeds[q] and seeds[q / "seed-5"] and not seeds[q] & seeds[q / "seed-5"]
     # its tables say how long the data it reuses took to collect, not the moment its skipped collection took
     assert study3["data"]["minutes"] == study2["data"]["minutes"] > 0
 
     # plan.* of --set plans every entry of the same models otherwise, next to the preset's own tables
     tuned = run_quick(out, "--set", "plan.select=best", "--suites", "reach")
-    assert Path(tuned["study"]) == out / "plan-select-best" / "study.json"
+    assert Path(tuned["study"]) == q / "plan-select-best" / "study.json"
     study4 = json.loads(Path(tuned["study"]).read_text())
     assert all(t["skipped"] for t in study4["train"].values()) and study4["plan"] == {"select": "best"}
-    saved = json.loads((out / "plan-select-best" / "eval" / "reach" / "eval_config.json").read_text())
+    saved = json.loads((q / "plan-select-best" / "eval" / "reach" / "eval_config.json").read_text())
     assert {e["plan"]["select"] for e in saved["entries"]} == {"best"}
-    assert "plan.select" not in (out / "train" / "DUET" / "config.yaml").read_text()
+    assert "plan.select" not in (q / "train" / "DUET" / "config.yaml").read_text()
+
+    # --train-seeds: seed 1's models train apart on the same data; only the learned entries are evaluated
+    # again, and the pooled tables hold both training runs of each
+    pooled = run_quick(out, "--train-seeds", "0,1", "--suites", "reach")
+    assert Path(pooled["study"]) == q / "train-seeds-0_1" / "study.json"
+    seed1 = q / "set-train.seed-1"
+    assert not (seed1 / "data").exists() and not (seed1 / "cache").exists()
+    assert (seed1 / "train" / "DUET" / "summary.json").is_file()
+    assert not (seed1 / "eval" / "reach" / "runs" / "random").exists()
+    rows = pooled["tables"]["reach"]
+    assert rows["DUET"]["runs"] == 2 * first["tables"]["reach"]["DUET"]["runs"]
+    assert rows["random"]["runs"] == first["tables"]["reach"]["random"]["runs"]
+    assert set(pooled["per_training_run"]["reach"]["DUET"]) == {"0", "1"}
+    assert pooled["paired"]["reach"]["noxattn"]["pairs"] == rows["DUET"]["runs"]
+    assert pooled["proxy"]["DUET (seed 0)"] != pooled["proxy"]["DUET (seed 1)"]  # the seed changes the training
+    md = (q / "train-seeds-0_1" / "study.md").read_text()
+    assert "over training seeds 0, 1" in md and "SR per training run" in md and "DUET (seed 1)" in md
 
 
 def test_eval_shards_need_trained_models(tmp_path):
     with pytest.raises(ConfigError, match="not trained"):
         S.run_study("cpu", tmp_path / "s", shard=(1, 4))
+
+
+def test_study_directories_name_the_settings_they_hold():
+    assert S.flatten({"train": {"seed": 1, "lr": 3e-3}, "model": {"width": 192}}) == {
+        "train.seed": 1,
+        "train.lr": 3e-3,
+        "model.width": 192,
+    }
+    assert S.set_tag({"train": {"seed": 1}}) == "set-train.seed-1"
+    assert S.set_tag({"model": {"width": 192}, "train": {"lr": 3e-3}}) == "set-model.width-192-train.lr-0.003"
+    assert S.train_seed_tag([0, 1, 2]) == "train-seeds-0_1_2"
+
+
+def test_a_trained_entry_is_reused_only_for_the_config_it_was_trained_with(tmp_path):
+    # A finished run of another config (here another width) is refused by name, never reused silently.
+    from duetwm.core import write_json, write_text
+
+    run = tmp_path / "train" / "DUET"
+    trained = S.model_config("study-duet", tmp_path / "data", 40, {"model": {"width": 64}})
+    write_text(run / "config.yaml", trained.to_yaml())
+    write_json(run / "summary.json", {"steps": 40})
+    with pytest.raises(ConfigError, match=r"model\.width \(trained 64, asked 96\)"):
+        S.train_stage("study-duet", tmp_path / "data", tmp_path / "cache", run, 40)
+    # the same config is reused, also when the study's data is named by another path (a moved --out)
+    again = S.train_stage("study-duet", Path("elsewhere/data"), tmp_path / "cache", run, 40, {"model": {"width": 64}})
+    assert again["skipped"]
+    assert S.config_changes(trained, trained) == []
+
+
+def test_a_collection_refuses_episodes_of_another_length(tmp_path):
+    # `--quick` then the full study into one directory used to mix 16-step episodes into 40-step data
+    import numpy as np
+
+    from duetwm.data.lerobot import LeRobotWriter
+    from duetwm.errors import DataError
+    from duetwm.eval.goal_free import COLLECT_SEED_OFFSET, collect_goal_free
+
+    w = LeRobotWriter(tmp_path / "data", fps=4.0, image_size=(16, 16), robot_type="franka")
+    frames = np.zeros((16, 16, 16, 3), np.uint8)
+    w.add_episode(frames, frames, np.zeros((16, 7)), None, task="t", extra={"seed": COLLECT_SEED_OFFSET, "steps": 16})
+    w.close()
+    with pytest.raises(DataError, match=r"episodes of \[16\] steps.*asks for 40"):
+        collect_goal_free(tmp_path / "data", 4, 40, 16)
+
+
+def _fake_run(out: Path, entries: dict, proxy: dict) -> tuple[dict, Path]:
+    """A study record and its per-run files: ``entries`` maps an entry to its per-run (success, FPE m)."""
+    from duetwm.core import write_json
+    from duetwm.eval.tables import run_path
+
+    task = S.evenly_spaced(__import__("duetwm.eval.runner", fromlist=["x"]).suite_tasks("reach"), 1)[0]
+    for name, runs in entries.items():
+        for r, (ok, fpe) in enumerate(runs):
+            rec = {"task": task, "run": r, "success": ok, "final_position_error": fpe, "final_orientation_error": 5.0}
+            write_json(run_path(out / "eval" / "reach", name, task, r), rec)
+    results = {"entries": {n: {"views": ["side", "wrist"]} for n in entries}}
+    study = {"seed": 0, "plan": {}, "data": {"episodes": 3}, "proxy": proxy, "timings": {"train_DUET": 60.0}}
+    return {**study, "suites": {"reach": {"results": results}}}, out
+
+
+def test_pooling_training_runs_pairs_run_k_with_run_k_and_evaluates_model_free_entries_once(tmp_path):
+    preset = S.StudyPreset(
+        name="t",
+        episodes=3,
+        steps=8,
+        image_size=64,
+        models=(S.ModelEntry("DUET", "study-duet", 10), S.ModelEntry("wrist", "study-single-wrist", 10)),
+        suites=(S.SuiteRun("reach", runs=4, cases=1),),
+        independent=False,
+        baselines=("zero",),
+    )
+    hit, miss = (True, 0.02), (False, 0.3)
+    runs = {
+        0: _fake_run(
+            tmp_path / "s0",
+            {"DUET": [hit, hit, hit, miss], "wrist": [hit, miss, miss, miss], "zero": [miss] * 4},
+            {"DUET": {"side/error_over_copy": 0.8}},
+        ),
+        1: _fake_run(
+            tmp_path / "s1",
+            {"DUET": [hit, miss, miss, miss], "wrist": [hit, hit, miss, miss]},
+            {"DUET": {"side/error_over_copy": 0.9}},
+        ),
+    }
+    pooled = S.pool_training_runs(runs, preset)
+    rows = pooled["suites"]["reach"]["results"]["entries"]
+    assert rows["DUET"]["overall"]["runs"] == 8 and rows["DUET"]["overall"]["sr"] == 50.0
+    assert {k: m["sr"] for k, m in rows["DUET"]["per_training_run"].items()} == {"0": 75.0, "1": 25.0}
+    assert rows["zero"]["overall"]["runs"] == 4 and list(rows["zero"]["per_training_run"]) == ["0"]
+    paired = pooled["suites"]["reach"]["paired"]
+    # run k of DUET meets run k of wrist: seed 0 gives only-DUET 2, seed 1 only-wrist 1
+    assert (paired["wrist"]["pairs"], paired["wrist"]["only_a"], paired["wrist"]["only_b"]) == (8, 2, 1)
+    assert (paired["zero"]["pairs"], paired["zero"]["only_a"], paired["zero"]["only_b"]) == (8, 4, 0)
+    assert pooled["proxy"] == {
+        "DUET (seed 0)": {"side/error_over_copy": 0.8},
+        "DUET (seed 1)": {"side/error_over_copy": 0.9},
+    }
+    md = S.pooled_markdown(pooled)
+    assert "| DUET | 2 | 8 | 50.0% [22, 78] | 75 / 25 | 50.0 ± 35.4 |" in md
+    assert "| zero | 1 | 4 |" in md and "McNemar" in md and "DUET (seed 1)" in md
+
+
+@pytest.mark.parametrize("seeds, match", [([0, 0], "distinct"), ([], "distinct"), ([-1, 2], "distinct")])
+def test_bad_training_seeds_fail_before_any_stage(tmp_path, seeds, match):
+    with pytest.raises(ConfigError, match=match):
+        S.run_study("cpu", tmp_path / "s", train_seeds=seeds)
+    with pytest.raises(ConfigError, match="one way"):
+        S.run_study("cpu", tmp_path / "s", train_seeds=[0, 1], overrides={"train": {"seed": 3}})
+    assert not (tmp_path / "s").exists()

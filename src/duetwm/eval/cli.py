@@ -170,11 +170,21 @@ def _study_args(p, default_out: str | None) -> None:
         help="evaluate only these suites of the preset (e.g. reach,angled_reach); the same command without "
         "it later adds the others",
     )
+    p.add_argument(
+        "--train-seeds",
+        default=None,
+        metavar="0,1,2",
+        help="train every learned entry once per seed (seed 0: the preset's own run; the others under "
+        "OUT/set-train.seed-K/), evaluate each on the same scenes, and pool them into OUT/train-seeds-0_1_2/",
+    )
     p.add_argument("--json", action="store_true", help="print only the final tables as one JSON object")
     p.add_argument("--force", action="store_true", help="delete --out and redo every stage")
-    # model.* / train.* go to every entry's model config (the trained runs' config.yaml records them);
+    # model.* / train.* go to every entry's model config; such models train apart, under OUT/set-KEY-VALUE.../;
     # plan.* go to every entry's evaluation, whose tables then land in OUT/plan-KEY-VALUE.../
-    add_set_argument(p, example="train.lr=3e-4 --set plan.select=best (plan.*: every entry's search, OUT/plan-...)")
+    add_set_argument(
+        p,
+        example="train.lr=3e-4 (models trained under OUT/set-...) --set plan.select=best (every search, OUT/plan-...)",
+    )
 
 
 def _plan_config(args, base):
@@ -355,12 +365,19 @@ def _check_device(device: str) -> None:
 
 def _study_main(args) -> int:
     from duetwm.config import parse_overrides
+    from duetwm.errors import ConfigError
     from duetwm.eval.runner import parse_shard
     from duetwm.eval.study import run_study
 
     overrides = parse_overrides(args.overrides)
     plan = overrides.pop("plan", None)  # the planner: every entry's evaluation, not the models' training
     suites = [s for s in (args.suites or "").split(",") if s]
+    train_seeds = None
+    if args.train_seeds is not None:
+        try:
+            train_seeds = [int(k) for k in args.train_seeds.split(",") if k.strip()]
+        except ValueError:
+            raise ConfigError(f"--train-seeds {args.train_seeds!r}: expected integers, e.g. 0,1,2") from None
     run_study(
         args.preset,
         args.out,
@@ -373,6 +390,7 @@ def _study_main(args) -> int:
         force=args.force,
         as_json=args.json,
         overrides=overrides,
+        train_seeds=train_seeds,
         device=args.device,
     )
     return 0

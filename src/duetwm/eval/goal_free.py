@@ -24,6 +24,8 @@ import math
 
 import numpy as np
 
+from duetwm.errors import DataError
+
 COLLECT_SEED_OFFSET = 1_000_000
 RANDOM_ACTION_P = 0.2
 
@@ -152,7 +154,15 @@ def collect_goal_free(
     from duetwm.data.lerobot import LeRobotWriter
 
     writer = LeRobotWriter(out, fps=4.0, image_size=(image_size, image_size), robot_type="franka")
-    done = {int(e["seed"]) for e in writer.episode_extras() if "seed" in e}
+    extras = writer.episode_extras()
+    other = sorted({int(e["steps"]) for e in extras if "steps" in e} - {int(steps)})
+    if other:
+        writer.close()
+        raise DataError(
+            f"{out}: holds goal-free episodes of {other} steps, this collection asks for {steps}; "
+            "use another output directory or delete it"
+        )
+    done = {int(e["seed"]) for e in extras if "seed" in e}
     seeds = [COLLECT_SEED_OFFSET + seed + i for i in range(episodes)]
     jobs = [(s, steps, image_size) for s in seeds if s not in done]
     failed = []

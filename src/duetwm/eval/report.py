@@ -11,7 +11,7 @@ import math
 from pathlib import Path
 
 from duetwm.core import write_text
-from duetwm.eval.tables import _pm, _sr_ci, run_path
+from duetwm.eval.tables import mean_std, run_path, sr_interval
 
 _STYLE = """
 body { font-family: system-ui, sans-serif; margin: 1.5em; color: #222; }
@@ -64,7 +64,7 @@ def _curve_svg(log: list[dict], width: int = 360, height: int = 140) -> str:
 
 
 def _metric_cells(m: dict) -> str:
-    return f"<td>{m['runs']}</td><td>{_sr_ci(m)}</td><td>{_pm(m['fpe_mean'], m['fpe_std'])}</td><td>{_pm(m['fae_mean'], m['fae_std'])}</td>"
+    return f"<td>{m['runs']}</td><td>{sr_interval(m)}</td><td>{mean_std(m['fpe_mean'], m['fpe_std'])}</td><td>{mean_std(m['fae_mean'], m['fae_std'])}</td>"
 
 
 def write_report(out: Path, results: dict, title: str = "") -> Path:

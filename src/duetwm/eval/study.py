@@ -26,6 +26,7 @@ import json
 import math
 import re
 import shutil
+import statistics
 import sys
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -212,6 +213,17 @@ def model_config(preset: str, data_dir: Path, steps: int, overrides: dict | None
     )
 
 
+def config_changes(trained, asked) -> list[str]:
+    """The dotted fields whose values differ between two experiment configs, as ``field (trained X, asked
+    Y)``. The data sources are left out: they say where the study lies (another working directory or a
+    moved ``--out`` names the same data), not what it trains on."""
+    from duetwm.config import to_dict
+
+    a, b = flatten(to_dict(trained)), flatten(to_dict(asked))
+    keys = sorted(k for k in set(a) | set(b) if k != "data.sources" and a.get(k) != b.get(k))
+    return [f"{k} (trained {a.get(k)!r}, asked {b.get(k)!r})" for k in keys]
+
+
 def train_stage(
     preset: str,
     data_dir: Path,
@@ -223,15 +235,24 @@ def train_stage(
 ) -> dict:
     """Train (or resume, or skip when its ``summary.json`` has ``steps``) one entry on ``device``; returns its
     summary."""
+    from duetwm.config import load_config
     from duetwm.train.checkpoint import latest_checkpoint
     from duetwm.train.trainer import train
 
+    cfg = model_config(preset, data_dir, steps, overrides)
+    saved = run_dir / "config.yaml"
+    if saved.is_file():  # a finished or resumed run must be the one asked for, not an older study's
+        changed = config_changes(load_config(saved), cfg)
+        if changed:
+            raise ConfigError(
+                f"{run_dir} was trained with another config: {'; '.join(changed)}. A study's --set model.* / "
+                "train.* values train into their own OUT/set-.../ directory; use another --out or delete the run"
+            )
     summary_path = run_dir / "summary.json"
     if summary_path.is_file():
         s = json.loads(summary_path.read_text())
         if int(s.get("steps", -1)) >= steps:
             return {**s, "skipped": True}
-    cfg = model_config(preset, data_dir, steps, overrides)
     s = train(
         cfg, run_dir, cache_dir=cache_dir, resume=latest_checkpoint(run_dir) is not None, device=device, progress=False
     )
@@ -341,6 +362,22 @@ def _fmt_p(p: float) -> str:
     return "n/a" if p is None or math.isnan(p) else (f"{p:.3f}" if p >= 0.001 else "<0.001")
 
 
+def paired_markdown(ref: str, paired: dict, caption: str) -> list[str]:
+    """The lines of one suite's paired-comparison table (:func:`paired_tables`), under ``caption``."""
+    lines = [
+        caption,
+        "",
+        f"| {ref} vs | pairs | only {ref} | only other | McNemar p | FPE W / L / T | sign p |",
+        "|:--|:-:|:-:|:-:|:-:|:-:|:-:|",
+    ]
+    for name, c in paired.items():
+        lines.append(
+            f"| {name} | {c['pairs']} | {c['only_a']} | {c['only_b']} | {_fmt_p(c['mcnemar_p'])} | "
+            f"{c['fpe_wins']} / {c['fpe_losses']} / {c['fpe_ties']} | {_fmt_p(c['fpe_sign_p'])} |"
+        )
+    return lines + [""]
+
+
 def study_markdown(study: dict) -> str:
     """``study.md``: data, proxies, every suite's table and its paired comparisons, stage times."""
     lines = [f"# Study `{study['preset']}`", ""]
@@ -376,23 +413,122 @@ def study_markdown(study: dict) -> str:
         lines += [s["table"].split("\n### ")[0].rstrip(), ""]
         if s.get("paired"):
             ref = study["reference"]
-            lines += [
+            lines += paired_markdown(
+                ref,
+                s["paired"],
                 f"Paired per seed, {ref} against each entry (same scenes, same CEM noise): success "
                 f"only-{ref} / only-other (exact McNemar p), and FPE wins / losses / ties (ties < 0.5 cm; "
                 "exact sign-test p).",
-                "",
-                f"| {ref} vs | pairs | only {ref} | only other | McNemar p | FPE W / L / T | sign p |",
-                "|:--|:-:|:-:|:-:|:-:|:-:|:-:|",
-            ]
-            for name, c in s["paired"].items():
-                lines.append(
-                    f"| {name} | {c['pairs']} | {c['only_a']} | {c['only_b']} | {_fmt_p(c['mcnemar_p'])} | "
-                    f"{c['fpe_wins']} / {c['fpe_losses']} / {c['fpe_ties']} | {_fmt_p(c['fpe_sign_p'])} |"
-                )
-            lines.append("")
+            )
     lines += ["## Stage times", "", "| stage | minutes |", "|:--|--:|"]
     lines += [f"| {k} | {v / 60:.1f} |" for k, v in study["timings"].items()]
     return "\n".join(lines) + "\n"
+
+
+def pool_training_runs(runs: dict[int, tuple[dict, Path]], preset: StudyPreset) -> dict:
+    """One study record over several training seeds of the same preset (``{seed: (study, results dir)}``).
+
+    A learned entry's row pools the runs of all its training runs (the same scenes and CEM noise for
+    each) and keeps every training run's own metrics (``per_training_run``); an entry that does not
+    depend on training (cem-sim, random, zero, oracle) keeps the one evaluation the first seed made.
+    The paired comparisons pair the reference's training run K with the other entry's training run K,
+    run by run (a model-free entry's one run serves every K), so they count the spread between training
+    runs as well as between scenes.
+    """
+    from duetwm.eval.runner import load_records, suite_tasks
+    from duetwm.eval.stats import paired_comparison
+    from duetwm.eval.tables import summarize
+
+    seeds = sorted(runs)
+    first = runs[seeds[0]][0]
+    learned = [m.name for m in preset.models] + (["independent"] if preset.independent else [])
+    suites = {}
+    for s in preset.suites:
+        if s.suite not in first["suites"]:
+            continue
+        cases = evenly_spaced(suite_tasks(s.suite), s.cases)
+        names = list(first["suites"][s.suite]["results"]["entries"])
+
+        def records(name, k, suite=s, cases=cases):
+            k = k if name in learned else seeds[0]  # a model-free entry's one evaluation serves every K
+            return load_records(runs[k][1] / "eval" / suite.suite, name, cases, suite.runs)
+
+        entries, keyed = {}, {}
+        for name in names:
+            per = {k: records(name, k) for k in (seeds if name in learned else seeds[:1])}
+            entries[name] = {
+                "views": first["suites"][s.suite]["results"]["entries"][name].get("views", []),
+                "overall": summarize([r for recs in per.values() for r in recs]),
+                "per_training_run": {str(k): summarize(recs) for k, recs in per.items()},
+            }
+            keyed[name] = {(k, r["task"], r["run"]): r for k in seeds for r in records(name, k)}
+        ref = preset.reference
+        paired = {n: paired_comparison(keyed[ref], keyed[n]) for n in names if n != ref} if ref in keyed else {}
+        suites[s.suite] = {"results": {"entries": entries}, "paired": paired}
+    return {
+        "preset": preset.name,
+        "seed": first["seed"],
+        "train_seeds": seeds,
+        "plan": first["plan"],
+        "reference": preset.reference,
+        "data": first["data"],
+        "proxy": {f"{n} (seed {k})": p for k in seeds for n, p in runs[k][0]["proxy"].items()},
+        "suites": suites,
+        "timings": {f"{name} (seed {k})": v for k in seeds for name, v in runs[k][0]["timings"].items()},
+        "studies": {str(k): str(runs[k][1] / "study.json") for k in seeds},
+    }
+
+
+def per_training_run(study: dict) -> dict:
+    """``{suite: {entry: {seed: SR}}}`` of a pooled study (:func:`pool_training_runs`)."""
+    return {
+        suite: {n: {k: m["sr"] for k, m in e["per_training_run"].items()} for n, e in s["results"]["entries"].items()}
+        for suite, s in study["suites"].items()
+    }
+
+
+def pooled_markdown(study: dict) -> str:
+    """``study.md`` of a study pooled over training seeds: each suite's pooled rows with every training run's
+    SR, the paired comparisons, the proxy of every training run."""
+    from duetwm.eval.tables import mean_std, sr_interval
+
+    seeds = study["train_seeds"]
+    ref = study["reference"]
+    lines = [
+        f"# Study `{study['preset']}` over training seeds {', '.join(map(str, seeds))}",
+        "",
+        f"Every learned entry trained once per seed (`train.seed`) on the same data, each training run evaluated "
+        f"on the same scenes and CEM noise (evaluation seed {study['seed']}); cem-sim and the model-free entries do "
+        "not depend on training and ran once. A pooled SR's Wilson interval treats every run as independent, so "
+        "it leaves out the spread between training runs: read the per-run SRs and their standard deviation (n - 1).",
+        "",
+    ]
+    for suite, s in study["suites"].items():
+        lines += [
+            f"## {suite}",
+            "",
+            "| Entry | Training runs | Runs | SR pooled (%) [95% CI] ↑ | SR per training run (%) | mean ± std | "
+            "Held (%) | FPE (cm) ↓ | FAE (°) ↓ |",
+            "|:--|:-:|:-:|:-:|:-:|:-:|:-:|:-:|:-:|",
+        ]
+        for name, e in s["results"]["entries"].items():
+            m, per = e["overall"], [p["sr"] for p in e["per_training_run"].values()]
+            spread = mean_std(statistics.mean(per), statistics.stdev(per)) if len(per) > 1 else "--"
+            held = "--" if math.isnan(m.get("held", math.nan)) else f"{m['held']:.0f}"
+            lines.append(
+                f"| {name} | {len(per)} | {m['runs']} | {sr_interval(m)} | {' / '.join(f'{v:.0f}' for v in per)} | "
+                f"{spread} | {held} | {mean_std(m['fpe_mean'], m['fpe_std'])} | {mean_std(m['fae_mean'], m['fae_std'])} |"
+            )
+        lines.append("")
+        if s["paired"]:
+            lines += paired_markdown(
+                ref,
+                s["paired"],
+                f"Paired, {ref}'s training run K against the other entry's training run K, run by run: "
+                f"only-{ref} / only-other successes (exact McNemar p), FPE wins / losses / ties (sign p).",
+            )
+    lines += study_markdown({**study, "suites": {}, "timings": study["timings"]}).split("\n", 2)[2:]
+    return "\n".join(lines).rstrip() + "\n"
 
 
 def headline(study: dict) -> dict:
@@ -452,15 +588,42 @@ def default_workers(cap: int = 8) -> int:
     return max(1, min(cap, cores))
 
 
-def plan_tag(plan: dict) -> str:
-    """The directory of a study evaluated with planner settings ``plan`` over the preset's:
-    ``{"select": "best", "normalization": "per_view"}`` -> ``plan-normalization-per_view-select-best``."""
+def _tag(prefix: str, settings: dict) -> str:
+    """``prefix-KEY-VALUE-...`` over the sorted dotted keys of ``settings``, file-system safe."""
 
     def word(v) -> str:
         v = "_".join(map(str, v)) if isinstance(v, (list, tuple)) else str(v)
         return re.sub(r"[^A-Za-z0-9_.]+", "_", v)
 
-    return "plan-" + "-".join(f"{k}-{word(v)}" for k, v in sorted(plan.items()))
+    return prefix + "-" + "-".join(f"{k}-{word(v)}" for k, v in sorted(settings.items()))
+
+
+def plan_tag(plan: dict) -> str:
+    """The directory of a study evaluated with planner settings ``plan`` over the preset's:
+    ``{"select": "best", "normalization": "per_view"}`` -> ``plan-normalization-per_view-select-best``."""
+    return _tag("plan", plan)
+
+
+def flatten(settings: dict, prefix: str = "") -> dict:
+    """A nested mapping as dotted keys: ``{"train": {"seed": 1}}`` -> ``{"train.seed": 1}``."""
+    flat = {}
+    for k, v in settings.items():
+        if isinstance(v, dict):
+            flat.update(flatten(v, f"{prefix}{k}."))
+        else:
+            flat[f"{prefix}{k}"] = v
+    return flat
+
+
+def set_tag(overrides: dict) -> str:
+    """The directory of a study whose models are trained with ``overrides`` (``duet study --set model.*``,
+    ``train.*``): ``{"train": {"seed": 1}}`` -> ``set-train.seed-1``."""
+    return _tag("set", flatten(overrides))
+
+
+def train_seed_tag(seeds: list[int]) -> str:
+    """The directory of the tables pooled over training seeds: ``[0, 1, 2]`` -> ``train-seeds-0_1_2``."""
+    return "train-seeds-" + "_".join(map(str, seeds))
 
 
 def with_plan(preset: StudyPreset, plan: dict) -> StudyPreset:
@@ -483,6 +646,12 @@ def only_suites(preset: StudyPreset, names: list[str]) -> StudyPreset:
     return replace(preset, suites=tuple(s for s in preset.suites if s.suite in names))
 
 
+def learned_only(preset: StudyPreset) -> StudyPreset:
+    """``preset`` without the entries that do not depend on training (cem-sim, random, zero, oracle):
+    what another training seed evaluates."""
+    return replace(preset, baselines=(), suites=tuple(replace(s, sim_runs=0) for s in preset.suites))
+
+
 def run_study(
     preset: str | StudyPreset,
     out: str | Path,
@@ -496,9 +665,10 @@ def run_study(
     force: bool = False,
     as_json: bool = False,
     overrides: dict | None = None,
+    train_seeds: list[int] | None = None,
     device: str | None = None,
 ) -> dict:
-    """Run (or resume) a study; writes ``OUT/study.{json,md}`` and returns the study record.
+    """Run (or resume) a study; writes ``OUT/study.{json,md,png}`` and returns the study record.
 
     The data and the trained models do not depend on ``seed``, which moves only the evaluation seeds:
     another seed reuses them and writes its evaluation and tables under ``OUT/seed-S/``, next to seed
@@ -510,40 +680,119 @@ def run_study(
     (:func:`plan_tag`), next to the preset's own. ``suites``: evaluate only these (the tables hold them
     only; the same command without it later adds the others, finished runs being skipped).
 
-    ``overrides`` (a nested mapping, ``duet study --set``) go on top of every entry's model config.
+    ``overrides`` (a nested mapping, ``duet study --set model.*`` / ``train.*``) go on top of every entry's
+    model config. Such models are not the preset's, so they train, evaluate and write their tables under
+    ``OUT/set-KEY-VALUE.../`` (:func:`set_tag`), on the preset's data (and its feature cache unless the
+    overrides change the encoder or the data settings).
+
+    ``train_seeds`` (``duet study --train-seeds 0,1,2``): train every learned entry once per seed
+    (``train.seed``; seed 0 is the preset's own run, the others live under ``OUT/set-train.seed-K/``),
+    evaluate each on the same scenes and CEM noise, and pool them (:func:`pool_training_runs`) into
+    ``OUT/[seed-S/][plan-.../]train-seeds-0_1_2/``. Entries that do not depend on training (cem-sim and the
+    model-free baselines) are evaluated once, with seed 0's models.
+
+    ``--quick`` (``smoke``) runs a smoke-test size of the preset under ``OUT/quick/``, so that it never
+    mixes its few short episodes and briefly trained models into a real study's directories.
     ``workers`` (collection and evaluation processes): ``None`` is :func:`default_workers`. ``device``
     (encoding, training, the learned models' planning): ``None`` is CUDA where available, else the CPU."""
+    from duetwm.config import merge
     from duetwm.core import write_json, write_text
-    from duetwm.eval.goal_free import collect_goal_free
-    from duetwm.eval.runner import suite_tasks
-    from duetwm.train.cache import encode_dataset
     from duetwm.train.dist import resolve_device
 
     if isinstance(preset, str):
         if preset not in PRESETS:
             raise ConfigError(f"--preset {preset!r}: unknown study preset (known: {sorted(PRESETS)})")
         preset = PRESETS[preset]
+    out = Path(out)
     if smoke:
-        preset = quick(preset)
+        preset, out = quick(preset), out / "quick"
     if plan:
         preset = with_plan(preset, plan)
     if suites:
         preset = only_suites(preset, suites)
+    overrides = overrides or {}
+    if train_seeds is not None:
+        if not train_seeds or len(set(train_seeds)) != len(train_seeds) or min(train_seeds) < 0:
+            raise ConfigError(f"--train-seeds {train_seeds}: give distinct seeds >= 0, e.g. 0,1,2")
+        if "seed" in (overrides.get("train") or {}):
+            raise ConfigError("--train-seeds and --set train.seed: give the training seeds one way")
     workers = default_workers() if workers is None else workers
     device = str(resolve_device(device))
     if workers < 1:
         raise ConfigError(f"--workers {workers}: must be >= 1")
-    out = Path(out)
     if force and out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
-    data_dir, cache_dir, train_dir = out / "data", out / "cache", out / "train"
-    results = out if seed == 0 else out / f"seed-{seed}"
+    log = (lambda *a: print(*a, file=sys.stderr)) if as_json else print
+    kw = dict(seed=seed, plan=plan, workers=workers, shard=shard, smoke=smoke, progress=not as_json, log=log)
+
+    if not train_seeds:
+        study, results = _run_one(preset, out, overrides, device=device, **kw)
+        tables = {"tables": headline(study), "proxy": study["proxy"]}
+        tables["paired"] = {k: v["paired"] for k, v in study["suites"].items()}
+        md = study_markdown(study)
+    else:
+        seeds, runs = sorted(train_seeds), {}
+        for k in seeds:
+            over = merge(overrides, {"train": {"seed": k}}) if k else overrides  # seed 0: the preset's own run
+            log(f"[study {preset.name}] training seed {k}")
+            # cem-sim and the model-free rows do not depend on training: the first seed evaluates them once
+            one = preset if k == seeds[0] else learned_only(preset)
+            runs[k] = _run_one(one, out, over, device=device, **kw)
+        study = pool_training_runs(runs, preset)
+        results = runs[seeds[0]][1] / train_seed_tag(seeds)
+        write_json(results / "study.json", study)
+        plot_study(study, results / "study.png")
+        md = pooled_markdown(study)
+        write_text(results / "study.md", md)
+        tables = {"tables": headline(study), "per_training_run": per_training_run(study), "proxy": study["proxy"]}
+        tables["paired"] = {k: v["paired"] for k, v in study["suites"].items()}
+    if as_json:
+        print(
+            json.dumps(
+                {
+                    "preset": preset.name,
+                    "seed": seed,
+                    **tables,
+                    "timings": study["timings"],
+                    "study": str(results / "study.json"),
+                },
+                indent=1,
+            )
+        )
+    else:
+        print(md)
+        print(f"[study] {results / 'study.md'}, {results / 'study.json'}, {results / 'study.png'}")
+    return study
+
+
+def _run_one(
+    preset: StudyPreset,
+    out: Path,
+    overrides: dict,
+    *,
+    seed: int,
+    plan: dict | None,
+    workers: int,
+    shard: tuple[int, int],
+    smoke: bool,
+    progress: bool,
+    log,
+    device: str,
+) -> tuple[dict, Path]:
+    """Every stage of one study (the models of ``overrides``); returns the study record and its directory."""
+    from duetwm.core import write_json, write_text
+    from duetwm.eval.goal_free import collect_goal_free
+    from duetwm.eval.runner import suite_tasks
+    from duetwm.train.cache import encode_dataset
+
+    root = out / set_tag(overrides) if overrides else out  # models other than the preset's live apart
+    data_dir, train_dir = out / "data", root / "train"
+    cache_dir = (root if {"encoder", "data"} & set(overrides) else out) / "cache"
+    results = root if seed == 0 else root / f"seed-{seed}"
     if plan:
         results = results / plan_tag(plan)
     results.mkdir(parents=True, exist_ok=True)
-    progress = not as_json
-    log = (lambda *a: print(*a, file=sys.stderr)) if as_json else print
     timings: dict[str, float] = {}
 
     def timed(name, fn):
@@ -637,24 +886,5 @@ def run_study(
     }
     write_json(results / "study.json", study)
     plot_study(study, results / "study.png")
-    md = study_markdown(study)
-    write_text(results / "study.md", md)
-    if as_json:
-        print(
-            json.dumps(
-                {
-                    "preset": preset.name,
-                    "seed": seed,
-                    "tables": headline(study),
-                    "proxy": study["proxy"],
-                    "paired": {k: v["paired"] for k, v in suites.items()},
-                    "timings": timings,
-                    "study": str(results / "study.json"),
-                },
-                indent=1,
-            )
-        )
-    else:
-        print(md)
-        print(f"[study] {results / 'study.md'}, {results / 'study.json'}, {results / 'study.png'}")
-    return study
+    write_text(results / "study.md", study_markdown(study))
+    return study, results

@@ -125,7 +125,8 @@ def aggregate(records_by_entry: dict[str, list[dict]], entries_meta: dict[str, d
     return {"entries": out}
 
 
-def _pm(mean: float, std: float) -> str:
+def mean_std(mean: float, std: float) -> str:
+    """A metric's mean ± std for a table cell, e.g. ``6.3 ± 6.3`` (``n/a`` when there is none)."""
     return "n/a" if math.isnan(mean) else f"{mean:.1f} ± {std:.1f}"
 
 
@@ -133,7 +134,7 @@ def _sr(v: float) -> str:
     return "n/a" if math.isnan(v) else f"{v:.1f}%"
 
 
-def _sr_ci(m: dict) -> str:
+def sr_interval(m: dict) -> str:
     """SR with its 95% Wilson interval, e.g. ``70.0% [39.7, 89.2]``."""
     if math.isnan(m["sr"]):
         return "n/a"
@@ -160,10 +161,10 @@ def markdown_tables(results: dict, title: str = "") -> str:
             CHECK if "wrist" in views else DASH,
             name,
             str(m["runs"]),
-            _sr_ci(m),
+            sr_interval(m),
             *([_sr(m.get("held", math.nan))] * with_held),
-            _pm(m["fpe_mean"], m["fpe_std"]),
-            _pm(m["fae_mean"], m["fae_std"]),
+            mean_std(m["fpe_mean"], m["fpe_std"]),
+            mean_std(m["fae_mean"], m["fae_std"]),
             str(m.get("unstable", 0)),
         ]
         row += [_sr(m["stage_sr"].get(s, math.nan)) for s in stage_names]
@@ -184,8 +185,8 @@ def markdown_tables(results: dict, title: str = "") -> str:
         lines += [f"### {name}: per task", "", "| Task | Runs | SR (%) | FPE (cm) | FAE (°) |", "|:--|:-:|:-:|:-:|:-:|"]
         for task, m in e["tasks"].items():
             lines.append(
-                f"| {task} | {m['runs']} | {_sr(m['sr'])} | {_pm(m['fpe_mean'], m['fpe_std'])} | "
-                f"{_pm(m['fae_mean'], m['fae_std'])} |"
+                f"| {task} | {m['runs']} | {_sr(m['sr'])} | {mean_std(m['fpe_mean'], m['fpe_std'])} | "
+                f"{mean_std(m['fae_mean'], m['fae_std'])} |"
             )
         lines.append("")
     return "\n".join(lines)

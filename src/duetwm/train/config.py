@@ -48,7 +48,8 @@ class TrainConfig:
         val_every / log_every / ckpt_every: intervals in steps.
         keep_last: checkpoints kept on disk.
         max_nonfinite: consecutive non-finite losses that stop the run.
-        seed: seed of parameters init and data order.
+        seed: seed of the parameters' initialisation and of the held-out clips each validation uses (the
+            data order and the train / held-out split follow ``data.seed``).
         val_clips: held-out clips evaluated at every validation (spread over ranks).
         val_rollout_steps: K of the validation rollouts (per-view L1 of K-step open-loop predictions);
             ``None`` uses the whole clip (``data.frames - 1``).
