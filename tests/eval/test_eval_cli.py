@@ -53,3 +53,17 @@ def test_duet_eval_baselines_on_real_sim(tmp_path, capsys):
 def test_duet_eval_argument_errors(tmp_path, capsys, argv, msg):
     rc = main(["eval", "--suite", "reach", "--out", str(tmp_path), *argv])
     assert rc == 2 and msg in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "argv, msg",
+    [
+        (["--train-seeds", "0,a"], "--train-seeds '0,a': expected integers"),
+        (["--train-seeds", "1,1"], "give distinct seeds"),
+        (["--train-seeds", "0,1", "--set", "train.seed=2"], "one way"),
+    ],
+)
+def test_duet_study_argument_errors_come_before_any_stage(tmp_path, capsys, argv, msg):
+    rc = main(["study", "--preset", "cpu", "--out", str(tmp_path / "s"), *argv])
+    assert rc == 2 and msg in capsys.readouterr().err
+    assert not (tmp_path / "s").exists()
