@@ -378,9 +378,13 @@ def paired_markdown(ref: str, paired: dict, caption: str) -> list[str]:
     return lines + [""]
 
 
-def study_markdown(study: dict) -> str:
-    """``study.md``: data, proxies, every suite's table and its paired comparisons, stage times."""
-    lines = [f"# Study `{study['preset']}`", ""]
+def study_markdown(study: dict, title: str | None = None, intro: str | None = None, suite_lines=None) -> str:
+    """``study.md``: data, proxies, every suite's table and its paired comparisons, stage times.
+
+    ``title`` / ``intro`` replace the heading and add a paragraph under it; ``suite_lines(study)`` renders
+    the suites (default: each suite's results table and its paired comparisons), as the pooled tables of
+    several training runs do (:func:`pooled_markdown`)."""
+    lines = [title or f"# Study `{study['preset']}`", ""] + ([intro, ""] if intro else [])
     if study.get("plan"):
         cells = ", ".join(f"`{k}: {v}`" for k, v in sorted(study["plan"].items()))
         lines += [f"Every entry planned with {cells} over the preset's planner settings.", ""]
@@ -409,10 +413,18 @@ def study_markdown(study: dict) -> str:
             ]
             lines.append(f"| {name} | " + " | ".join(cells) + " |")
         lines.append("")
+    lines += (suite_lines or _suite_tables)(study)
+    lines += ["## Stage times", "", "| stage | minutes |", "|:--|--:|"]
+    lines += [f"| {k} | {v / 60:.1f} |" for k, v in study["timings"].items()]
+    return "\n".join(lines) + "\n"
+
+
+def _suite_tables(study: dict) -> list[str]:
+    """Each suite's results table (the aggregate, without the per-task breakdowns) and its paired tests."""
+    lines, ref = [], study["reference"]
     for s in study["suites"].values():
         lines += [s["table"].split("\n### ")[0].rstrip(), ""]
         if s.get("paired"):
-            ref = study["reference"]
             lines += paired_markdown(
                 ref,
                 s["paired"],
@@ -420,9 +432,7 @@ def study_markdown(study: dict) -> str:
                 f"only-{ref} / only-other (exact McNemar p), and FPE wins / losses / ties (ties < 0.5 cm; "
                 "exact sign-test p).",
             )
-    lines += ["## Stage times", "", "| stage | minutes |", "|:--|--:|"]
-    lines += [f"| {k} | {v / 60:.1f} |" for k, v in study["timings"].items()]
-    return "\n".join(lines) + "\n"
+    return lines
 
 
 def pool_training_runs(runs: dict[int, tuple[dict, Path]], preset: StudyPreset) -> dict:
@@ -488,21 +498,24 @@ def per_training_run(study: dict) -> dict:
 
 
 def pooled_markdown(study: dict) -> str:
-    """``study.md`` of a study pooled over training seeds: each suite's pooled rows with every training run's
-    SR, the paired comparisons, the proxy of every training run."""
-    from duetwm.eval.tables import mean_std, sr_interval
-
-    seeds = study["train_seeds"]
-    ref = study["reference"]
-    lines = [
-        f"# Study `{study['preset']}` over training seeds {', '.join(map(str, seeds))}",
-        "",
-        f"Every learned entry trained once per seed (`train.seed`) on the same data, each training run evaluated "
+    """``study.md`` of a study pooled over training seeds (:func:`pool_training_runs`): each suite's pooled
+    rows with every training run's SR, the paired comparisons, the proxy of every training run."""
+    intro = (
+        "Every learned entry trained once per seed (`train.seed`) on the same data, each training run evaluated "
         f"on the same scenes and CEM noise (evaluation seed {study['seed']}); cem-sim and the model-free entries do "
         "not depend on training and ran once. A pooled SR's Wilson interval treats every run as independent, so "
-        "it leaves out the spread between training runs: read the per-run SRs and their standard deviation (n - 1).",
-        "",
-    ]
+        "it leaves out the spread between training runs: read the per-run SRs and their standard deviation (n - 1)."
+    )
+    seeds = ", ".join(map(str, study["train_seeds"]))
+    return study_markdown(
+        study, title=f"# Study `{study['preset']}` over training seeds {seeds}", intro=intro, suite_lines=_pooled_tables
+    )
+
+
+def _pooled_tables(study: dict) -> list[str]:
+    from duetwm.eval.tables import mean_std, sr_interval
+
+    lines, ref = [], study["reference"]
     for suite, s in study["suites"].items():
         lines += [
             f"## {suite}",
@@ -527,8 +540,7 @@ def pooled_markdown(study: dict) -> str:
                 f"Paired, {ref}'s training run K against the other entry's training run K, run by run: "
                 f"only-{ref} / only-other successes (exact McNemar p), FPE wins / losses / ties (sign p).",
             )
-    lines += study_markdown({**study, "suites": {}, "timings": study["timings"]}).split("\n", 2)[2:]
-    return "\n".join(lines).rstrip() + "\n"
+    return lines
 
 
 def headline(study: dict) -> dict:
