@@ -459,19 +459,19 @@ def pool_training_runs(runs: dict[int, tuple[dict, Path]], preset: StudyPreset) 
         cases = evenly_spaced(suite_tasks(s.suite), s.cases)
         names = list(first["suites"][s.suite]["results"]["entries"])
 
-        def records(name, k, suite=s, cases=cases):
-            k = k if name in learned else seeds[0]  # a model-free entry's one evaluation serves every K
-            return load_records(runs[k][1] / "eval" / suite.suite, name, cases, suite.runs)
-
         entries, keyed = {}, {}
         for name in names:
-            per = {k: records(name, k) for k in (seeds if name in learned else seeds[:1])}
+            per = {
+                k: load_records(runs[k][1] / "eval" / s.suite, name, cases, s.runs)
+                for k in (seeds if name in learned else seeds[:1])
+            }
             entries[name] = {
                 "views": first["suites"][s.suite]["results"]["entries"][name].get("views", []),
                 "overall": summarize([r for recs in per.values() for r in recs]),
                 "per_training_run": {str(k): summarize(recs) for k, recs in per.items()},
             }
-            keyed[name] = {(k, r["task"], r["run"]): r for k in seeds for r in records(name, k)}
+            # a model-free entry's one evaluation meets every training run K of the reference
+            keyed[name] = {(k, r["task"], r["run"]): r for k in seeds for r in per.get(k, per[seeds[0]])}
         ref = preset.reference
         paired = {n: paired_comparison(keyed[ref], keyed[n]) for n in names if n != ref} if ref in keyed else {}
         suites[s.suite] = {"results": {"entries": entries}, "paired": paired}
