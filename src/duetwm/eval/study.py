@@ -708,7 +708,6 @@ def run_study(
     ``workers`` (collection and evaluation processes): ``None`` is :func:`default_workers`. ``device``
     (encoding, training, the learned models' planning): ``None`` is CUDA where available, else the CPU."""
     from duetwm.config import merge
-    from duetwm.core import write_json, write_text
     from duetwm.train.dist import resolve_device
 
     if isinstance(preset, str):
@@ -740,9 +739,7 @@ def run_study(
 
     if not train_seeds:
         study, results = _run_one(preset, out, overrides, device=device, **kw)
-        tables = {"tables": headline(study), "proxy": study["proxy"]}
-        tables["paired"] = {k: v["paired"] for k, v in study["suites"].items()}
-        md = study_markdown(study)
+        md, extra = study_markdown(study), {}
     else:
         seeds, runs = sorted(train_seeds), {}
         for k in seeds:
@@ -753,12 +750,10 @@ def run_study(
             runs[k] = _run_one(one, out, over, device=device, **kw)
         study = pool_training_runs(runs, preset)
         results = runs[seeds[0]][1] / train_seed_tag(seeds)
-        write_json(results / "study.json", study)
-        plot_study(study, results / "study.png")
-        md = pooled_markdown(study)
-        write_text(results / "study.md", md)
-        tables = {"tables": headline(study), "per_training_run": per_training_run(study), "proxy": study["proxy"]}
-        tables["paired"] = {k: v["paired"] for k, v in study["suites"].items()}
+        md, extra = pooled_markdown(study), {"per_training_run": per_training_run(study)}
+        save_study(results, study, md)
+    tables = {"tables": headline(study), **extra, "proxy": study["proxy"]}
+    tables["paired"] = {k: v["paired"] for k, v in study["suites"].items()}
     if as_json:
         print(
             json.dumps(
@@ -793,7 +788,6 @@ def _run_one(
     device: str,
 ) -> tuple[dict, Path]:
     """Every stage of one study (the models of ``overrides``); returns the study record and its directory."""
-    from duetwm.core import write_json, write_text
     from duetwm.eval.goal_free import collect_goal_free
     from duetwm.eval.runner import suite_tasks
     from duetwm.train.cache import encode_dataset
@@ -896,7 +890,14 @@ def _run_one(
         "timings": timings,
         "preset_settings": asdict(preset),
     }
+    save_study(results, study, study_markdown(study))
+    return study, results
+
+
+def save_study(results: Path, study: dict, md: str) -> None:
+    """``RESULTS/study.json``, ``study.png`` and ``study.md`` (each written atomically)."""
+    from duetwm.core import write_json, write_text
+
     write_json(results / "study.json", study)
     plot_study(study, results / "study.png")
-    write_text(results / "study.md", study_markdown(study))
-    return study, results
+    write_text(results / "study.md", md)
