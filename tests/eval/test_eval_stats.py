@@ -2,9 +2,10 @@
 
 import math
 
+import numpy as np
 import pytest
 
-from duetwm.eval.stats import mcnemar_exact, paired_comparison, sign_test, wilson_interval
+from duetwm.eval.stats import crossed_bootstrap, mcnemar_exact, paired_comparison, sign_test, wilson_interval
 
 
 def test_wilson_interval_matches_hand_computation():
@@ -54,3 +55,40 @@ def test_paired_comparison_counts_only_shared_runs():
     assert (c["fpe_wins"], c["fpe_losses"], c["fpe_ties"]) == (2, 1, 1)  # 0.2 cm apart is a tie
     assert c["mcnemar_p"] == pytest.approx(sign_test(2, 0))
     assert c["fpe_sign_p"] == pytest.approx(sign_test(2, 1))
+
+
+def test_crossed_bootstrap_widens_with_the_spread_between_training_runs():
+    # 3 training runs x 20 scenes, 60% pooled either way: identical runs against runs that disagree
+    scenes = np.array([1.0] * 12 + [0.0] * 8)
+    same = np.stack([scenes] * 3)
+    apart = np.stack([np.ones(20), np.r_[np.ones(12), np.zeros(8)], np.r_[np.zeros(16), np.ones(4)]])
+    assert same.mean() == apart.mean() == 0.6
+    lo_s, hi_s = crossed_bootstrap(same)
+    lo_a, hi_a = crossed_bootstrap(apart)
+    # identical runs: only the scenes vary, close to the Wilson interval of 12 of 20 (39-78)
+    assert 35 <= lo_s <= 45 and 75 <= hi_s <= 82
+    # runs at 100 / 60 / 20%: drawing the training runs moves the mean by tens of points
+    assert hi_a - lo_a > 1.5 * (hi_s - lo_s) and lo_a < 30 and hi_a > 90
+    # one row is the plain bootstrap over scenes; the same seed gives the same interval
+    assert crossed_bootstrap(scenes[None]) == crossed_bootstrap(scenes[None]) == (lo_s, hi_s)
+
+
+def test_crossed_bootstrap_of_a_difference_excludes_zero_only_when_one_entry_leads():
+    rng = np.random.default_rng(1)
+    a = (rng.random((3, 20)) < 0.9).astype(float)
+    b = (rng.random((3, 20)) < 0.2).astype(float)
+    lo, hi = crossed_bootstrap(a - b)
+    assert lo > 0 and hi <= 100
+    lo, hi = crossed_bootstrap(a - a)
+    assert lo == hi == 0.0
+    lo, hi = crossed_bootstrap(a - a[::-1])  # the same rate, other training runs: around zero
+    assert lo < 0 < hi or lo == hi == 0.0
+
+
+@pytest.mark.parametrize(
+    "values, match",
+    [(np.ones(5), "shape"), (np.zeros((0, 3)), "shape"), (np.array([[1.0, np.nan]]), "every scene")],
+)
+def test_crossed_bootstrap_rejects_tables_it_cannot_resample(values, match):
+    with pytest.raises(ValueError, match=match):
+        crossed_bootstrap(values)

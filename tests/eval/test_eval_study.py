@@ -351,7 +351,16 @@ def test_pooling_training_runs_pairs_run_k_with_run_k_and_evaluates_model_free_e
         "DUET (seed 1)": {"side/error_over_copy": 0.9},
     }
     md = S.pooled_markdown(pooled)
-    assert "| DUET | 2 | 8 | 50.0% [22, 78] | 75 / 25 | 50.0 ± 35.4 |" in md
+    lo, hi = rows["DUET"]["overall"]["sr_crossed_ci"]
+    assert f"| DUET | 2 | 8 | 50.0% [22, 78] | [{lo:.0f}, {hi:.0f}] | 75 / 25 | 50.0 ± 35.4 |" in md
+    # the crossed interval carries the 75 / 25 split between the two training runs; zero's one run does not vary
+    assert lo <= 12.5 and hi >= 87.5 and rows["zero"]["overall"]["sr_crossed_ci"] == [0.0, 0.0]
+    # DUET - wrist: (3 - 1) + (1 - 2) = +1 success over 8 pairs
+    assert (
+        paired["wrist"]["sr_diff"] == 12.5
+        and paired["wrist"]["sr_diff_crossed_ci"][0] < 0 < paired["wrist"]["sr_diff_crossed_ci"][1]
+    )
+    assert "| wrist | 8 | 2 | 1 |" in md and "+12 [" in md
     assert "| zero | 1 | 4 |" in md and "McNemar" in md and "DUET (seed 1)" in md
 
 

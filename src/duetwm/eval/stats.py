@@ -7,6 +7,10 @@ so two entries are compared run by run:
   i.e. a two-sided binomial sign test of ``b`` against ``b + c`` at p = 1/2;
 - final position error: wins / losses / ties per run (a tie is a difference below ``tie_cm``) and the
   exact sign test on wins against losses.
+
+A study pooled over training runs is a crossed design: every training run meets the same scenes. Its
+runs are not independent draws, so :func:`crossed_bootstrap` resamples training runs and scenes
+separately (the two-way "pigeonhole" bootstrap of Owen, 2007) for intervals that carry both spreads.
 """
 
 from __future__ import annotations
@@ -42,6 +46,37 @@ def sign_test(wins: int, losses: int) -> float:
 def mcnemar_exact(only_a: int, only_b: int) -> float:
     """McNemar's exact test from the discordant counts (runs only A solved, runs only B solved)."""
     return sign_test(only_a, only_b)
+
+
+def crossed_bootstrap(values, draws: int = 4000, seed: int = 0, level: float = 0.95) -> tuple[float, float]:
+    """Percentile interval, in percent, of the mean of ``values [training runs, scenes]`` when both the
+    training runs and the scenes are samples: each draw takes K of the K rows and S of the S columns with
+    replacement, independently, and averages the K x S cells they select.
+
+    ``values`` holds 1 / 0 for success (the mean is a success rate) or, for two entries met run by run,
+    success differences in {-1, 0, 1} (the mean is the difference of their rates). With one row this is
+    the ordinary bootstrap over scenes. Seeded, so a table is reproducible. NaN cells are not allowed:
+    every training run must meet every scene.
+    """
+    import numpy as np
+
+    v = np.asarray(values, dtype=np.float64)
+    if v.ndim != 2 or v.size == 0:
+        raise ValueError(
+            f"crossed_bootstrap: values must be a non-empty [training runs, scenes] table, got shape {v.shape}"
+        )
+    if not np.all(np.isfinite(v)):
+        raise ValueError("crossed_bootstrap: every training run must meet every scene (the table has NaN cells)")
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"crossed_bootstrap: level must be in (0, 1), got {level}")
+    k, s = v.shape
+    rng = np.random.default_rng(seed)
+    # a draw's mean is w_r^T V w_c / (K S), with w_r, w_c how often each row / column was drawn
+    w_r = np.stack([np.bincount(i, minlength=k) for i in rng.integers(k, size=(draws, k))])
+    w_c = np.stack([np.bincount(j, minlength=s) for j in rng.integers(s, size=(draws, s))])
+    means = np.einsum("dk,ks,ds->d", w_r, v, w_c) / (k * s)
+    lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
+    return 100.0 * float(lo), 100.0 * float(hi)
 
 
 def paired_comparison(a: dict, b: dict, tie_cm: float = 0.5) -> dict:

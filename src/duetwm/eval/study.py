@@ -362,18 +362,24 @@ def _fmt_p(p: float) -> str:
     return "n/a" if p is None or math.isnan(p) else (f"{p:.3f}" if p >= 0.001 else "<0.001")
 
 
-def paired_markdown(ref: str, paired: dict, caption: str) -> list[str]:
-    """The lines of one suite's paired-comparison table (:func:`paired_tables`), under ``caption``."""
+def paired_markdown(ref: str, paired: dict, caption: str, sr_difference: bool = False) -> list[str]:
+    """The lines of one suite's paired-comparison table (:func:`paired_tables`), under ``caption``;
+    ``sr_difference`` adds the SR difference with its crossed-bootstrap interval (pooled studies)."""
+    extra = (" SR difference (pts) [95%, crossed] |", ":-:|") if sr_difference else ("", "")
     lines = [
         caption,
         "",
-        f"| {ref} vs | pairs | only {ref} | only other | McNemar p | FPE W / L / T | sign p |",
-        "|:--|:-:|:-:|:-:|:-:|:-:|:-:|",
+        f"| {ref} vs | pairs | only {ref} | only other | McNemar p | FPE W / L / T | sign p |{extra[0]}",
+        f"|:--|:-:|:-:|:-:|:-:|:-:|:-:|{extra[1]}",
     ]
     for name, c in paired.items():
+        diff = ""
+        if sr_difference:
+            lo, hi = c["sr_diff_crossed_ci"]
+            diff = f" {c['sr_diff']:+.0f} [{lo:+.0f}, {hi:+.0f}] |"
         lines.append(
             f"| {name} | {c['pairs']} | {c['only_a']} | {c['only_b']} | {_fmt_p(c['mcnemar_p'])} | "
-            f"{c['fpe_wins']} / {c['fpe_losses']} / {c['fpe_ties']} | {_fmt_p(c['fpe_sign_p'])} |"
+            f"{c['fpe_wins']} / {c['fpe_losses']} / {c['fpe_ties']} | {_fmt_p(c['fpe_sign_p'])} |{diff}"
         )
     return lines + [""]
 
@@ -446,7 +452,7 @@ def pool_training_runs(runs: dict[int, tuple[dict, Path]], preset: StudyPreset) 
     runs as well as between scenes.
     """
     from duetwm.eval.runner import load_records, suite_tasks
-    from duetwm.eval.stats import paired_comparison
+    from duetwm.eval.stats import crossed_bootstrap, paired_comparison
     from duetwm.eval.tables import summarize
 
     seeds = sorted(runs)
@@ -472,8 +478,13 @@ def pool_training_runs(runs: dict[int, tuple[dict, Path]], preset: StudyPreset) 
             }
             # a model-free entry's one evaluation meets every training run K of the reference
             keyed[name] = {(k, r["task"], r["run"]): r for k in seeds for r in per.get(k, per[seeds[0]])}
+            entries[name]["overall"]["sr_crossed_ci"] = list(crossed_bootstrap(_success_table(keyed[name], seeds)))
         ref = preset.reference
         paired = {n: paired_comparison(keyed[ref], keyed[n]) for n in names if n != ref} if ref in keyed else {}
+        for n, p in paired.items():
+            diff = _success_table(keyed[ref], seeds) - _success_table(keyed[n], seeds)
+            p["sr_diff"] = 100.0 * float(diff.mean())
+            p["sr_diff_crossed_ci"] = list(crossed_bootstrap(diff))
         suites[s.suite] = {"results": {"entries": entries}, "paired": paired}
     return {
         "preset": preset.name,
@@ -487,6 +498,15 @@ def pool_training_runs(runs: dict[int, tuple[dict, Path]], preset: StudyPreset) 
         "timings": {f"{name} (seed {k})": v for k in seeds for name, v in runs[k][0]["timings"].items()},
         "studies": {str(k): str(runs[k][1] / "study.json") for k in seeds},
     }
+
+
+def _success_table(keyed: dict, seeds: list[int]):
+    """``[training run, scene]`` successes (1 / 0) of ``{(seed, task, run): record}``, over the scenes every
+    training run has."""
+    import numpy as np
+
+    scenes = sorted(set.intersection(*({(t, r) for (k, t, r) in keyed if k == s} for s in seeds)))
+    return np.array([[float(keyed[(s, t, r)]["success"]) for t, r in scenes] for s in seeds])
 
 
 def per_training_run(study: dict) -> dict:
@@ -504,7 +524,9 @@ def pooled_markdown(study: dict) -> str:
         "Every learned entry trained once per seed (`train.seed`) on the same data, each training run evaluated "
         f"on the same scenes and CEM noise (evaluation seed {study['seed']}); cem-sim and the model-free entries do "
         "not depend on training and ran once. A pooled SR's Wilson interval treats every run as independent, so "
-        "it leaves out the spread between training runs: read the per-run SRs and their standard deviation (n - 1)."
+        "it leaves out the spread between training runs; the crossed interval resamples training runs and scenes "
+        "independently (a two-way bootstrap, 4000 draws), so it carries both. With three training runs it is "
+        "coarse: read it with the per-run SRs and their standard deviation (n - 1)."
     )
     seeds = ", ".join(map(str, study["train_seeds"]))
     return study_markdown(
@@ -520,16 +542,18 @@ def _pooled_tables(study: dict) -> list[str]:
         lines += [
             f"## {suite}",
             "",
-            "| Entry | Training runs | Runs | SR pooled (%) [95% CI] ↑ | SR per training run (%) | mean ± std | "
-            "Held (%) | FPE (cm) ↓ | FAE (°) ↓ |",
-            "|:--|:-:|:-:|:-:|:-:|:-:|:-:|:-:|:-:|",
+            "| Entry | Training runs | Runs | SR pooled (%) [95% Wilson] ↑ | [95%, crossed] | SR per training run (%) | "
+            "mean ± std | Held (%) | FPE (cm) ↓ | FAE (°) ↓ |",
+            "|:--|:-:|:-:|:-:|:-:|:-:|:-:|:-:|:-:|:-:|",
         ]
         for name, e in s["results"]["entries"].items():
             m, per = e["overall"], [p["sr"] for p in e["per_training_run"].values()]
             spread = mean_std(statistics.mean(per), statistics.stdev(per)) if len(per) > 1 else "--"
             held = "--" if math.isnan(m.get("held", math.nan)) else f"{m['held']:.0f}"
+            lo, hi = m["sr_crossed_ci"]
             lines.append(
-                f"| {name} | {len(per)} | {m['runs']} | {sr_interval(m)} | {' / '.join(f'{v:.0f}' for v in per)} | "
+                f"| {name} | {len(per)} | {m['runs']} | {sr_interval(m)} | [{lo:.0f}, {hi:.0f}] | "
+                f"{' / '.join(f'{v:.0f}' for v in per)} | "
                 f"{spread} | {held} | {mean_std(m['fpe_mean'], m['fpe_std'])} | {mean_std(m['fae_mean'], m['fae_std'])} |"
             )
         lines.append("")
@@ -538,7 +562,9 @@ def _pooled_tables(study: dict) -> list[str]:
                 ref,
                 s["paired"],
                 f"Paired, {ref}'s training run K against the other entry's training run K, run by run: "
-                f"only-{ref} / only-other successes (exact McNemar p), FPE wins / losses / ties (sign p).",
+                f"only-{ref} / only-other successes (exact McNemar p), FPE wins / losses / ties (sign p); the SR "
+                "difference's interval resamples training runs and scenes (crossed bootstrap).",
+                sr_difference=True,
             )
     return lines
 
