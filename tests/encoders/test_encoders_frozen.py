@@ -111,8 +111,32 @@ def test_efficientnet_real_weights_distinguish_images(effnet):
     assert za.shape == (1, 16, 112)
     assert torch.equal(za, za2)
     assert (za - zb).abs().mean() > 1e-2
-    # pretrained weights, not a random init: BatchNorm running stats are the ImageNet ones
-    assert not torch.allclose(effnet.net._bn0.running_var, torch.ones_like(effnet.net._bn0.running_var))
+
+
+def test_efficientnet_folded_channels_last_network_equals_the_package_forward(effnet):
+    """The batch norms folded into the convolutions and the channels-last layout compute the package's own
+    network: its ImageNet weights, stem and blocks 0-10, batch norms applied as it applies them."""
+    import contextlib
+    import io
+
+    from duetwm.encoders.efficientnet import _packages, _truncate
+
+    EfficientNet, weights = _packages()
+    with contextlib.redirect_stdout(io.StringIO()):
+        raw = _truncate(EfficientNet.from_pretrained("efficientnet-lite0", weights_path=weights, image_size=64), 10)
+    raw.eval()
+    assert not torch.allclose(raw._bn0.running_var, torch.ones_like(raw._bn0.running_var))  # ImageNet stats
+    imgs = _images(3)
+    with torch.no_grad():
+        x = effnet.preprocess(imgs)
+        ref = raw._swish(raw._bn0(raw._conv_stem(x)))
+        for blk in raw._blocks:
+            ref = blk(ref)
+        ref = ref.flatten(2).transpose(1, 2)
+    z = effnet.encode(imgs)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in effnet.net.modules())
+    assert effnet.net._conv_stem.weight.is_contiguous(memory_format=torch.channels_last)
+    assert (z - ref).abs().max() < 1e-4 * ref.abs().max()
 
 
 def test_uint8_float_numpy_agree_and_chunking(effnet):
@@ -129,7 +153,7 @@ def test_uint8_float_numpy_agree_and_chunking(effnet):
 def test_frozen_no_grads_params_unchanged(effnet):
     before = {k: v.clone() for k, v in effnet.state_dict().items()}
     effnet.train()  # a parent model's train() must not unfreeze BatchNorm
-    assert not effnet.training and not effnet.net._bn0.training
+    assert not effnet.training and not any(m.training for m in effnet.net.modules())
     x = (_images(2).float() / 255).requires_grad_(True)
     z = effnet.encode(x)
     assert not z.requires_grad

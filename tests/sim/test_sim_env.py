@@ -217,3 +217,37 @@ def test_targets_never_tilt_the_gripper_over(breakfast_env):
     s = env.state()
     tgt = env.target_state(np.array([0.0, 0.0, 0.0, 0.0, 0.3, 0.2, 0.0]))
     assert _tilt(G.euler_to_matrix(tgt[3:6])) <= max(_tilt(G.euler_to_matrix(s[3:6])), MAX_TILT) + 1e-6
+
+
+def _replay(env, seed: int) -> list:
+    """Everything an evaluation episode sees: the goal images, then each step's observation and errors."""
+    seen = [env.reset(seed), env.goal_observation()]
+    for a in ([0.03, 0.0, -0.02, 0.0, 0.0, 0.1, 0.0], [0.0, -0.03, 0.0, 0.05, 0.0, 0.0, 0.5]):
+        obs, info = env.step(np.array(a))
+        seen += [obs, {k: info[k] for k in ("pos_error", "ori_error", "success")}]
+    return seen
+
+
+def test_evaluation_shares_one_environment_across_tasks_of_a_scene_and_replays_a_fresh_one():
+    from duetwm.eval import runner
+
+    runner._ENVS.clear()
+    try:
+        shared = runner.get_env({"task": "reach_apple"}, 64)
+        _replay(shared, 3)  # another task's episode first
+        assert runner.get_env({"task": "reach_bottle"}, 64) is shared and shared.task.name == "reach_bottle"
+        assert runner.get_env({"task": "angled_down_cw"}, 64) is not shared  # other objects: its own
+        got = _replay(shared, 11)
+    finally:
+        for env in runner._ENVS.values():
+            env.close()
+        runner._ENVS.clear()
+    fresh = make_env("reach_bottle", image_size=64)
+    try:
+        want = _replay(fresh, 11)
+    finally:
+        fresh.close()
+    for g, w in zip(got, want, strict=True):
+        assert g.keys() == w.keys()
+        for k in g:
+            assert np.array_equal(np.asarray(g[k]), np.asarray(w[k])), k

@@ -187,10 +187,17 @@ def load_entry_model(entry: Entry, device: str = "cpu"):
 def get_env(case: dict, image_size: int | None, render: bool = True):
     """The case's environment (cached per process; episodes differ by reset seed).
 
-    Model-free baselines run with ``render=False`` (they never look at images, and rendering is most
-    of a step's time on a CPU).
+    Tasks with the same objects in the same scene (the ten reach tasks, say) share one environment:
+    ``DuetEnv.set_task`` switches it, and ``reset`` puts the physics back to the task's seeded start, so an
+    episode is the same as in a fresh environment (a test checks this) without rebuilding the scene and
+    its renderer for every task (about 1.2 s each). Model-free baselines run with ``render=False`` (they
+    never look at images, and rendering is most of a step's time on a CPU).
     """
-    key = (tuple(sorted(case.items())), image_size, render)
+    from duetwm.sim import tasks as T
+
+    scene = {k: v for k, v in case.items() if k != "task" and v is not None}
+    objects = T.with_layout(T.get_task(case["task"]), scene.get("layout"))
+    key = (objects, tuple(sorted(scene.items())), image_size, render)
     if key not in _ENVS:
         from duetwm.sim.env import make_env
 
@@ -198,12 +205,13 @@ def get_env(case: dict, image_size: int | None, render: bool = True):
             old = next(iter(_ENVS))
             env = _ENVS.pop(old)
             env.close()
-        kwargs = {k: v for k, v in case.items() if k != "task" and v is not None}
-        if image_size:
-            kwargs["image_size"] = image_size
-        _ENVS[key] = make_env(case["task"], render=render, **kwargs)
+        _ENVS[key] = make_env(
+            case["task"], render=render, **scene, **({"image_size": image_size} if image_size else {})
+        )
     env = _ENVS.pop(key)
     _ENVS[key] = env  # most recently used last
+    if env.task.name != case["task"]:
+        env.set_task(case["task"])
     return env
 
 
