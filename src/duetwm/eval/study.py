@@ -465,7 +465,7 @@ def pool_training_runs(runs: dict[int, tuple[dict, Path]], preset: StudyPreset) 
         cases = evenly_spaced(suite_tasks(s.suite), s.cases)
         names = list(first["suites"][s.suite]["results"]["entries"])
 
-        entries, keyed = {}, {}
+        entries, keyed, table = {}, {}, {}
         for name in names:
             per = {
                 k: load_records(runs[k][1] / "eval" / s.suite, name, cases, s.runs)
@@ -478,11 +478,12 @@ def pool_training_runs(runs: dict[int, tuple[dict, Path]], preset: StudyPreset) 
             }
             # a model-free entry's one evaluation meets every training run K of the reference
             keyed[name] = {(k, r["task"], r["run"]): r for k in seeds for r in per.get(k, per[seeds[0]])}
-            entries[name]["overall"]["sr_crossed_ci"] = list(crossed_bootstrap(_success_table(keyed[name], seeds)))
+            table[name] = _success_table(keyed[name], seeds)  # [training run, scene]
+            entries[name]["overall"]["sr_crossed_ci"] = list(crossed_bootstrap(table[name]))
         ref = preset.reference
         paired = {n: paired_comparison(keyed[ref], keyed[n]) for n in names if n != ref} if ref in keyed else {}
         for n, p in paired.items():
-            diff = _success_table(keyed[ref], seeds) - _success_table(keyed[n], seeds)
+            diff = table[ref] - table[n]
             p["sr_diff"] = 100.0 * float(diff.mean())
             p["sr_diff_crossed_ci"] = list(crossed_bootstrap(diff))
         suites[s.suite] = {"results": {"entries": entries}, "paired": paired}
