@@ -363,13 +363,14 @@ def main(argv=None) -> dict:
     ap.add_argument("--no-profile", action="store_true", help="skip the torch.profiler breakdown")
     ap.add_argument("--compile", action="store_true", help="plan with torch.compile on the heads and cross-view blocks")
     ap.add_argument("--freeze", action="store_true", help="with --compile: inductor freezing (weights as constants)")
+    ap.add_argument("--static", action="store_true", help="with --compile: one graph per input shape (dynamic=False)")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: leave the default)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     if args.repeats < 1 or args.inner < 1 or args.naive_repeats < 1:
         ap.error("--repeats, --inner and --naive-repeats must be >= 1")
-    if args.freeze and not args.compile:
-        ap.error("--freeze needs --compile")
+    if (args.freeze or args.static) and not args.compile:
+        ap.error("--freeze and --static need --compile")
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -384,7 +385,7 @@ def main(argv=None) -> dict:
     if args.compile:
         from duetwm.models.world_model import compile_rollout  # (absent from older trees measured as "before")
 
-        model = compile_rollout(model, freeze=True) if args.freeze else compile_rollout(model)
+        model = compile_rollout(model, dynamic=False if args.static else None, freeze=args.freeze)
     P = grid[0] * grid[1]
     z = {v: torch.randn(P, dim) for v in model.views}
     goal = {v: torch.randn(P, dim) for v in model.views}
@@ -397,6 +398,7 @@ def main(argv=None) -> dict:
         "dtype": args.dtype,
         "compile": args.compile,
         "freeze": args.freeze,
+        "static": args.static,
         "threads": torch.get_num_threads(),
         "cpu": cpu_support(),
         "square_1024_matmul_flops_per_s": square_matmul_rate(),

@@ -16,6 +16,10 @@ collection resumes by skipping the seeds already written):
 No target is aimed at a task's goal pose, and episode seeds start at ``COLLECT_SEED_OFFSET`` so that no
 evaluation scene (seeds ``seed + 1000 t + r``) is in the data. One frame per 0.25 s step (4 FPS), the
 rate the planner acts at.
+
+Building a scene (its textures, its renderer) takes 1-3 s, as long as a short episode, so a collection
+runs the episodes of one scene one after another and each worker keeps its last scene alive: the dataset
+holds the episodes grouped by scene, by seed within a scene (:func:`collection_order`).
 """
 
 from __future__ import annotations
@@ -51,6 +55,19 @@ def episode_scene(seed: int) -> dict:
     return {"task": task, "layout": layout, "background": bg}
 
 
+def scene_key(seed: int) -> tuple:
+    """What an environment is built from: episodes with equal keys share one environment."""
+    scene = episode_scene(seed)
+    return (scene["task"], scene["layout"], scene["background"])
+
+
+def collection_order(seeds: list[int]) -> list[int]:
+    """``seeds`` grouped by scene (in the order each scene first appears), by seed within a scene."""
+    first: dict[tuple, int] = {}
+    keys = {s: first.setdefault(scene_key(s), len(first)) for s in sorted(seeds)}
+    return sorted(seeds, key=lambda s: (keys[s], s))
+
+
 def random_target(rng: np.random.Generator) -> np.ndarray:
     """A random target pose ``[7]`` over the workspace (see the module docstring)."""
     from duetwm import geometry as G
@@ -75,7 +92,7 @@ def goal_free_episode(seed: int, steps: int, image_size: int, env_cache: dict | 
     from duetwm.sim.oracle import move_towards
 
     scene = episode_scene(seed)
-    key = (scene["task"], scene["layout"], scene["background"], image_size)
+    key = (*scene_key(seed), image_size)
     env_cache = {} if env_cache is None else env_cache
     if key not in env_cache:
         for old in list(env_cache):  # keep one scene alive: renderers hold GL contexts
@@ -146,7 +163,8 @@ def collect_goal_free(
 ) -> dict:
     """Collect ``episodes`` goal-free episodes into the LeRobot v3 dataset ``out`` at 4 FPS (resumes by seed).
 
-    Episode ``i`` uses seed ``COLLECT_SEED_OFFSET + seed + i``. An episode that the simulator reports
+    Episode ``i`` uses seed ``COLLECT_SEED_OFFSET + seed + i``; the episodes run and are written in
+    :func:`collection_order`, whatever the number of workers. An episode that the simulator reports
     unstable is not written and is listed in the returned ``failed`` (a rerun retries it).
     """
     from tqdm import tqdm
@@ -164,7 +182,7 @@ def collect_goal_free(
         )
     done = {int(e["seed"]) for e in extras if "seed" in e}
     seeds = [COLLECT_SEED_OFFSET + seed + i for i in range(episodes)]
-    jobs = [(s, steps, image_size) for s in seeds if s not in done]
+    jobs = [(s, steps, image_size) for s in collection_order([s for s in seeds if s not in done])]
     failed = []
     bar = tqdm(total=episodes, initial=episodes - len(jobs), desc="collect", unit="ep", disable=not progress)
     pool = None
@@ -172,8 +190,10 @@ def collect_goal_free(
         if workers > 1 and len(jobs) > 1:
             import multiprocessing as mp
 
-            pool = mp.get_context("spawn").Pool(min(workers, len(jobs)), initializer=_init_worker)
-            results = pool.imap(_worker, jobs)  # in order: the dataset's episode order follows the seeds
+            n = min(workers, len(jobs))
+            pool = mp.get_context("spawn").Pool(n, initializer=_init_worker)
+            # contiguous chunks keep a worker on one scene; ordered results keep the written order fixed
+            results = pool.imap(_worker, jobs, chunksize=max(1, math.ceil(len(jobs) / (4 * n))))
         else:
             results = (goal_free_episode(*j, env_cache=_WORKER_ENVS) for j in jobs)
         for ep in results:
