@@ -12,7 +12,8 @@ For each horizon (default H=1 and H=2) the benchmark
    (best reference time) / (best step time) is the share of this machine's matmul rate, at these shapes,
    that the whole step achieves; the spread of both over the repeats is reported;
 3. compares the plan with the naive rollout's (``rollout_naive``: every earlier frame recomputed, views
-   one after the other; same seed, so the same search): ``plans_match`` and ``speedup_vs_naive``;
+   one after the other; same seed, so the same search): ``plans_match`` and ``speedup_vs_naive``, and
+   one batch of candidates' costs under both (``costs_vs_naive``: a plan can part on a near-tie);
 4. profiles one step with ``torch.profiler``: the top 5 ops by self time and a breakdown into attention,
    MLP, layer norms, cross-view blocks, embeddings/output maps, other predictor ops (RoPE, token
    concatenation, residuals), cost, sampling, CEM update, state propagation, and the rest (Python and
@@ -24,6 +25,11 @@ patches, N=800, 2 iterations). ``--json`` prints one JSON object instead.
     python benchmarks/plan_speed.py                          # cpu-duet, random weights, N=128, I=2, H=1 and 2
     python benchmarks/plan_speed.py --json --horizons 2 --repeats 10
     python benchmarks/plan_speed.py --dtype bfloat16 --no-naive
+    python benchmarks/plan_speed.py --compare eager,compile,compile-static-freeze --chunk-size 32
+
+``--compare`` times several variants (eager, ``torch.compile`` with or without static shapes and
+freezing) in one process, interleaved with one reference, so their fractions are comparable on a host
+whose speed drifts between runs.
 """
 
 from __future__ import annotations
@@ -280,12 +286,104 @@ def profile_step(plan_fn, model, top: int = 5) -> dict:
 # ---------------------------------------------------------------------------------------- the runs
 
 
+VARIANTS = ("eager", "compile", "compile-static", "compile-freeze", "compile-static-freeze")
+
+
+def build_variant(eager, name: str):
+    """The planning model of one ``--compare`` variant: ``eager`` or ``compile[-static][-freeze]``."""
+    if name not in VARIANTS:
+        raise SystemExit(f"--compare: unknown variant {name!r} (choose from {', '.join(VARIANTS)})")
+    if name == "eager":
+        return eager
+    from duetwm.models.world_model import compile_rollout
+
+    return compile_rollout(eager, dynamic=False if "static" in name else None, freeze="freeze" in name)
+
+
+def compare_horizon(models: dict, eager, z, s, goal, args, H: int) -> dict:
+    """Every variant of ``models`` ({name: model}) timed against one reference, interleaved in one process:
+    reference, variant 1, variant 2, ..., reference, ... (``--repeats`` rounds), so that a host that slows
+    down between runs slows every variant alike. Per variant: first call, step spread, both fractions."""
+    plan_cfg = PlanConfig(
+        samples=args.samples,
+        topk=min(16, args.samples),
+        iterations=args.iterations,
+        horizon=H,
+        chunk_size=args.chunk_size,
+        dtype=args.dtype,
+    )
+    planner = CEMPlanner(plan_cfg)
+
+    def plan(m):
+        return planner.plan(m, z, s, goal, torch.Generator().manual_seed(0))
+
+    first, steps, actions = {}, {n: [] for n in models}, {}
+    for name, m in models.items():
+        t0 = time.perf_counter()
+        actions[name] = plan(m).actions
+        first[name] = time.perf_counter() - t0
+    with MatmulRecorder() as rec:
+        plan(eager)
+    ref = MatmulReference(rec.counts, inner=args.inner)
+    ref_times = [ref.measure()]
+    for _ in range(args.repeats):
+        for name, m in models.items():
+            t0 = time.perf_counter()
+            plan(m)
+            steps[name].append(time.perf_counter() - t0)
+        ref_times.append(ref.measure())
+    t_ref, m_ref = min(ref_times), statistics.median(ref_times)
+    out = {
+        "horizon": H,
+        "executed_matmul_flops": ref.flops,
+        "matmul_flops_per_s": ref.flops / t_ref,
+        "matmul_flops_per_s_spread": spread([ref.flops / t for t in ref_times]),
+        "variants": {},
+    }
+    for name, ts in steps.items():
+        out["variants"][name] = {
+            "seconds_per_step": min(ts),
+            "seconds_per_step_spread": spread(ts),
+            "first_call_seconds": first[name],
+            "fraction_of_matmul_rate": t_ref / min(ts),
+            "fraction_of_matmul_rate_median": m_ref / statistics.median(ts),
+            "plan_equals_eager": bool(torch.allclose(actions[name], actions["eager"], atol=1e-4))
+            if "eager" in actions
+            else None,
+        }
+    return out
+
+
 def paper_step_flops(horizon: int = 1, samples: int = 800, iterations: int = 2) -> int:
     """FLOPs of one planning step of the paper configuration (counted on the meta device)."""
     cfg = load_config("paper-duet-dino")
     with torch.device("meta"):
         m = build_world_model(cfg.model, enc_dim=1280, patch_grid=(14, 14))
     return (samples * iterations + 2) * m.flops_per_rollout(horizon)
+
+
+def cost_agreement(model, naive, z, s, goal, plan_cfg: PlanConfig) -> dict:
+    """The planning costs of one batch of candidates under the timed rollout and the naive one.
+
+    With random weights the candidates' costs are nearly equal, so rounding can swap two of them at the
+    top-k boundary and the two searches then part (``plans_match`` false) although both rollouts agree:
+    ``topk_gap`` (the k-th and (k+1)-th best costs' difference) below ``max_abs_diff`` says that is why.
+    """
+    from duetwm.plan.costs import PlanningCost
+
+    g = torch.Generator().manual_seed(1)
+    actions = torch.randn(plan_cfg.samples, plan_cfg.horizon, 7, generator=g) * 0.02
+    args = (z, s, goal, plan_cfg.horizon, plan_cfg.chunk_size, plan_cfg.dtype)
+    fast, _ = PlanningCost(model, *args)(actions)
+    ref, _ = PlanningCost(naive, *args)(actions)
+    k = plan_cfg.topk
+    top = torch.sort(ref).values
+    return {
+        "max_abs_diff": float((fast - ref).abs().max()),
+        "cost_spread": float(ref.max() - ref.min()),
+        "topk_gap": float(top[k] - top[k - 1]) if k < len(top) else None,
+        "topk_match": set(torch.topk(-fast, k).indices.tolist()) == set(torch.topk(-ref, k).indices.tolist()),
+    }
 
 
 def bench_horizon(model, eager, z, s, goal, args, H: int) -> dict:
@@ -343,6 +441,7 @@ def bench_horizon(model, eager, z, s, goal, args, H: int) -> dict:
         out["seconds_per_step_naive"] = min(naive_times)
         out["speedup_vs_naive"] = min(naive_times) / t_step
         out["plans_match"] = bool(torch.allclose(result.actions, r_naive.actions, atol=1e-4))
+        out["costs_vs_naive"] = cost_agreement(model, naive, z, s, goal, plan_cfg)
     if not args.no_profile:
         out["profile"] = profile_step(plan, None if args.compile else model)
     return out
@@ -364,6 +463,12 @@ def main(argv=None) -> dict:
     ap.add_argument("--compile", action="store_true", help="plan with torch.compile on the heads and cross-view blocks")
     ap.add_argument("--freeze", action="store_true", help="with --compile: inductor freezing (weights as constants)")
     ap.add_argument("--static", action="store_true", help="with --compile: one graph per input shape (dynamic=False)")
+    ap.add_argument(
+        "--compare",
+        default=None,
+        help=f"comma-separated variants timed interleaved in this one process ({', '.join(VARIANTS)}); "
+        "replaces --compile / --static / --freeze; no naive rollout, no profile",
+    )
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: leave the default)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
@@ -390,6 +495,8 @@ def main(argv=None) -> dict:
     z = {v: torch.randn(P, dim) for v in model.views}
     goal = {v: torch.randn(P, dim) for v in model.views}
     s = torch.tensor([0.5, 0.0, 0.3, 3.1, 0.0, 0.0, 0.0])
+    if args.compare:
+        return run_compare(args, eager, z, s, goal)
     out = {
         "config": args.config,
         "samples": args.samples,
@@ -432,9 +539,12 @@ def main(argv=None) -> dict:
             f"(median/median {100 * r['fraction_of_matmul_rate_median']:.0f}%)"
         )
         if "plans_match" in r:
+            c = r["costs_vs_naive"]
+            gap = "none" if c["topk_gap"] is None else f"{c['topk_gap']:.1e}"
             print(
                 f"  naive rollout {r['seconds_per_step_naive']:.3f} s: speed-up {r['speedup_vs_naive']:.2f}x, "
-                f"plans match: {r['plans_match']}"
+                f"plans match: {r['plans_match']}; one batch's costs differ by at most {c['max_abs_diff']:.1e} "
+                f"(spread {c['cost_spread']:.1e}, top-k gap {gap}, same top-k: {c['topk_match']})"
             )
         if "profile" in r:
             parts = ", ".join(f"{k} {100 * v['share']:.0f}%" for k, v in r["profile"]["parts"].items())
@@ -446,6 +556,48 @@ def main(argv=None) -> dict:
         f"paper configuration (DUET-DINO, N=800, I=2): {out['paper_step_flops_h1'] / 1e12:.0f} TFLOP per step "
         f"at H=1, {out['paper_step_flops_h2'] / 1e12:.0f} TFLOP at H=2"
     )
+    return out
+
+
+def run_compare(args, eager, z, s, goal) -> dict:
+    """``--compare``: the variants against one interleaved reference, per horizon."""
+    if args.compile or args.static or args.freeze:
+        raise SystemExit("--compare names its variants itself; leave out --compile, --static and --freeze")
+    names = [n.strip() for n in args.compare.split(",") if n.strip()]
+    torch._dynamo.config.recompile_limit = 64  # the variants' graphs share the modules' code objects
+    models = {n: build_variant(eager, n) for n in names}
+    out = {
+        "config": args.config,
+        "samples": args.samples,
+        "iterations": args.iterations,
+        "chunk_size": args.chunk_size,
+        "dtype": args.dtype,
+        "threads": torch.get_num_threads(),
+        "cpu": cpu_support(),
+        "square_1024_matmul_flops_per_s": square_matmul_rate(),
+        "compare": names,
+        "horizons": {},
+    }
+    with torch.no_grad():
+        for H in args.horizons:
+            out["horizons"][str(H)] = compare_horizon(models, eager, z, s, goal, args, H)
+    if args.json:
+        print(json.dumps(out))
+        return out
+    print(
+        f"planning step ({args.config}, N={args.samples}, I={args.iterations}, chunk {args.chunk_size}, "
+        f"{args.dtype}, {out['threads']} threads), variants interleaved with one reference"
+    )
+    for H, r in out["horizons"].items():
+        mm = r["matmul_flops_per_s_spread"]
+        print(f"H={H}: reference {mm['max'] / 1e9:.0f} GFLOP/s best, {mm['median'] / 1e9:.0f} median")
+        for name, v in r["variants"].items():
+            st = v["seconds_per_step_spread"]
+            print(
+                f"  {name:22s} {st['min']:.3f} s (median {st['median']:.3f}), first call {v['first_call_seconds']:.1f} s: "
+                f"{100 * v['fraction_of_matmul_rate']:.0f}% of the matmul rate "
+                f"(median/median {100 * v['fraction_of_matmul_rate_median']:.0f}%), same plan as eager: {v['plan_equals_eager']}"
+            )
     return out
 
 

@@ -19,7 +19,8 @@ rate the planner acts at.
 
 Building a scene (its textures, its renderer) takes 1-3 s, as long as a short episode, so a collection
 runs the episodes of one scene one after another and each worker keeps its last scene alive: the dataset
-holds the episodes grouped by scene, by seed within a scene (:func:`collection_order`).
+holds the episodes grouped by scene, by seed within a scene (:func:`collection_order`). With W workers a
+scene is built at most W times (the `cpu` preset's 300 episodes: 90 builds on 2 workers, 284 in seed order).
 """
 
 from __future__ import annotations
@@ -190,10 +191,10 @@ def collect_goal_free(
         if workers > 1 and len(jobs) > 1:
             import multiprocessing as mp
 
-            n = min(workers, len(jobs))
-            pool = mp.get_context("spawn").Pool(n, initializer=_init_worker)
-            # contiguous chunks keep a worker on one scene; ordered results keep the written order fixed
-            results = pool.imap(_worker, jobs, chunksize=max(1, math.ceil(len(jobs) / (4 * n))))
+            pool = mp.get_context("spawn").Pool(min(workers, len(jobs)), initializer=_init_worker)
+            # one episode per task: every worker meets a scene's episodes in turn (W builds per scene at
+            # most), no worker waits on another's long chunk, and the ordered results fix the written order
+            results = pool.imap(_worker, jobs)
         else:
             results = (goal_free_episode(*j, env_cache=_WORKER_ENVS) for j in jobs)
         for ep in results:
