@@ -304,19 +304,7 @@ def compare_horizon(models: dict, eager, z, s, goal, args, H: int) -> dict:
     """Every variant of ``models`` ({name: model}) timed against one reference, interleaved in one process:
     reference, variant 1, variant 2, ..., reference, ... (``--repeats`` rounds), so that a host that slows
     down between runs slows every variant alike. Per variant: first call, step spread, both fractions."""
-    plan_cfg = PlanConfig(
-        samples=args.samples,
-        topk=min(16, args.samples),
-        iterations=args.iterations,
-        horizon=H,
-        chunk_size=args.chunk_size,
-        dtype=args.dtype,
-    )
-    planner = CEMPlanner(plan_cfg)
-
-    def plan(m):
-        return planner.plan(m, z, s, goal, torch.Generator().manual_seed(0))
-
+    plan_cfg, plan = step_planner(args, H, z, s, goal)
     first, steps, actions = {}, {n: [] for n in models}, {}
     for name, m in models.items():
         t0 = time.perf_counter()
@@ -362,6 +350,21 @@ def paper_step_flops(horizon: int = 1, samples: int = 800, iterations: int = 2) 
     return (samples * iterations + 2) * m.flops_per_rollout(horizon)
 
 
+def step_planner(args, H: int, z, s, goal):
+    """The benchmark's planning step at horizon ``H``: its config and ``plan(model)`` (fixed seed, so every
+    call searches the same candidates)."""
+    plan_cfg = PlanConfig(
+        samples=args.samples,
+        topk=min(16, args.samples),
+        iterations=args.iterations,
+        horizon=H,
+        chunk_size=args.chunk_size,
+        dtype=args.dtype,
+    )
+    planner = CEMPlanner(plan_cfg)
+    return plan_cfg, lambda m: planner.plan(m, z, s, goal, torch.Generator().manual_seed(0))
+
+
 def cost_agreement(model, naive, z, s, goal, plan_cfg: PlanConfig) -> dict:
     """The planning costs of one batch of candidates under the timed rollout and the naive one.
 
@@ -389,18 +392,10 @@ def cost_agreement(model, naive, z, s, goal, plan_cfg: PlanConfig) -> dict:
 def bench_horizon(model, eager, z, s, goal, args, H: int) -> dict:
     """Everything measured for one horizon (see the module docstring); ``model`` plans, ``eager`` (the same
     model without torch.compile) records the products and runs the naive reference."""
-    plan_cfg = PlanConfig(
-        samples=args.samples,
-        topk=min(16, args.samples),
-        iterations=args.iterations,
-        horizon=H,
-        chunk_size=args.chunk_size,
-        dtype=args.dtype,
-    )
-    planner = CEMPlanner(plan_cfg)
+    plan_cfg, plan_with = step_planner(args, H, z, s, goal)
 
     def plan(m=model):
-        return planner.plan(m, z, s, goal, torch.Generator().manual_seed(0))
+        return plan_with(m)
 
     t0 = time.perf_counter()
     result = plan()  # warm-up (allocator; compilation with --compile)
@@ -497,20 +492,7 @@ def main(argv=None) -> dict:
     s = torch.tensor([0.5, 0.0, 0.3, 3.1, 0.0, 0.0, 0.0])
     if args.compare:
         return run_compare(args, eager, z, s, goal)
-    out = {
-        "config": args.config,
-        "samples": args.samples,
-        "iterations": args.iterations,
-        "chunk_size": args.chunk_size,
-        "dtype": args.dtype,
-        "compile": args.compile,
-        "freeze": args.freeze,
-        "static": args.static,
-        "threads": torch.get_num_threads(),
-        "cpu": cpu_support(),
-        "square_1024_matmul_flops_per_s": square_matmul_rate(),
-        "horizons": {},
-    }
+    out = run_header(args) | {"compile": args.compile, "freeze": args.freeze, "static": args.static, "horizons": {}}
     with torch.no_grad():
         for H in args.horizons:
             out["horizons"][str(H)] = bench_horizon(model, eager, z, s, goal, args, H)
@@ -559,14 +541,9 @@ def main(argv=None) -> dict:
     return out
 
 
-def run_compare(args, eager, z, s, goal) -> dict:
-    """``--compare``: the variants against one interleaved reference, per horizon."""
-    if args.compile or args.static or args.freeze:
-        raise SystemExit("--compare names its variants itself; leave out --compile, --static and --freeze")
-    names = [n.strip() for n in args.compare.split(",") if n.strip()]
-    torch._dynamo.config.recompile_limit = 64  # the variants' graphs share the modules' code objects
-    models = {n: build_variant(eager, n) for n in names}
-    out = {
+def run_header(args) -> dict:
+    """What every JSON result starts with: the step's settings and the machine."""
+    return {
         "config": args.config,
         "samples": args.samples,
         "iterations": args.iterations,
@@ -575,9 +552,17 @@ def run_compare(args, eager, z, s, goal) -> dict:
         "threads": torch.get_num_threads(),
         "cpu": cpu_support(),
         "square_1024_matmul_flops_per_s": square_matmul_rate(),
-        "compare": names,
-        "horizons": {},
     }
+
+
+def run_compare(args, eager, z, s, goal) -> dict:
+    """``--compare``: the variants against one interleaved reference, per horizon."""
+    if args.compile or args.static or args.freeze:
+        raise SystemExit("--compare names its variants itself; leave out --compile, --static and --freeze")
+    names = [n.strip() for n in args.compare.split(",") if n.strip()]
+    torch._dynamo.config.recompile_limit = 64  # the variants' graphs share the modules' code objects
+    models = {n: build_variant(eager, n) for n in names}
+    out = run_header(args) | {"compare": names, "horizons": {}}
     with torch.no_grad():
         for H in args.horizons:
             out["horizons"][str(H)] = compare_horizon(models, eager, z, s, goal, args, H)
