@@ -560,7 +560,6 @@ def run_compare(args, eager, z, s, goal) -> dict:
     if args.compile or args.static or args.freeze:
         raise SystemExit("--compare names its variants itself; leave out --compile, --static and --freeze")
     names = [n.strip() for n in args.compare.split(",") if n.strip()]
-    torch._dynamo.config.recompile_limit = 64  # the variants' graphs share the modules' code objects
     models = {n: build_variant(eager, n) for n in names}
     out = run_header(args) | {"compare": names, "horizons": {}}
     with torch.no_grad():

@@ -93,3 +93,23 @@ def test_compiled_rollout_matches_naive():
         fast, slow = compiled.rollout(z, s, a), model.rollout_naive(z, s, a)
     for v in model.views:
         assert torch.allclose(fast[v], slow[v], atol=1e-5), (fast[v] - slow[v]).abs().max()
+
+
+@pytest.mark.slow
+def test_compiled_planning_at_several_horizons_stays_compiled_and_plans_as_eager():
+    """Planning at H = 1, 2 and 3 in one process calls the heads' shared forward with 13 batch sizes and
+    cache states; past torch's default of 8 graphs per function the rest would silently run eagerly."""
+    from duetwm.models.world_model import compile_rollout
+
+    model = _duet()
+    compiled = compile_rollout(model, backend="eager")  # dynamo's graphs, without inductor's compile time
+    z = {v: torch.randn(6, 16, generator=torch.Generator().manual_seed(1)) for v in model.views}
+    goal = {v: z[v].flip(0) for v in model.views}
+    with torch._dynamo.config.patch(fail_on_recompile_limit_hit=True), torch.no_grad():
+        for H in (1, 2, 3):
+            cfg = PlanConfig(samples=12, topk=4, iterations=2, horizon=H, chunk_size=8)
+            fast, ref = (
+                CEMPlanner(cfg).plan(m, z, torch.zeros(7), goal, torch.Generator().manual_seed(0))
+                for m in (compiled, model)
+            )
+            assert torch.allclose(fast.actions, ref.actions, atol=1e-5), H

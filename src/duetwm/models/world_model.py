@@ -335,7 +335,12 @@ def build_world_model(cfg: ModelConfig, enc_dim: int, patch_grid: tuple[int, int
     return model
 
 
-def compile_rollout(model: WorldModel, dynamic: bool | None = None, freeze: bool = False) -> WorldModel:
+RECOMPILE_LIMIT = 64  # graphs per compiled function: views x batch sizes x cache states, with room to spare
+
+
+def compile_rollout(
+    model: WorldModel, dynamic: bool | None = None, freeze: bool = False, backend: str = "inductor"
+) -> WorldModel:
     """A copy of ``model`` whose predictor heads and cross-view stacks run under ``torch.compile`` (inductor).
 
     Predictions equal the eager model's up to float rounding (tests check the compiled KV-cached rollout
@@ -343,17 +348,26 @@ def compile_rollout(model: WorldModel, dynamic: bool | None = None, freeze: bool
     few: the one-sample baseline and final plan, the sample chunks, each cache length); ``dynamic`` is
     passed to ``torch.compile``. ``freeze``: inductor's freezing, which folds the weights into the graph
     as constants (on a CPU, oneDNN pre-packs the linear layers' weights); the weights must not change
-    afterwards, and the calls must run under ``torch.no_grad``, as planning does.
+    afterwards, and the calls must run under ``torch.no_grad``, as planning does. ``backend``: the
+    ``torch.compile`` backend (``"eager"`` traces the graphs without compiling them, for tests).
     ``docs/performance.md`` has the first-call cost and the speed on a CPU.
+
+    The heads of both views share one ``forward``, and a planning step calls it with several batch sizes
+    and cache states (4 graphs per head at H=2), so torch's default limit of 8 graphs per function is met
+    at once, and every call past it would silently run eagerly. ``compile_rollout`` therefore raises
+    ``torch._dynamo.config.recompile_limit`` to at least ``RECOMPILE_LIMIT`` (it never lowers it).
     """
     import copy
 
+    torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, RECOMPILE_LIMIT)
     options = {"freezing": True} if freeze else None
     compiled = copy.deepcopy(model)
     for v in compiled.views:
-        compiled.predictors[v] = torch.compile(compiled.predictors[v], dynamic=dynamic, options=options)
+        compiled.predictors[v] = torch.compile(
+            compiled.predictors[v], dynamic=dynamic, backend=backend, options=options
+        )
     if compiled.crossview is not None:
-        compiled.crossview = torch.compile(compiled.crossview, dynamic=dynamic, options=options)
+        compiled.crossview = torch.compile(compiled.crossview, dynamic=dynamic, backend=backend, options=options)
     compiled.attach_encoder(model.encoder)
     return compiled
 
