@@ -17,10 +17,11 @@ No target is aimed at a task's goal pose, and episode seeds start at ``COLLECT_S
 evaluation scene (seeds ``seed + 1000 t + r``) is in the data. One frame per 0.25 s step (4 FPS), the
 rate the planner acts at.
 
-Building a scene (its textures, its renderer) takes 1-3 s, as long as a short episode, so a collection
-runs the episodes of one scene one after another and each worker keeps its last scene alive: the dataset
-holds the episodes grouped by scene, by seed within a scene (:func:`collection_order`). With W workers a
-scene is built at most W times (the `cpu` preset's 300 episodes: 90 builds on 2 workers, 284 in seed order).
+Building a scene (its textures, its renderer) takes about 1 s at 128 px, a fifth of a 40-step episode, so
+a collection runs the episodes of one scene one after another and each worker keeps its last scene
+alive: the dataset holds the episodes grouped by scene, by seed within a scene (:func:`collection_order`).
+With W workers a scene is built at most W times (the `cpu` preset's 300 episodes: 90 builds on 2 workers,
+284 in seed order).
 """
 
 from __future__ import annotations
@@ -192,8 +193,8 @@ def collect_goal_free(
             import multiprocessing as mp
 
             pool = mp.get_context("spawn").Pool(min(workers, len(jobs)), initializer=_init_worker)
-            # one episode per task: every worker meets a scene's episodes in turn (W builds per scene at
-            # most), no worker waits on another's long chunk, and the ordered results fix the written order
+            # one episode per task, so the workers share out a scene's episodes (one build each) and no
+            # worker idles at the end; the ordered results fix the written order
             results = pool.imap(_worker, jobs)
         else:
             results = (goal_free_episode(*j, env_cache=_WORKER_ENVS) for j in jobs)
