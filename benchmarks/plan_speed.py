@@ -482,10 +482,8 @@ def main(argv=None) -> dict:
     dim = 112 if cfg.encoder.name == "efficientnet-lite0" else 1280
     model = build_world_model(cfg.model, enc_dim=dim, patch_grid=grid).eval()
     eager = model
-    if args.compile:
-        from duetwm.models.world_model import compile_rollout  # (absent from older trees measured as "before")
-
-        model = compile_rollout(model, dynamic=False if args.static else None, freeze=args.freeze)
+    if args.compile:  # (compile_rollout is absent from older trees measured as "before")
+        model = build_variant(eager, "compile" + "-static" * args.static + "-freeze" * args.freeze)
     P = grid[0] * grid[1]
     z = {v: torch.randn(P, dim) for v in model.views}
     goal = {v: torch.randn(P, dim) for v in model.views}

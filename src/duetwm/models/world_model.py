@@ -341,7 +341,7 @@ RECOMPILE_LIMIT = 64  # graphs per compiled function: views x batch sizes x cach
 def compile_rollout(
     model: WorldModel, dynamic: bool | None = None, freeze: bool = False, backend: str = "inductor"
 ) -> WorldModel:
-    """A copy of ``model`` whose predictor heads and cross-view stacks run under ``torch.compile`` (inductor).
+    """A copy of ``model`` whose predictor heads and cross-view stacks run under ``torch.compile``.
 
     Predictions equal the eager model's up to float rounding (tests check the compiled KV-cached rollout
     against ``rollout_naive`` in fp32). The first call of every new input shape compiles (planning meets a
@@ -358,16 +358,17 @@ def compile_rollout(
     ``torch._dynamo.config.recompile_limit`` to at least ``RECOMPILE_LIMIT`` (it never lowers it).
     """
     import copy
+    import functools
 
     torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, RECOMPILE_LIMIT)
-    options = {"freezing": True} if freeze else None
+    compile_ = functools.partial(
+        torch.compile, dynamic=dynamic, backend=backend, options={"freezing": True} if freeze else None
+    )
     compiled = copy.deepcopy(model)
     for v in compiled.views:
-        compiled.predictors[v] = torch.compile(
-            compiled.predictors[v], dynamic=dynamic, backend=backend, options=options
-        )
+        compiled.predictors[v] = compile_(compiled.predictors[v])
     if compiled.crossview is not None:
-        compiled.crossview = torch.compile(compiled.crossview, dynamic=dynamic, backend=backend, options=options)
+        compiled.crossview = compile_(compiled.crossview)
     compiled.attach_encoder(model.encoder)
     return compiled
 
