@@ -338,6 +338,8 @@ def compare_horizon(models: dict, eager, z, s, goal, args, H: int) -> dict:
             "plan_equals_eager": bool(torch.allclose(actions[name], actions["eager"], atol=1e-4))
             if "eager" in actions
             else None,
+            # a plan can part from eager's on a near-tie: the costs say whether the rollouts agree
+            "costs_vs_eager": cost_agreement(models[name], eager, z, s, goal, plan_cfg) if name != "eager" else None,
         }
     return out
 
@@ -365,8 +367,9 @@ def step_planner(args, H: int, z, s, goal):
     return plan_cfg, lambda m: planner.plan(m, z, s, goal, torch.Generator().manual_seed(0))
 
 
-def cost_agreement(model, naive, z, s, goal, plan_cfg: PlanConfig) -> dict:
-    """The planning costs of one batch of candidates under the timed rollout and the naive one.
+def cost_agreement(model, reference, z, s, goal, plan_cfg: PlanConfig) -> dict:
+    """The planning costs of the step's first batch of candidates under ``model``'s rollout and ``reference``'s
+    (the naive rollout, or the eager model for a compiled variant).
 
     With random weights the candidates' costs are nearly equal, so rounding can swap two of them at the
     top-k boundary and the two searches then part (``plans_match`` false) although both rollouts agree:
@@ -374,11 +377,12 @@ def cost_agreement(model, naive, z, s, goal, plan_cfg: PlanConfig) -> dict:
     """
     from duetwm.plan.costs import PlanningCost
 
-    g = torch.Generator().manual_seed(1)
-    actions = torch.randn(plan_cfg.samples, plan_cfg.horizon, 7, generator=g) * 0.02
+    planner = CEMPlanner(plan_cfg)  # the step's own first batch: same seed as step_planner, zero mean
+    H = plan_cfg.horizon
+    actions = planner.sample(torch.zeros(H, 7), planner.init_std.expand(H, 7), torch.Generator().manual_seed(0))
     args = (z, s, goal, plan_cfg.horizon, plan_cfg.chunk_size, plan_cfg.dtype)
     fast, _ = PlanningCost(model, *args)(actions)
-    ref, _ = PlanningCost(naive, *args)(actions)
+    ref, _ = PlanningCost(reference, *args)(actions)
     k = plan_cfg.topk
     top = torch.sort(ref).values
     return {
@@ -387,6 +391,15 @@ def cost_agreement(model, naive, z, s, goal, plan_cfg: PlanConfig) -> dict:
         "topk_gap": float(top[k] - top[k - 1]) if k < len(top) else None,
         "topk_match": set(torch.topk(-fast, k).indices.tolist()) == set(torch.topk(-ref, k).indices.tolist()),
     }
+
+
+def agreement_line(c: dict) -> str:
+    """One line of :func:`cost_agreement`'s result."""
+    gap = "none" if c["topk_gap"] is None else f"{c['topk_gap']:.1e}"
+    return (
+        f"differ by at most {c['max_abs_diff']:.1e} (spread {c['cost_spread']:.1e}, top-k gap {gap}, "
+        f"same top-k: {c['topk_match']})"
+    )
 
 
 def bench_horizon(model, eager, z, s, goal, args, H: int) -> dict:
@@ -442,9 +455,31 @@ def bench_horizon(model, eager, z, s, goal, args, H: int) -> dict:
     return out
 
 
+def start_and_goal(model, cache_dir: str | None) -> tuple[dict, dict]:
+    """The step's start and goal latents ``{view: [P, D]}`` in model space: the first and last cached frame of
+    ``cache_dir``'s first episode, or random ones. With random weights or random latents the candidates' costs
+    nearly tie (see :func:`cost_agreement`); a trained model on real frames separates them."""
+    if cache_dir is None:
+        return tuple({v: torch.randn(model.num_patches, model.enc_dim) for v in model.views} for _ in range(2))
+    from duetwm.train.cache import FeatureCache
+
+    cache = FeatureCache(cache_dir)
+    rows = cache.rows[cache.ep_offsets[0] : cache.ep_offsets[1]]
+    feats = cache.features(str(cache.episode_ids[0]), [int(rows[0]), int(rows[-1])], views=model.views)
+    lat = model.latents({v: f.float() for v, f in feats.items()})  # {v: [2, P, D]}
+    return {v: x[0] for v, x in lat.items()}, {v: x[1] for v, x in lat.items()}
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default="cpu-duet", help="model preset (random weights)")
+    ap.add_argument("--checkpoint", default=None, help="a trained run or checkpoint directory instead of --config")
+    ap.add_argument(
+        "--cache",
+        default=None,
+        help="with --checkpoint: a feature cache (duet encode) whose first episode gives the start (first frame) "
+        "and the goal (last frame); default: random latents",
+    )
     ap.add_argument("--samples", type=int, default=128)
     ap.add_argument("--horizons", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--iterations", type=int, default=2)
@@ -473,20 +508,26 @@ def main(argv=None) -> dict:
         ap.error("--freeze and --static need --compile")
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.cache and not args.checkpoint:
+        ap.error("--cache needs --checkpoint")
     torch.manual_seed(0)
-    cfg = load_config(args.config)
+    if args.checkpoint:
+        from duetwm.train.checkpoint import load_world_model
+
+        model, cfg = load_world_model(args.checkpoint, with_encoder=False)
+        args.config = str(args.checkpoint)
+    else:
+        cfg = load_config(args.config)
+        # EfficientNet-Lite0 block 10 at 128 px: 8x8 patches of 112 channels (the CPU presets' encoder).
+        grid = (cfg.encoder.image_size // 16, cfg.encoder.image_size // 16)
+        dim = 112 if cfg.encoder.name == "efficientnet-lite0" else 1280
+        model = build_world_model(cfg.model, enc_dim=dim, patch_grid=grid).eval()
     if args.chunk_size is None:
         args.chunk_size = cfg.plan.chunk_size
-    # EfficientNet-Lite0 block 10 at 128 px: 8x8 patches of 112 channels (the CPU presets' encoder).
-    grid = (cfg.encoder.image_size // 16, cfg.encoder.image_size // 16)
-    dim = 112 if cfg.encoder.name == "efficientnet-lite0" else 1280
-    model = build_world_model(cfg.model, enc_dim=dim, patch_grid=grid).eval()
     eager = model
     if args.compile:  # (compile_rollout is absent from older trees measured as "before")
         model = build_variant(eager, "compile" + "-static" * args.static + "-freeze" * args.freeze)
-    P = grid[0] * grid[1]
-    z = {v: torch.randn(P, dim) for v in model.views}
-    goal = {v: torch.randn(P, dim) for v in model.views}
+    z, goal = start_and_goal(eager, args.cache)
     s = torch.tensor([0.5, 0.0, 0.3, 3.1, 0.0, 0.0, 0.0])
     if args.compare:
         return run_compare(args, eager, z, s, goal)
@@ -519,12 +560,9 @@ def main(argv=None) -> dict:
             f"(median/median {100 * r['fraction_of_matmul_rate_median']:.0f}%)"
         )
         if "plans_match" in r:
-            c = r["costs_vs_naive"]
-            gap = "none" if c["topk_gap"] is None else f"{c['topk_gap']:.1e}"
             print(
                 f"  naive rollout {r['seconds_per_step_naive']:.3f} s: speed-up {r['speedup_vs_naive']:.2f}x, "
-                f"plans match: {r['plans_match']}; one batch's costs differ by at most {c['max_abs_diff']:.1e} "
-                f"(spread {c['cost_spread']:.1e}, top-k gap {gap}, same top-k: {c['topk_match']})"
+                f"plans match: {r['plans_match']}; one batch's costs {agreement_line(r['costs_vs_naive'])}"
             )
         if "profile" in r:
             parts = ", ".join(f"{k} {100 * v['share']:.0f}%" for k, v in r["profile"]["parts"].items())
@@ -580,6 +618,8 @@ def run_compare(args, eager, z, s, goal) -> dict:
                 f"{100 * v['fraction_of_matmul_rate']:.0f}% of the matmul rate "
                 f"(median/median {100 * v['fraction_of_matmul_rate_median']:.0f}%), same plan as eager: {v['plan_equals_eager']}"
             )
+            if v["costs_vs_eager"] is not None:
+                print(f"  {'':22s} one batch's costs against eager's: {agreement_line(v['costs_vs_eager'])}")
     return out
 
 
