@@ -57,6 +57,8 @@ def test_demo_policy_is_marked_and_needs_a_goal_state(tmp_path):
         build_policy(goal=[str(write_goal_dir(tmp_path / "nostate"))], demo=True)
     with pytest.raises(DuetError, match="--checkpoint"):
         build_policy(goal=None)
+    with pytest.raises(DuetError, match="--compile needs a trained --checkpoint"):
+        build_policy(goal=[str(write_goal_dir(tmp_path / "g", state=home_state()))], demo=True, compile="inductor")
 
 
 def test_velocity_chunk_and_client_resize_options():

@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 import torch
-from serve_helpers import IMAGE, analytic_policy, home_state, write_tiny_checkpoint
+from serve_helpers import IMAGE, analytic_policy, home_state, write_goal_dir, write_tiny_checkpoint
 
 from duetwm import geometry as G
 from duetwm.plan.config import PlanConfig
 from duetwm.serve.config import SafetyConfig, ServeConfig
-from duetwm.serve.policy import Goal, Observation, Policy, RequestError
+from duetwm.serve.policy import Goal, Observation, Policy, RequestError, build_policy
 from duetwm.sim.kinematics import HOME_Q, PandaKinematics
 
 
@@ -68,6 +68,34 @@ def test_learned_model_encodes_the_goal_once(tmp_path):
     assert calls[1] == {"side": (1, 3, IMAGE, IMAGE), "wrist": (1, 3, IMAGE, IMAGE)}
     with pytest.raises(RequestError, match="wrist"):
         session.infer(Observation({"side": img()}, HOME_Q.copy(), 0.0, None))
+
+
+@pytest.mark.slow
+def test_compiled_policy_compiles_at_start_up_and_plans_as_the_eager_one(tmp_path):
+    """``duet serve --compile``: the warm-up step traces every shape a planning step meets, so the first
+    request compiles nothing; the compiled policy's plans are the eager one's (the ``eager`` backend traces
+    the graphs without compiling them, which keeps the test fast; inductor is timed in benchmarks/)."""
+    from torch._dynamo.utils import counters
+
+    run, goal = str(write_tiny_checkpoint(tmp_path / "run")), [str(write_goal_dir(tmp_path / "goal"))]
+    serve = ServeConfig(safety=SafetyConfig(enabled=False))
+    torch._dynamo.reset()
+    counters.clear()
+    compiled = build_policy(run, goal, serve_cfg=serve, plan="checkpoint", compile="eager")
+    graphs = counters["stats"]["unique_graphs"]
+    assert graphs > 0 and "compiled (eager)" in compiled.metadata()["model"]
+    eager = build_policy(run, goal, serve_cfg=serve, plan="checkpoint")
+    rng = np.random.default_rng(0)
+    for _ in range(2):
+        obs = Observation(
+            {v: rng.integers(0, 255, (IMAGE, IMAGE, 3), dtype=np.uint8) for v in ("side", "wrist")},
+            HOME_Q.copy(),
+            0.0,
+            None,
+        )
+        a, b = compiled.new_session().infer(obs), eager.new_session().infer(obs)
+        np.testing.assert_allclose(a.plan, b.plan, atol=1e-5)
+    assert counters["stats"]["unique_graphs"] == graphs  # requests met no new shape
 
 
 def test_requests_the_session_cannot_serve():

@@ -81,6 +81,7 @@ def run(args: argparse.Namespace) -> int:
         plan_overrides=plan_flags(samples=args.samples, iterations=args.iterations, horizon=args.horizon),
         device=args.device,
         log_path=args.log,
+        compile=args.compile,
     )
     if args.protocol == "openpi":
         from duetwm.serve.openpi_server import OpenPIServer
@@ -177,6 +178,14 @@ def add_parser(subparsers) -> None:
     p.add_argument("--iterations", type=int, default=None, help="CEM iterations (paper hardware: 1)")
     p.add_argument("--horizon", type=int, default=None, help="planning horizon H")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1)")
+    p.add_argument(
+        "--compile",
+        action="store_const",
+        const="inductor",
+        default=None,
+        help="plan with torch.compile (10-25%% faster steps on a CPU, docs/performance.md); compiles at "
+        "start-up with one planning step (5-15 s)",
+    )
     add_set_argument(p, "safety.max_translation_per_step=0.03")  # ServeConfig fields
     p.add_argument(
         "--log",

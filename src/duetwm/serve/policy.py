@@ -363,6 +363,19 @@ class Policy:
         return self.encode(goal.images, goal.state, goal.client_resize)
 
     # -------------------------------------------------------------- sessions
+    @torch.no_grad()
+    def warm_up(self) -> float:
+        """Plan one step from zero latents to a zero goal and return its seconds.
+
+        A ``torch.compile``'d model compiles every input shape a planning step meets on its first step
+        (5-15 s on a CPU, docs/performance.md); warming up at start-up moves that before the first client.
+        """
+        m = self.model
+        zeros = {v: torch.zeros(m.num_patches, m.enc_dim, device=self.device) for v in self.views}
+        t0 = time.perf_counter()
+        self.make_planner().plan(m, zeros, torch.zeros(7), zeros, torch.Generator().manual_seed(0))
+        return time.perf_counter() - t0
+
     def new_session(self, client: str = "") -> "PolicySession":
         """A fresh per-connection session (own planner, generator, robot model and safety state)."""
         n = next(self._ids)
@@ -602,6 +615,7 @@ def build_policy(
     plan_overrides: dict | None = None,
     device: str = "cpu",
     log_path: str | None = None,
+    compile: str | None = None,
 ):
     """The :class:`Policy` ``duet serve`` runs (and the VLAgents adapter builds from a checkpoint).
 
@@ -618,11 +632,16 @@ def build_policy(
         plan_overrides: fields replaced after the preset (``samples``, ``iterations``, ...).
         device: torch device.
         log_path: JSON-lines decision log.
+        compile: a ``torch.compile`` backend (``inductor``; ``None``: eager) for the model's heads and
+            cross-view blocks (:func:`duetwm.models.world_model.compile_rollout`), warmed up by one planning
+            step before the policy is returned. Plans equal the eager model's up to float rounding.
     """
     from duetwm.config import plan_preset_fields
     from duetwm.plan.config import PlanConfig
 
     serve_cfg = serve_cfg or ServeConfig()
+    if compile and demo:
+        raise DuetError("--compile needs a trained --checkpoint (the --demo analytic model has nothing to compile)")
     if demo:
         from duetwm.plan.analytic import AnalyticWorldModel
 
@@ -635,11 +654,15 @@ def build_policy(
 
         model, cfg = load_world_model(checkpoint, device=device, with_encoder=True)
         plan_cfg, name, data_resize = cfg.plan, f"{cfg.name} ({Path(checkpoint).name})", cfg.data.resize
+        if compile:
+            from duetwm.models.world_model import compile_rollout
+
+            model, name = compile_rollout(model, backend=compile), f"{name}, compiled ({compile})"
     fields = {} if plan == "checkpoint" else dict(plan_preset_fields(plan))
     fields.update({k: v for k, v in (plan_overrides or {}).items() if v is not None})
     plan_cfg = replace(plan_cfg, **fields)
     goal_obj = load_goal(goal, tuple(model.views)) if goal else None
-    return Policy(
+    policy = Policy(
         model,
         plan_cfg,
         serve_cfg,
@@ -649,3 +672,6 @@ def build_policy(
         name=name,
         data_resize=data_resize,
     )
+    if compile:
+        log.info("compiled the rollout (%s): the warm-up planning step took %.1f s", compile, policy.warm_up())
+    return policy
