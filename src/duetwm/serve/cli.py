@@ -183,7 +183,7 @@ def add_parser(subparsers) -> None:
         action="store_const",
         const="inductor",
         default=None,
-        help="plan with torch.compile (10-25%% faster steps on a CPU, docs/performance.md); compiles at "
+        help="plan with torch.compile (8-17%% less time per step on a 2-core CPU, docs/performance.md); compiles at "
         "start-up with one planning step (5-15 s)",
     )
     add_set_argument(p, "safety.max_translation_per_step=0.03")  # ServeConfig fields
