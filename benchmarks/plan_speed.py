@@ -27,6 +27,9 @@ patches, N=800, 2 iterations). ``--json`` prints one JSON object instead.
     python benchmarks/plan_speed.py --dtype bfloat16 --no-naive
     python benchmarks/plan_speed.py --compare eager,compile,compile-static-freeze --chunk-size 32
 
+``--checkpoint RUN --cache CACHE`` plans with a trained model from its cache's first episode (first frame to
+last) instead of random weights and latents, whose candidates' costs nearly tie.
+
 ``--compare`` times several variants (eager, ``torch.compile`` with or without static shapes and
 freezing) in one process, interleaved with one reference, so their fractions are comparable on a host
 whose speed drifts between runs.
@@ -581,6 +584,7 @@ def run_header(args) -> dict:
     """What every JSON result starts with: the step's settings and the machine."""
     return {
         "config": args.config,
+        "cache": args.cache,
         "samples": args.samples,
         "iterations": args.iterations,
         "chunk_size": args.chunk_size,
