@@ -365,7 +365,8 @@ class Policy:
     # -------------------------------------------------------------- sessions
     @torch.no_grad()
     def warm_up(self) -> float:
-        """Plan one step from zero latents to a zero goal and return its seconds.
+        """Plan one step from zero latents to a zero goal and return its seconds (a learned
+        :class:`duetwm.models.world_model.WorldModel`, whose ``num_patches`` and ``enc_dim`` shape the latents).
 
         A ``torch.compile``'d model compiles every input shape a planning step meets on its first step
         (5-15 s on a CPU, docs/performance.md); warming up at start-up moves that before the first client.
