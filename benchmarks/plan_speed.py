@@ -307,23 +307,24 @@ def compare_horizon(models: dict, eager, z, s, goal, args, H: int) -> dict:
     """Every variant of ``models`` ({name: model}) timed against one reference, interleaved in one process:
     reference, variant 1, variant 2, ..., reference, ... (``--repeats`` rounds), so that a host that slows
     down between runs slows every variant alike. Per variant: first call, step spread, both fractions."""
-    plan_cfg, plan = step_planner(args, H, z, s, goal)
+    step = Step(args, H, z, s, goal)
     first, steps, actions = {}, {n: [] for n in models}, {}
     for name, m in models.items():
         t0 = time.perf_counter()
-        actions[name] = plan(m).actions
+        actions[name] = step(m).actions
         first[name] = time.perf_counter() - t0
     with MatmulRecorder() as rec:
-        plan(eager)
+        step(eager)
     ref = MatmulReference(rec.counts, inner=args.inner)
     ref_times = [ref.measure()]
     for _ in range(args.repeats):
         for name, m in models.items():
             t0 = time.perf_counter()
-            plan(m)
+            step(m)
             steps[name].append(time.perf_counter() - t0)
         ref_times.append(ref.measure())
     t_ref, m_ref = min(ref_times), statistics.median(ref_times)
+    eager_costs = step.first_costs(eager)
     out = {
         "horizon": H,
         "executed_matmul_flops": ref.flops,
@@ -342,7 +343,9 @@ def compare_horizon(models: dict, eager, z, s, goal, args, H: int) -> dict:
             if "eager" in actions
             else None,
             # a plan can part from eager's on a near-tie: the costs say whether the rollouts agree
-            "costs_vs_eager": cost_agreement(models[name], eager, z, s, goal, plan_cfg) if name != "eager" else None,
+            "costs_vs_eager": cost_agreement(step.first_costs(models[name]), eager_costs, step.cfg.topk)
+            if name != "eager"
+            else None,
         }
     return out
 
@@ -355,38 +358,45 @@ def paper_step_flops(horizon: int = 1, samples: int = 800, iterations: int = 2) 
     return (samples * iterations + 2) * m.flops_per_rollout(horizon)
 
 
-def step_planner(args, H: int, z, s, goal):
-    """The benchmark's planning step at horizon ``H``: its config and ``plan(model)`` (fixed seed, so every
-    call searches the same candidates)."""
-    plan_cfg = PlanConfig(
-        samples=args.samples,
-        topk=min(16, args.samples),
-        iterations=args.iterations,
-        horizon=H,
-        chunk_size=args.chunk_size,
-        dtype=args.dtype,
-    )
-    planner = CEMPlanner(plan_cfg)
-    return plan_cfg, lambda m: planner.plan(m, z, s, goal, torch.Generator().manual_seed(0))
+class Step:
+    """The benchmark's planning step at horizon ``H``: one planner and one seed, so every call searches the
+    same candidates, whatever rollout ``model`` it plans with."""
+
+    def __init__(self, args, H: int, z, s, goal):
+        self.cfg = PlanConfig(
+            samples=args.samples,
+            topk=min(16, args.samples),
+            iterations=args.iterations,
+            horizon=H,
+            chunk_size=args.chunk_size,
+            dtype=args.dtype,
+        )
+        self.planner = CEMPlanner(self.cfg)
+        self.inputs = (z, s, goal)
+
+    def __call__(self, model):
+        return self.planner.plan(model, *self.inputs, torch.Generator().manual_seed(0))
+
+    def first_costs(self, model) -> torch.Tensor:
+        """The planning costs of the step's first batch of candidates (zero mean, the initial std, the step's
+        seed) under ``model``'s rollout."""
+        from duetwm.plan.costs import PlanningCost
+
+        H = self.cfg.horizon
+        gen = torch.Generator().manual_seed(0)
+        actions = self.planner.sample(torch.zeros(H, 7), self.planner.init_std.expand(H, 7), gen)
+        cost = PlanningCost(model, *self.inputs, H, self.cfg.chunk_size, self.cfg.dtype)
+        return cost(actions)[0]
 
 
-def cost_agreement(model, reference, z, s, goal, plan_cfg: PlanConfig) -> dict:
-    """The planning costs of the step's first batch of candidates under ``model``'s rollout and ``reference``'s
-    (the naive rollout, or the eager model for a compiled variant).
+def cost_agreement(fast: torch.Tensor, ref: torch.Tensor, k: int) -> dict:
+    """How the first batch's costs under a fast rollout (``fast``) agree with a reference's (``ref``: the naive
+    rollout, or the eager model for a compiled variant), both from :meth:`Step.first_costs`.
 
     With random weights the candidates' costs are nearly equal, so rounding can swap two of them at the
     top-k boundary and the two searches then part (``plans_match`` false) although both rollouts agree:
     ``topk_gap`` (the k-th and (k+1)-th best costs' difference) below ``max_abs_diff`` says that is why.
     """
-    from duetwm.plan.costs import PlanningCost
-
-    planner = CEMPlanner(plan_cfg)  # the step's own first batch: same seed as step_planner, zero mean
-    H = plan_cfg.horizon
-    actions = planner.sample(torch.zeros(H, 7), planner.init_std.expand(H, 7), torch.Generator().manual_seed(0))
-    args = (z, s, goal, plan_cfg.horizon, plan_cfg.chunk_size, plan_cfg.dtype)
-    fast, _ = PlanningCost(model, *args)(actions)
-    ref, _ = PlanningCost(reference, *args)(actions)
-    k = plan_cfg.topk
     top = torch.sort(ref).values
     return {
         "max_abs_diff": float((fast - ref).abs().max()),
@@ -408,10 +418,10 @@ def agreement_line(c: dict) -> str:
 def bench_horizon(model, eager, z, s, goal, args, H: int) -> dict:
     """Everything measured for one horizon (see the module docstring); ``model`` plans, ``eager`` (the same
     model without torch.compile) records the products and runs the naive reference."""
-    plan_cfg, plan_with = step_planner(args, H, z, s, goal)
+    step = Step(args, H, z, s, goal)
 
     def plan(m=model):
-        return plan_with(m)
+        return step(m)
 
     t0 = time.perf_counter()
     result = plan()  # warm-up (allocator; compilation with --compile)
@@ -442,17 +452,16 @@ def bench_horizon(model, eager, z, s, goal, args, H: int) -> dict:
         "matmul_shapes": ref.shapes(),
     }
     if not args.no_naive:
-        naive_planner = CEMPlanner(plan_cfg)
         naive = NaiveRollout(eager)
         naive_times = []
         for _ in range(args.naive_repeats):
             t0 = time.perf_counter()
-            r_naive = naive_planner.plan(naive, z, s, goal, torch.Generator().manual_seed(0))
+            r_naive = step(naive)
             naive_times.append(time.perf_counter() - t0)
         out["seconds_per_step_naive"] = min(naive_times)
         out["speedup_vs_naive"] = min(naive_times) / t_step
         out["plans_match"] = bool(torch.allclose(result.actions, r_naive.actions, atol=1e-4))
-        out["costs_vs_naive"] = cost_agreement(model, naive, z, s, goal, plan_cfg)
+        out["costs_vs_naive"] = cost_agreement(step.first_costs(model), step.first_costs(naive), step.cfg.topk)
     if not args.no_profile:
         out["profile"] = profile_step(plan, None if args.compile else model)
     return out
