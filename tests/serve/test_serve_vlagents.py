@@ -151,3 +151,23 @@ def test_goal_image_from_the_remote_agent_is_the_planning_goal(tmp_path):
     finally:
         server.close()
         thread.join(10)
+
+
+@pytest.mark.slow
+def test_agent_built_from_a_checkpoint_compiles_when_asked(tmp_path):
+    """What ``vlagents start-server duetwm --kwargs '{"checkpoint": ..., "compile": ...}'`` builds: the policy
+    compiles in ``initialize`` (the ``eager`` backend traces without inductor's compile time); a ready policy
+    is the caller's to compile."""
+    from serve_helpers import write_goal_dir, write_tiny_checkpoint
+
+    from duetwm.errors import DuetError
+
+    run, goal = str(write_tiny_checkpoint(tmp_path / "run")), str(write_goal_dir(tmp_path / "goal"))
+    agent = DuetAgent(checkpoint=run, goal=goal, compile="eager")
+    agent.initialize()
+    assert "compiled (eager)" in agent.policy.metadata()["model"]
+    plain = DuetAgent(checkpoint=run, goal=goal)
+    plain.initialize()
+    assert "compiled" not in plain.policy.metadata()["model"]
+    with pytest.raises(DuetError, match="compile applies to a policy built from checkpoint"):
+        DuetAgent(policy=plain.policy, compile="inductor")

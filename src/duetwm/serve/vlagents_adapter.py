@@ -57,6 +57,9 @@ class DuetAgent(Agent):
         device: torch device when building from a checkpoint.
         plan: planner preset laid over the checkpoint's plan when building from it (``realtime``, the
             serving default, or ``checkpoint``; see :func:`duetwm.serve.policy.build_policy`).
+        compile: a ``torch.compile`` backend (``inductor``) for the model built from ``checkpoint``, which then
+            compiles in :meth:`initialize` with one warm-up planning step (``duet serve --compile``); ``None``:
+            eager.
     """
 
     def __init__(
@@ -69,6 +72,7 @@ class DuetAgent(Agent):
         wrist_camera: str = "rgb_wrist",
         device: str = "cpu",
         plan: str = "realtime",
+        compile: str | None = None,
         **kwargs: Any,
     ) -> None:
         super().__init__(
@@ -82,10 +86,15 @@ class DuetAgent(Agent):
             raise DuetError(f"action_mode {action_mode!r}: must be 'xyzrpy' or 'joints'")
         if policy is None and checkpoint is None:
             raise DuetError("DuetAgent needs a policy or a checkpoint")
+        if compile and policy is not None:
+            raise DuetError(
+                "DuetAgent: compile applies to a policy built from checkpoint; compile a ready policy yourself"
+            )
         self.policy = policy
         self._goal = goal
         self._device = device
         self._plan = plan
+        self._compile = compile
         self.action_mode = action_mode
         self.side_camera, self.wrist_camera = side_camera, wrist_camera
         self.session = None
@@ -96,7 +105,9 @@ class DuetAgent(Agent):
         """Heavy set-up (model, encoder, goal latents, robot model); VLAgents calls it in a thread."""
         if self.policy is None:
             goal = [self._goal] if isinstance(self._goal, str) else self._goal
-            self.policy = build_policy(checkpoint=self.checkpoint_path, goal=goal, plan=self._plan, device=self._device)
+            self.policy = build_policy(
+                checkpoint=self.checkpoint_path, goal=goal, plan=self._plan, device=self._device, compile=self._compile
+            )
         want = "joint" if self.action_mode == "joints" else "eef"
         if self.policy.cfg.action_space != want:
             from dataclasses import replace
