@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import functools
 import json
 import statistics
 import time
@@ -380,13 +381,8 @@ class Step:
     def first_costs(self, model) -> torch.Tensor:
         """The planning costs of the step's first batch of candidates (zero mean, the initial std, the step's
         seed) under ``model``'s rollout."""
-        from duetwm.plan.costs import PlanningCost
-
-        H = self.cfg.horizon
-        gen = torch.Generator().manual_seed(0)
-        actions = self.planner.sample(torch.zeros(H, 7), self.planner.init_std.expand(H, 7), gen)
-        cost = PlanningCost(model, *self.inputs, H, self.cfg.chunk_size, self.cfg.dtype)
-        return cost(actions)[0]
+        actions = self.planner.sample(*self.planner.start(), torch.Generator().manual_seed(0))
+        return self.planner.cost(model, *self.inputs)(actions)[0]
 
 
 def cost_agreement(fast: torch.Tensor, ref: torch.Tensor, k: int) -> dict:
@@ -419,15 +415,13 @@ def bench_horizon(model, eager, z, s, goal, args, H: int) -> dict:
     """Everything measured for one horizon (see the module docstring); ``model`` plans, ``eager`` (the same
     model without torch.compile) records the products and runs the naive reference."""
     step = Step(args, H, z, s, goal)
-
-    def plan(m=model):
-        return step(m)
+    plan = functools.partial(step, model)
 
     t0 = time.perf_counter()
     result = plan()  # warm-up (allocator; compilation with --compile)
     first_call = time.perf_counter() - t0
     with MatmulRecorder() as rec:
-        plan(eager)
+        step(eager)
     ref = MatmulReference(rec.counts, inner=args.inner)
     ref_times, step_times = [ref.measure()], []
     for _ in range(args.repeats):  # interleaved: every step has a reference run before and after it

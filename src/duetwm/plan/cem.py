@@ -102,6 +102,34 @@ class CEMPlanner:
         return cfg.momentum * mean + (1 - cfg.momentum) * new_mean, new_std, summary
 
     @torch.no_grad()
+    def cost(self, model: WorldModel, z: dict, state, goal: dict) -> PlanningCost:
+        """The planning cost of this planner's settings (horizon, chunk, dtype, normalisation) from ``z`` and
+        ``state`` to ``goal``."""
+        cfg = self.cfg
+        return PlanningCost(
+            model,
+            z,
+            torch.as_tensor(state, dtype=torch.float32),
+            goal,
+            cfg.horizon,
+            chunk_size=cfg.chunk_size,
+            dtype=cfg.dtype,
+            normalization=None if cfg.normalization == "model" else cfg.normalization,
+        )
+
+    def start(self, init_mean: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The first iteration's ``(mean, std)``, each ``[H, 7]``: zeros or the (clipped) warm start, and
+        ``plan.init_std``."""
+        H = self.cfg.horizon
+        if init_mean is None:
+            mean = torch.zeros(H, 7)
+        else:
+            mean = torch.as_tensor(init_mean, dtype=torch.float32).clone()
+            if mean.shape != (H, 7):
+                raise ConfigError(f"init_mean has shape {tuple(mean.shape)}, expected ({H}, 7) for plan.horizon={H}")
+            mean = self.clip(mean)
+        return mean, self.init_std.expand(H, 7).clone()
+
     def plan(
         self,
         model: WorldModel,
@@ -126,24 +154,8 @@ class CEMPlanner:
         if generator is None:
             generator = torch.Generator().manual_seed(cfg.seed)
         H = cfg.horizon
-        cost = PlanningCost(
-            model,
-            z,
-            torch.as_tensor(state, dtype=torch.float32),
-            goal,
-            H,
-            chunk_size=cfg.chunk_size,
-            dtype=cfg.dtype,
-            normalization=None if cfg.normalization == "model" else cfg.normalization,
-        )
-        if init_mean is None:
-            mean = torch.zeros(H, 7)
-        else:
-            mean = torch.as_tensor(init_mean, dtype=torch.float32).clone()
-            if mean.shape != (H, 7):
-                raise ConfigError(f"init_mean has shape {tuple(mean.shape)}, expected ({H}, 7) for plan.horizon={H}")
-            mean = self.clip(mean)
-        std = self.init_std.expand(H, 7).clone()
+        cost = self.cost(model, z, state, goal)
+        mean, std = self.start(init_mean)
         best_cost, best_actions, iteration_costs = float("inf"), mean, []
         for _ in range(cfg.iterations):
             with record_function("plan/sample"):
