@@ -64,6 +64,40 @@ def test_the_presets_shared_plan_reaches_every_entry(tmp_path, monkeypatch):
     assert entries["cem-sim"].plan.samples == cpu.sim_plan["samples"]
 
 
+def test_study_entries_train_and_evaluate_only_the_rows_named(tmp_path, monkeypatch):
+    # duet study --entries DUET,side: two models train; the other rows (and cem-sim) are not evaluated
+    import duetwm.train.checkpoint as ck
+    from duetwm.config import load_config
+
+    monkeypatch.setattr(
+        ck, "load_world_model", lambda path, with_encoder=False, **kw: (None, load_config("study-duet"))
+    )
+    cpu = S.PRESETS["cpu"]
+    assert S.entry_names(cpu) == [
+        "DUET",
+        "noxattn",
+        "side",
+        "wrist",
+        "independent",
+        "cem-sim",
+        "random",
+        "zero",
+        "oracle",
+    ]
+    two = S.only_entries(cpu, ["side", "DUET"])
+    assert [m.name for m in two.models] == ["DUET", "side"] and not two.independent and two.baselines == ()
+    assert [s.suite for s in two.suites] == [s.suite for s in cpu.suites]
+    for suite in two.suites:
+        assert [e.name for e in S.study_entries(two, tmp_path, suite)] == ["DUET", "side"]
+    joined = S.only_entries(cpu, ["DUET", "side", "wrist", "independent", "cem-sim", "zero"])
+    reach = next(s for s in joined.suites if s.suite == "reach")
+    names = [e.name for e in S.study_entries(joined, tmp_path, reach)]
+    assert names == ["DUET", "side", "wrist", "independent", "cem-sim", "zero"]
+    lift = next(s for s in joined.suites if s.suite == "lift")  # cem-sim runs only where the preset runs it
+    assert "cem-sim" not in [e.name for e in S.study_entries(joined, tmp_path, lift)]
+    assert S.entry_names(S.learned_only(joined)) == ["DUET", "side", "wrist", "independent"]
+
+
 def test_study_plan_settings_reach_every_entry_and_name_their_directory(tmp_path, monkeypatch):
     # duet study --set plan.select=best: every row searches alike, cem-sim and baselines included
     import duetwm.train.checkpoint as ck
@@ -89,6 +123,9 @@ def test_study_plan_settings_reach_every_entry_and_name_their_directory(tmp_path
         ({"plan": {"select": "worst"}}, r"plan\.select.*worst"),
         ({"plan": {"samples": 2}}, r"plan\.topk"),  # 8 elites of 2 samples: the combination is checked too
         ({"suites": ["reach", "pouring"]}, r"pouring"),
+        ({"entries": ["DUET", "bogus"]}, r"bogus.*not in preset"),
+        ({"entries": ["random", "zero"]}, r"at least one learned model"),
+        ({"entries": ["DUET", "independent", "side"]}, r"independent.*side and wrist"),
     ],
 )
 def test_bad_study_plan_or_suite_fails_before_any_stage(tmp_path, kw, match):
@@ -248,6 +285,11 @@ def test_quick_study_runs_every_stage_and_resumes(tmp_path):
     assert pooled["proxy"]["DUET (seed 0)"] != pooled["proxy"]["DUET (seed 1)"]  # the seed changes the training
     md = (q / "train-seeds-0_1" / "study.md").read_text()
     assert "over training seeds 0, 1" in md and "SR per training run" in md and "DUET (seed 1)" in md
+
+    # --entries: only the rows named are evaluated (here on other scenes), the trained models are reused
+    some = run_quick(out, "--entries", "DUET,random", "--seed", "7")
+    assert set(some["tables"]["reach"]) == {"DUET", "random"} and set(some["paired"]["reach"]) == {"random"}
+    assert sorted(p.name for p in (q / "seed-7" / "eval" / "reach" / "runs").iterdir()) == ["DUET", "random"]
 
 
 def test_eval_shards_need_trained_models(tmp_path):

@@ -171,6 +171,13 @@ def _study_args(p, default_out: str | None) -> None:
         "it later adds the others",
     )
     p.add_argument(
+        "--entries",
+        default=None,
+        metavar="A,B",
+        help="train and evaluate only these rows of the preset (e.g. DUET,side; the names of its tables); the "
+        "same command without it later adds the others",
+    )
+    p.add_argument(
         "--train-seeds",
         default=None,
         metavar="0,1,2",
@@ -372,6 +379,7 @@ def _study_main(args) -> int:
     overrides = parse_overrides(args.overrides)
     plan = overrides.pop("plan", None)  # the planner: every entry's evaluation, not the models' training
     suites = [s for s in (args.suites or "").split(",") if s]
+    entries = [e for e in (args.entries or "").split(",") if e]
     train_seeds = None
     if args.train_seeds is not None:
         try:
@@ -384,6 +392,7 @@ def _study_main(args) -> int:
         seed=args.seed,
         plan=plan,
         suites=suites or None,
+        entries=entries or None,
         workers=args.workers,
         shard=parse_shard(args.shard),
         smoke=args.quick,

@@ -685,6 +685,41 @@ def only_suites(preset: StudyPreset, names: list[str]) -> StudyPreset:
     return replace(preset, suites=tuple(s for s in preset.suites if s.suite in names))
 
 
+def entry_names(preset: StudyPreset) -> list[str]:
+    """Every row a study of ``preset`` evaluates: its learned models, the independent join, cem-sim (on the
+    suites that run it) and the model-free baselines."""
+    return (
+        [m.name for m in preset.models]
+        + (["independent"] if preset.independent else [])
+        + (["cem-sim"] if any(s.sim_runs for s in preset.suites) else [])
+        + list(preset.baselines)
+    )
+
+
+def only_entries(preset: StudyPreset, names: list[str]) -> StudyPreset:
+    """``preset`` trained and evaluated for the entries ``names`` only (``duet study --entries``): the tables
+    hold them only, and the same command without it later trains and adds the others."""
+    known = entry_names(preset)
+    unknown = sorted(set(names) - set(known))
+    if unknown:
+        raise ConfigError(f"--entries {','.join(names)}: {unknown} not in preset {preset.name!r} (it has {known})")
+    models = tuple(m for m in preset.models if m.name in names)
+    if not models:
+        raise ConfigError(
+            f"--entries {','.join(names)}: name at least one learned model of preset {preset.name!r} "
+            f"({[m.name for m in preset.models]}): its encoder and planner are what the other rows share"
+        )
+    if "independent" in names and not {"side", "wrist"} <= set(names):
+        raise ConfigError(f"--entries {','.join(names)}: 'independent' joins the side and wrist models; name them too")
+    return replace(
+        preset,
+        models=models,
+        independent=preset.independent and "independent" in names,
+        baselines=tuple(b for b in preset.baselines if b in names),
+        suites=tuple(s if "cem-sim" in names else replace(s, sim_runs=0) for s in preset.suites),
+    )
+
+
 def learned_only(preset: StudyPreset) -> StudyPreset:
     """``preset`` without the entries that do not depend on training (cem-sim, random, zero, oracle):
     what another training seed evaluates."""
@@ -698,6 +733,7 @@ def run_study(
     seed: int = 0,
     plan: dict | None = None,
     suites: list[str] | None = None,
+    entries: list[str] | None = None,
     workers: int | None = None,
     shard: tuple[int, int] = (0, 1),
     smoke: bool = False,
@@ -717,7 +753,8 @@ def run_study(
     entry, cem-sim and the baselines included, so that the rows stay comparable. The models do not depend
     on them either: the evaluation and tables go to ``OUT/[seed-S/]plan-KEY-VALUE.../``
     (:func:`plan_tag`), next to the preset's own. ``suites``: evaluate only these (the tables hold them
-    only; the same command without it later adds the others, finished runs being skipped).
+    only; the same command without it later adds the others, finished runs being skipped). ``entries``:
+    train and evaluate only these rows (:func:`only_entries`), in the same way.
 
     ``overrides`` (a nested mapping, ``duet study --set model.*`` / ``train.*``) go on top of every entry's
     model config. Such models are not the preset's, so they train, evaluate and write their tables under
@@ -748,6 +785,8 @@ def run_study(
         preset = with_plan(preset, plan)
     if suites:
         preset = only_suites(preset, suites)
+    if entries:
+        preset = only_entries(preset, entries)
     overrides = overrides or {}
     if train_seeds is not None:
         if not train_seeds or len(set(train_seeds)) != len(train_seeds) or min(train_seeds) < 0:
