@@ -287,7 +287,7 @@ def test_quick_study_runs_every_stage_and_resumes(tmp_path):
     assert "over training seeds 0, 1" in md and "SR per training run" in md and "DUET (seed 1)" in md
 
     # --entries: only the rows named are evaluated (here on other scenes), the trained models are reused
-    some = run_quick(out, "--entries", "DUET,random", "--seed", "7")
+    some = run_quick(out, "--entries", "DUET,random", "--suites", "reach", "--seed", "7")
     assert set(some["tables"]["reach"]) == {"DUET", "random"} and set(some["paired"]["reach"]) == {"random"}
     assert sorted(p.name for p in (q / "seed-7" / "eval" / "reach" / "runs").iterdir()) == ["DUET", "random"]
 
