@@ -95,3 +95,31 @@ def test_dinov3_from_a_directory_or_the_hub_cache(tmp_path, tiny_dinov3, monkeyp
 
 def test_disk_is_short_below_the_threshold(tmp_path):
     assert not D._disk(str(tmp_path), 1e9).ok and D._disk(str(tmp_path), 0).ok
+
+
+def test_busy_cores_sees_a_process_that_spins_on_our_cores():
+    core = min(os.sched_getaffinity(0))
+    spin = subprocess.Popen(
+        [sys.executable, "-c", f"import os; os.sched_setaffinity(0, {{{core}}})\nwhile True: pass"],
+    )
+    try:
+        import time
+
+        time.sleep(0.5)  # the child has started and pinned itself
+        assert D.busy_cores(0.5) >= 0.7
+    finally:
+        spin.kill()
+        spin.wait()
+
+
+def test_a_cpu_job_is_warned_only_when_other_processes_keep_its_cores_busy(monkeypatch, capsys):
+    monkeypatch.setattr(D, "busy_cores", lambda sample_s=0.5: 1.3)
+    D.warn_if_cores_busy("duet train", torch.device("cpu"))
+    err = capsys.readouterr().err
+    assert err.startswith("duet train: warning: other processes keep 1.3 of the") and "taskset" in err
+    D.warn_if_cores_busy("duet train", torch.device("cuda", 0))  # a GPU job does not spin on these cores
+    monkeypatch.setattr(D, "busy_cores", lambda sample_s=0.5: 0.2)
+    D.warn_if_cores_busy("duet train", "cpu")
+    monkeypatch.setattr(D, "busy_cores", lambda sample_s=0.5: None)  # no /proc/stat: nothing to say
+    D.warn_if_cores_busy("duet train", "cpu")
+    assert capsys.readouterr().err == ""

@@ -73,7 +73,68 @@ def _threads() -> Check:
     import torch
 
     n, usable, cpus = torch.get_num_threads(), len(os.sched_getaffinity(0)), os.cpu_count() or 1
-    return Check(True, f"torch uses {n} thread(s); {usable} usable CPU core(s), {cpus} in the machine")
+    busy = busy_cores()
+    others = "" if busy is None else f"; other processes keep {busy:.1f} of them busy"
+    return Check(True, f"torch uses {n} thread(s); {usable} usable CPU core(s), {cpus} in the machine{others}")
+
+
+def _cpu_times(cpus: set[int]) -> tuple[int, int] | None:
+    """(busy, total) jiffies summed over the cores ``cpus`` from /proc/stat; None where it is missing."""
+    try:
+        lines = Path("/proc/stat").read_text().splitlines()
+    except OSError:
+        return None
+    busy = total = 0
+    for line in lines:
+        name, *fields = line.split()
+        if not (name.startswith("cpu") and name[3:].isdigit() and int(name[3:]) in cpus):
+            continue
+        t = [int(x) for x in fields[:8]]  # user nice system idle iowait irq softirq steal
+        total += sum(t)
+        busy += sum(t) - t[3] - t[4]
+    return busy, total
+
+
+def busy_cores(sample_s: float = 0.5) -> float | None:
+    """How many of the cores this process may use are kept busy by other processes: /proc/stat sampled over
+    ``sample_s`` while this process sleeps. None where /proc/stat or affinity masks do not exist (macOS)."""
+    import time
+
+    try:
+        cpus = os.sched_getaffinity(0)
+    except AttributeError:
+        return None
+    before = _cpu_times(cpus)
+    time.sleep(sample_s)
+    after = _cpu_times(cpus)
+    if before is None or after is None or after[1] <= before[1]:
+        return None
+    return len(cpus) * (after[0] - before[0]) / (after[1] - before[1])
+
+
+def contention_warning(min_busy: float = 0.5) -> str | None:
+    """A warning when other processes already keep at least ``min_busy`` of this process's cores busy.
+
+    torch runs one spinning thread per core, so a CPU job that shares its cores runs far slower than its
+    share: training the study's DUET next to a test run on 2 cores fell from 15 to 2.5 clips/s (6x).
+    """
+    busy = busy_cores()
+    if busy is None or busy < min_busy:
+        return None
+    import torch
+
+    usable = len(os.sched_getaffinity(0))
+    return (
+        f"other processes keep {busy:.1f} of the {usable} usable CPU core(s) busy; torch's {torch.get_num_threads()} "
+        "thread(s) will contend with them and this job may run several times slower than on idle cores "
+        "(wait for the other job, or give each job its own cores: taskset -c, OMP_NUM_THREADS)"
+    )
+
+
+def warn_if_cores_busy(command: str, device) -> None:
+    """Prints ``contention_warning`` to stderr before a long CPU job (``device`` resolved to torch.device)."""
+    if str(device).startswith("cpu") and (msg := contention_warning()):
+        print(f"{command}: warning: {msg}", file=sys.stderr)
 
 
 def _cuda() -> Check:

@@ -248,7 +248,8 @@ def test_quick_study_runs_every_stage_and_resumes(tmp_path):
     assert all(t["skipped"] for t in study2["train"].values())
 
     # another seed reuses the data and models and evaluates other scenes, next to seed 0's results
-    other = run_quick(out, "--seed", "5")
+    # (reach alone: the other suites take the same code path and only add minutes on 2 cores)
+    other = run_quick(out, "--seed", "5", "--suites", "reach")
     assert Path(other["study"]) == q / "seed-5" / "study.json"
     study3 = json.loads(Path(other["study"]).read_text())
     assert all(t["skipped"] for t in study3["train"].values())

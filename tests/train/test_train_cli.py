@@ -7,7 +7,7 @@ from _train_helpers import tiny_config
 from duetwm.cli import main
 
 
-def test_duet_encode_and_train_commands(tiny_data, tmp_path, capsys):
+def test_duet_encode_and_train_commands(tiny_data, tmp_path, capsys, monkeypatch):
     cfg = tiny_config(tiny_data, steps=2, warmup_steps=1, anneal_steps=1, log_every=1, val_every=2, ckpt_every=2)
     path = tmp_path / "tiny.yaml"
     path.write_text(cfg.to_yaml())
@@ -36,7 +36,9 @@ def test_duet_encode_and_train_commands(tiny_data, tmp_path, capsys):
     assert rc == 0
     s = json.loads(capsys.readouterr().out)
     assert s["steps"] == 2 and s["cache"] == str(tmp_path / "cache") and s["checkpoint"].endswith("step_00000002")
-    # resume of a finished run does nothing more and says so in its summary
+    # resume of a finished run does nothing more and says so in its summary; cores that other processes
+    # keep busy are named before the job starts
+    monkeypatch.setattr("duetwm.doctor.busy_cores", lambda sample_s=0.5: 1.7)
     assert (
         main(
             [
@@ -55,7 +57,9 @@ def test_duet_encode_and_train_commands(tiny_data, tmp_path, capsys):
         )
         == 0
     )
-    assert "trained to step 2/2 (resumed at step 2)" in capsys.readouterr().out
+    out = capsys.readouterr()
+    assert "trained to step 2/2 (resumed at step 2)" in out.out
+    assert "duet train: warning: other processes keep 1.7 of the" in out.err
 
 
 def test_bad_input_exits_with_a_clear_error(tiny_data, tmp_path, capsys):

@@ -772,6 +772,7 @@ def run_study(
     ``workers`` (collection and evaluation processes): ``None`` is :func:`default_workers`. ``device``
     (encoding, training, the learned models' planning): ``None`` is CUDA where available, else the CPU."""
     from duetwm.config import merge
+    from duetwm.doctor import warn_if_cores_busy
     from duetwm.train.dist import resolve_device
 
     if isinstance(preset, str):
@@ -795,6 +796,7 @@ def run_study(
             raise ConfigError("--train-seeds and --set train.seed: give the training seeds one way")
     workers = default_workers() if workers is None else workers
     device = str(resolve_device(device))
+    warn_if_cores_busy(f"[study {preset.name}]", device)
     if workers < 1:
         raise ConfigError(f"--workers {workers}: must be >= 1")
     if force and out.exists():

@@ -77,9 +77,12 @@ def _config(args):
 def run_train(args) -> int:
     from pathlib import Path
 
+    from duetwm.doctor import warn_if_cores_busy
+    from duetwm.train.dist import resolve_device
     from duetwm.train.trainer import train
 
     cfg = _config(args)
+    warn_if_cores_busy("duet train", resolve_device(args.device))
     out = Path(args.out) if args.out else Path("runs") / cfg.name
     s = train(
         cfg,
