@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import yaml
 
 from duetwm.errors import ConfigError
 from duetwm.eval import study as S
@@ -235,6 +236,8 @@ def test_quick_study_runs_every_stage_and_resumes(tmp_path):
     study = json.loads(Path(first["study"]).read_text())
     assert study["data"]["episodes"] == 4 and not study["data"]["failed"]
     assert set(study["proxy"]["DUET"]) >= {"side/error_over_copy", "wrist/action_over_world"}
+    trained = yaml.safe_load((q / "train" / "DUET" / "config.yaml").read_text())
+    assert trained["train"]["batch_size"] == 4  # the smoke size's batch, not the preset's 16
     for name in ("DUET", "noxattn"):
         # the loss falls even in a 30-step run: the pipeline learns, not only writes files
         lines = [json.loads(x) for x in (q / "train" / name / "metrics.jsonl").read_text().splitlines()]
@@ -247,10 +250,12 @@ def test_quick_study_runs_every_stage_and_resumes(tmp_path):
     study2 = json.loads(Path(again["study"]).read_text())
     assert all(t["skipped"] for t in study2["train"].values())
 
-    # another seed reuses the data and models and evaluates other scenes, next to seed 0's results
-    # (reach alone: the other suites take the same code path and only add minutes on 2 cores)
-    other = run_quick(out, "--seed", "5", "--suites", "reach")
+    # another seed reuses the data and models and evaluates other scenes, next to seed 0's results; with
+    # --entries only the rows named (reach alone: the other suites take the same code path)
+    other = run_quick(out, "--seed", "5", "--suites", "reach", "--entries", "DUET,random")
     assert Path(other["study"]) == q / "seed-5" / "study.json"
+    assert set(other["tables"]["reach"]) == {"DUET", "random"} and set(other["paired"]["reach"]) == {"random"}
+    assert sorted(p.name for p in (q / "seed-5" / "eval" / "reach" / "runs").iterdir()) == ["DUET", "random"]
     study3 = json.loads(Path(other["study"]).read_text())
     assert all(t["skipped"] for t in study3["train"].values())
     seeds = {
@@ -262,7 +267,7 @@ def test_quick_study_runs_every_stage_and_resumes(tmp_path):
     assert study3["data"]["minutes"] == study2["data"]["minutes"] > 0
 
     # plan.* of --set plans every entry of the same models otherwise, next to the preset's own tables
-    tuned = run_quick(out, "--set", "plan.select=best", "--suites", "reach")
+    tuned = run_quick(out, "--set", "plan.select=best", "--suites", "reach", "--entries", "DUET,noxattn")
     assert Path(tuned["study"]) == q / "plan-select-best" / "study.json"
     study4 = json.loads(Path(tuned["study"]).read_text())
     assert all(t["skipped"] for t in study4["train"].values()) and study4["plan"] == {"select": "best"}
@@ -286,11 +291,6 @@ def test_quick_study_runs_every_stage_and_resumes(tmp_path):
     assert pooled["proxy"]["DUET (seed 0)"] != pooled["proxy"]["DUET (seed 1)"]  # the seed changes the training
     md = (q / "train-seeds-0_1" / "study.md").read_text()
     assert "over training seeds 0, 1" in md and "SR per training run" in md and "DUET (seed 1)" in md
-
-    # --entries: only the rows named are evaluated (here on other scenes), the trained models are reused
-    some = run_quick(out, "--entries", "DUET,random", "--suites", "reach", "--seed", "7")
-    assert set(some["tables"]["reach"]) == {"DUET", "random"} and set(some["paired"]["reach"]) == {"random"}
-    assert sorted(p.name for p in (q / "seed-7" / "eval" / "reach" / "runs").iterdir()) == ["DUET", "random"]
 
 
 def test_eval_shards_need_trained_models(tmp_path):

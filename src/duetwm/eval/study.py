@@ -43,11 +43,20 @@ class ModelEntry:
         name: row name (and ``OUT/train/<name>``).
         config: model preset (``configs/<config>.yaml``) or YAML path.
         steps: optimiser steps (the preset's schedule is scaled to them).
+        batch_size: clips per optimiser step (``None``: the model preset's ``train.batch_size``); the
+            smoke-test size of ``--quick`` trains on a few clips per step.
     """
 
     name: str
     config: str
     steps: int
+    batch_size: int | None = None
+
+    def overrides(self, study: dict) -> dict:
+        """The study's ``--set`` overrides with this entry's own batch size on top."""
+        from duetwm.config import merge
+
+        return study if self.batch_size is None else merge(study, {"train": {"batch_size": self.batch_size}})
 
 
 @dataclass(frozen=True)
@@ -164,7 +173,7 @@ def quick(preset: StudyPreset) -> StudyPreset:
         preset,
         episodes=4,
         steps=16,
-        models=tuple(replace(m, steps=30) for m in preset.models[:2]),
+        models=tuple(replace(m, steps=30, batch_size=4) for m in preset.models[:2]),  # 4x less compute than 16
         independent=False,
         baselines=tuple(b for b in preset.baselines if b != "oracle"),
         suites=(SuiteRun("reach", runs=1, cases=2, max_steps=8, sim_runs=1 if preset.sim_plan else 0),),
@@ -912,7 +921,9 @@ def _run_one(
             log(f"[study {preset.name}] 3 train {m.name} ({m.config}, {m.steps} steps) -> {train_dir / m.name}")
             summaries[m.name] = timed(
                 f"train_{m.name}",
-                lambda m=m: train_stage(m.config, data_dir, cache_dir, train_dir / m.name, m.steps, overrides, device),
+                lambda m=m: train_stage(
+                    m.config, data_dir, cache_dir, train_dir / m.name, m.steps, m.overrides(overrides), device
+                ),
             )
     else:  # an evaluation shard: the data and models are finished and shared
         data = dict(old.get("data") or {"episodes": None, "frames": None, "failed": []})
