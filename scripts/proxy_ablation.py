@@ -32,14 +32,13 @@ def held_out_proxy(run: Path, val_fraction: float, cache: Path) -> dict:
     from duetwm.train.batches import CachedClips, build_clip_datasets, val_indices
     from duetwm.train.cache import FeatureCache
     from duetwm.train.checkpoint import load_world_model
-    from duetwm.train.trainer import validate
+    from duetwm.train.trainer import val_rollout_steps, validate
 
     model, cfg = load_world_model(run, with_encoder=False)
     cfg = replace(cfg, data=replace(cfg.data, val_fraction=val_fraction))
     _, val_ds, _ = build_clip_datasets(cfg, image_size=cfg.encoder.image_size, load_images=False)
     val_ds = CachedClips(val_ds, FeatureCache(cache), cfg.model.views)
     idx = val_indices(val_ds, cfg.train.val_clips, cfg.train.seed)
-    K = min(cfg.train.val_rollout_steps or cfg.data.frames - 1, cfg.data.frames - 1)
     return validate(
         model,
         val_ds,
@@ -47,7 +46,7 @@ def held_out_proxy(run: Path, val_fraction: float, cache: Path) -> dict:
         encoder=None,
         env=dist.setup("cpu"),
         micro_batch=cfg.train.batch_size,
-        rollout_steps=K,
+        rollout_steps=val_rollout_steps(cfg),
         amp=cfg.train.amp,
     )
 

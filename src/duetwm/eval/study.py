@@ -805,9 +805,9 @@ def run_study(
             raise ConfigError("--train-seeds and --set train.seed: give the training seeds one way")
     workers = default_workers() if workers is None else workers
     device = str(resolve_device(device))
-    warn_if_cores_busy(f"[study {preset.name}]", device)
     if workers < 1:
         raise ConfigError(f"--workers {workers}: must be >= 1")
+    warn_if_cores_busy(f"[study {preset.name}]", device)  # after the checks: a bad value fails at once
     if force and out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -225,6 +225,12 @@ def proxy_ratios(sums) -> dict[str, float]:
 
 
 @torch.no_grad()
+def val_rollout_steps(cfg) -> int:
+    """Steps of the open-loop rollouts each validation scores: ``train.val_rollout_steps``, at most a clip's
+    ``data.frames - 1`` (all of them when unset)."""
+    return min(cfg.train.val_rollout_steps or cfg.data.frames - 1, cfg.data.frames - 1)
+
+
 def validate(
     model: nn.Module,
     val_ds,
@@ -428,7 +434,7 @@ def _train(cfg, run_dir: Path, env: dist.DistEnv, *, cache_dir, max_steps, resum
     seed_everything(tcfg.seed)
     encoder, enc_info, accepted, enc_flops, cache, train_ds, val_ds, weights = _encoder_and_data(cfg, env, cache_dir)
     val_idx = val_indices(val_ds, tcfg.val_clips, tcfg.seed)
-    K_val = min(tcfg.val_rollout_steps or cfg.data.frames - 1, cfg.data.frames - 1)
+    K_val = val_rollout_steps(cfg)
 
     # --- model, optimiser, schedule, sampler (then the state of a resumed run) -----------------------
     torch.manual_seed(tcfg.seed)
