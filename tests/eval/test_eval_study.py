@@ -43,6 +43,21 @@ def test_every_preset_config_loads():
         S.with_plan(p, {})  # the preset's shared planner settings are valid PlanConfig fields and values
 
 
+def test_the_smoke_batch_gives_way_to_the_users_batch(tmp_path):
+    # --quick trains its smoke models on 4 clips per step unless the user sets train.batch_size
+    smoke = S.quick(S.PRESETS["cpu"]).models[0]
+    assert smoke.batch_size == 4
+
+    def trained(study_set):
+        return S.model_config(smoke.config, tmp_path, smoke.steps, smoke.overrides(study_set)).train
+
+    assert trained({}).batch_size == 4
+    assert trained({"train": {"lr": 1e-3}}).batch_size == 4
+    user = trained({"train": {"batch_size": 8, "lr": 1e-3}})
+    assert (user.batch_size, user.lr) == (8, 1e-3)
+    assert S.model_config("study-duet", tmp_path, 30, S.PRESETS["cpu"].models[0].overrides({})).train.batch_size == 16
+
+
 def test_the_presets_shared_plan_reaches_every_entry(tmp_path, monkeypatch):
     # Checkpoints trained with another search (here 0.3 rad) are evaluated with the study's own.
     from dataclasses import replace

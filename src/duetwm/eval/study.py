@@ -44,7 +44,8 @@ class ModelEntry:
         config: model preset (``configs/<config>.yaml``) or YAML path.
         steps: optimiser steps (the preset's schedule is scaled to them).
         batch_size: clips per optimiser step (``None``: the model preset's ``train.batch_size``); the
-            smoke-test size of ``--quick`` trains on a few clips per step.
+            smoke-test size of ``--quick`` trains on a few clips per step. A ``--set train.batch_size``
+            of the user's wins over it.
     """
 
     name: str
@@ -53,10 +54,10 @@ class ModelEntry:
     batch_size: int | None = None
 
     def overrides(self, study: dict) -> dict:
-        """The study's ``--set`` overrides with this entry's own batch size on top."""
+        """This entry's own batch size with the study's ``--set`` overrides on top (the user's value wins)."""
         from duetwm.config import merge
 
-        return study if self.batch_size is None else merge(study, {"train": {"batch_size": self.batch_size}})
+        return study if self.batch_size is None else merge({"train": {"batch_size": self.batch_size}}, study)
 
 
 @dataclass(frozen=True)

@@ -224,13 +224,13 @@ def proxy_ratios(sums) -> dict[str, float]:
     }
 
 
-@torch.no_grad()
 def val_rollout_steps(cfg) -> int:
     """Steps of the open-loop rollouts each validation scores: ``train.val_rollout_steps``, at most a clip's
     ``data.frames - 1`` (all of them when unset)."""
     return min(cfg.train.val_rollout_steps or cfg.data.frames - 1, cfg.data.frames - 1)
 
 
+@torch.no_grad()
 def validate(
     model: nn.Module,
     val_ds,
