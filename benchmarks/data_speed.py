@@ -1,5 +1,6 @@
-"""Clips per second decoded by ClipDataset with 0 and 2 DataLoader workers (prints the ratio), and the
-rate of listing a DROID RLDS dataset's episodes before and after listing by record headers.
+"""Clips per second decoded by ClipDataset with 0 and 2 DataLoader workers (prints the ratio), the
+rate of listing a DROID RLDS dataset's episodes before and after listing by record headers, and the cost
+of opening the episodes of a packed LeRobot dataset before and after sharing each video's scan.
 
 Clips: writes a DROID-raw-format dataset of synthetic trajectories (H.264 MP4s at the chosen size, 15 Hz)
 into a temporary folder, indexes it, then times random 8-frame 4-FPS clips resized to the encoder input.
@@ -8,7 +9,13 @@ the JPEGs have DROID-like sizes) and lists it as ``duet data inspect`` does, onc
 every record (before) and once reading only the record headers and seeking past the payloads (after);
 prints episodes/s and the bytes read from the files (``/proc/self/io`` ``rchar``), each after a warm-up
 pass (page cache warm for both).
-Usage: ``python benchmarks/data_speed.py [--only clips|rlds] [--width 640 --height 360 --clips 96 --json out.json]``.
+Packed LeRobot: writes a LeRobot v3 dataset whose episodes share one data file and one video per camera, as
+LeRobot packs DROID, then opens every episode (its frame counts checked, as indexing does) and reads every
+episode's states (as a run on a feature cache does). "Before" clears the per-process scan cache before each
+episode, which is what every open cost until the scans were shared (one demux of both whole files per
+episode); "after" is the code's path (``read_episode``, and ``read_states``, which opens no video at all).
+Usage: ``python benchmarks/data_speed.py [--only clips|rlds|packed] [--width 640 --height 360 --clips 96
+--json out.json]``.
 """
 
 from __future__ import annotations
@@ -113,6 +120,64 @@ def rlds_listing(args) -> dict:
     return out
 
 
+def packed_reads(args) -> dict:
+    from duetwm.data import video
+    from duetwm.data.readers import read_episode, read_states
+
+    lengths = [args.packed_rows] * args.packed_episodes
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        T.write_lerobot(root, lengths=lengths, h=args.packed_height, w=args.packed_width)
+        T.pack_lerobot(root, lengths, h=args.packed_height, w=args.packed_width)
+        size = sum(p.stat().st_size for p in root.rglob("*.mp4"))
+
+        def timed(fn, clear_each: bool) -> tuple[float, int]:
+            video._scan.cache_clear()
+            b0, t0 = _bytes_read(), time.perf_counter()
+            for e in range(len(lengths)):
+                if clear_each:
+                    video._scan.cache_clear()
+                fn(e)
+            return time.perf_counter() - t0, _bytes_read() - b0
+
+        def open_episode(e):
+            read_episode(root, "lerobot", episode=e).close()
+
+        def old_states(e):
+            with read_episode(root, "lerobot", episode=e) as ep:
+                return ep.states
+
+        timed(open_episode, False)  # warm-up: page cache and imports
+        opened = {"before": timed(open_episode, True), "after": timed(open_episode, False)}
+        states = {
+            "before": timed(old_states, True),
+            "after": timed(lambda e: read_states(root, "lerobot", episode=e), False),
+        }
+    E = len(lengths)
+    out = {
+        "packed": f"{E} episodes x {args.packed_rows} rows in one video per camera "
+        f"({args.packed_width}x{args.packed_height}, lossless H.264, {size / 1e6:.1f} MB both)",
+        "open_ms_per_episode_before": 1000 * opened["before"][0] / E,
+        "open_ms_per_episode_after": 1000 * opened["after"][0] / E,
+        "open_bytes_before": opened["before"][1],
+        "open_bytes_after": opened["after"][1],
+        "states_ms_per_episode_before": 1000 * states["before"][0] / E,
+        "states_ms_per_episode_after": 1000 * states["after"][0] / E,
+        "states_bytes_before": states["before"][1],
+        "states_bytes_after": states["after"][1],
+    }
+    out["open_speedup"] = out["open_ms_per_episode_before"] / out["open_ms_per_episode_after"]
+    out["states_speedup"] = out["states_ms_per_episode_before"] / out["states_ms_per_episode_after"]
+    print(out["packed"])
+    for what in ("open", "states"):
+        print(
+            f"{what} every episode: before {out[f'{what}_ms_per_episode_before']:.1f} ms/episode, "
+            f"{out[f'{what}_bytes_before'] / 1e6:.1f} MB read; after {out[f'{what}_ms_per_episode_after']:.1f} "
+            f"ms/episode, {out[f'{what}_bytes_after'] / 1e6:.1f} MB read; {out[f'{what}_speedup']:.1f}x faster"
+        )
+    return out
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--episodes", type=int, default=4)
@@ -122,16 +187,22 @@ def main() -> None:
     p.add_argument("--image-size", type=int, default=224)
     p.add_argument("--clips", type=int, default=48)
     p.add_argument("--json", default=None, help="also write the numbers here")
-    p.add_argument("--only", choices=("clips", "rlds"), default=None, help="run one of the two benchmarks")
+    p.add_argument("--only", choices=("clips", "rlds", "packed"), default=None, help="run one of the benchmarks")
     p.add_argument("--shards", type=int, default=4, help="RLDS listing: shards")
     p.add_argument("--shard-episodes", type=int, default=8, help="RLDS listing: episodes per shard")
     p.add_argument("--rlds-steps", type=int, default=60, help="RLDS listing: steps per episode")
+    p.add_argument("--packed-episodes", type=int, default=60, help="packed LeRobot: episodes")
+    p.add_argument("--packed-rows", type=int, default=60, help="packed LeRobot: rows per episode")
+    p.add_argument("--packed-width", type=int, default=320, help="packed LeRobot: frame width")
+    p.add_argument("--packed-height", type=int, default=192, help="packed LeRobot: frame height")
     args = p.parse_args()
     torch.set_num_threads(1)
     out = {}
-    if args.only != "clips":
+    if args.only in (None, "rlds"):
         out["rlds_listing"] = rlds_listing(args)
-    if args.only != "rlds":
+    if args.only in (None, "packed"):
+        out["packed_lerobot"] = packed_reads(args)
+    if args.only in (None, "clips"):
         out.update(clip_speed(args))
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=2))

@@ -155,3 +155,46 @@ def test_split_by_episode_and_config(data):
         ClipDataset(data / "lr.parquet", resize="stretch")
     with pytest.raises(DataError, match="no clips"):
         ClipDataset(data / "lr.parquet", frames=40)
+
+
+def test_states_only_clips_open_no_video(data, tmp_path):
+    """A run on a feature cache reads states alone: its clips are the same with every video deleted, and
+    only a dataset that decodes frames needs them (DROID raw and LeRobot read their h5 / data file)."""
+    import shutil
+
+    for name, fmt in (("droid", "droid-raw"), ("lr", "lerobot")):
+        shutil.copytree(data / name, tmp_path / name)
+        index = tmp_path / f"{name}.parquet"
+        build_index(tmp_path / name, fmt, out=index, cfg=CFG, progress=False)
+        want = ClipDataset(index, frames=4, fps=4.0, start_grid=1, load_images=False)
+        expected = [want[i] for i in range(len(want))]
+        videos = sorted((tmp_path / name).rglob("*.mp4"))
+        assert videos
+        for v in videos:
+            v.unlink()
+        got = ClipDataset(index, frames=4, fps=4.0, start_grid=1, load_images=False)
+        assert len(got) == len(expected)
+        for i, it in enumerate(expected):
+            again = got[i]
+            assert again["episode_id"] == it["episode_id"] and torch.equal(again["rows"], it["rows"])
+            assert torch.equal(again["states"], it["states"]) and torch.equal(again["actions"], it["actions"])
+        with pytest.raises(DataError, match="missing"):
+            ClipDataset(index, frames=4, fps=4.0, image_size=16)[0]
+
+
+def test_states_only_read_refuses_an_episode_shorter_than_its_index(data, tmp_path):
+    import shutil
+
+    import h5py
+
+    shutil.copytree(data / "droid" / "b", tmp_path / "droid" / "b")
+    index = tmp_path / "droid.parquet"
+    build_index(tmp_path / "droid", "droid-raw", out=index, cfg=CFG, progress=False)
+    with h5py.File(tmp_path / "droid" / "b" / "trajectory.h5", "a") as f:  # the h5 rewritten 6 rows shorter
+        for key in ("observation/robot_state/cartesian_position", "observation/robot_state/gripper_position"):
+            kept = f[key][:15]
+            del f[key]
+            f[key] = kept
+    ds = ClipDataset(index, frames=4, fps=4.0, load_images=False)
+    with pytest.raises(DataError, match=r"15 states, the index says 20 \(re-index\)"):
+        ds[0]

@@ -148,26 +148,10 @@ def test_writer_rejects_bad_input(tmp_path):
 
 def test_reads_episodes_packed_into_shared_files(tmp_path):
     """LeRobot itself packs many episodes per data file and per video file (from/to timestamps)."""
-    import pyarrow as pa
-
-    from duetwm.data.video import encode_video
-
     lengths = (9, 13)
     T.write_lerobot(tmp_path, lengths=lengths)
-    eps = pq.read_table(tmp_path / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
-    tables = [pq.read_table(tmp_path / f"data/chunk-000/file-00{i}.parquet") for i in range(2)]
-    pq.write_table(pa.concat_tables(tables), tmp_path / "data/chunk-000/file-000.parquet")
-    (tmp_path / "data/chunk-000/file-001.parquet").unlink()
-    for key, cam in (("observation.images.side", 1), ("observation.images.wrist", 3)):
-        # one video: episode 0's rows 0..8 then episode 1's rows 0..12 (row-coded per episode)
-        frames = np.concatenate([T.row_frames(n, cam) for n in lengths])
-        encode_video(tmp_path / f"videos/{key}/chunk-000/file-000.mp4", frames, 15, pix_fmt="yuv444p", crf=0)
-        (tmp_path / f"videos/{key}/chunk-000/file-001.mp4").unlink()
-        eps[1][f"videos/{key}/file_index"] = 0
-        eps[1][f"videos/{key}/from_timestamp"] = lengths[0] / 15
-        eps[1][f"videos/{key}/to_timestamp"] = sum(lengths) / 15
-    eps[1]["data/file_index"] = 0
-    pq.write_table(pa.Table.from_pylist(eps), tmp_path / "meta/episodes/chunk-000/file-000.parquet")
+    T.pack_lerobot(tmp_path, lengths)  # episode 0's rows 0..8 then episode 1's rows 0..12 (row-coded per episode)
+    assert not (tmp_path / "videos/observation.images.side/chunk-000/file-001.mp4").exists()
     ep = read_episode(tmp_path, "lerobot", episode=1)
     assert ep.length == 13
     np.testing.assert_array_equal(ep.states, T.known_states(13, seed=1).astype(np.float32))
@@ -249,3 +233,24 @@ def test_resuming_a_dataset_written_without_quantiles(tmp_path):
     rows = pq.read_table(ep_path).to_pylist()
     assert rows[0]["stats/observation.state/q50"] is None and len(rows[1]["stats/observation.state/q50"]) == 7
     assert rows[1]["stats/index/min"] == [6]
+
+
+def test_a_packed_video_is_scanned_once_per_process(tmp_path):
+    """Episodes packed into one video share its scan (a demux reads the whole file), until the file changes."""
+    from duetwm.data import video
+    from duetwm.data.video import encode_video
+
+    lengths = (9, 13, 7)
+    T.write_lerobot(tmp_path, lengths=lengths)
+    T.pack_lerobot(tmp_path, lengths)
+    video._scan.cache_clear()
+    for e, n in enumerate(lengths):
+        with read_episode(tmp_path, "lerobot", episode=e) as ep:
+            assert [T.decode_row(f)[0] for f in ep.side_frames([0, n - 1])] == [0, n - 1]
+            assert [T.decode_row(f) for f in ep.wrist_frames([n - 1])] == [(n - 1, 3)]
+    assert video._scan.cache_info().misses == 2  # one scan per camera's file, for three episodes
+    # the shared file rewritten shorter: episode 1 is refused, not served from the old scan
+    side = tmp_path / "videos/observation.images.side/chunk-000/file-000.mp4"
+    encode_video(side, np.concatenate([T.row_frames(n, 1) for n in lengths])[:14], 15, pix_fmt="yuv444p", crf=0)
+    with pytest.raises(DataError, match="5 frames but the trajectory has 13"):
+        read_episode(tmp_path, "lerobot", episode=1)

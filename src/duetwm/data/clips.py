@@ -29,7 +29,7 @@ from duetwm import geometry
 from duetwm.data.config import RESIZE_MODES, DataConfig, IndexConfig, SourceConfig
 from duetwm.data.episode import Episode
 from duetwm.data.index import build_index, clip_stride, load_index
-from duetwm.data.readers import read_episode
+from duetwm.data.readers import read_episode, read_states
 from duetwm.data.video import resize_frames
 from duetwm.errors import DataError, check
 
@@ -292,7 +292,8 @@ class ClipDataset(torch.utils.data.Dataset):
         return ep
 
     def _states(self, s: int, e: int) -> np.ndarray:
-        """``float64 [N, 7]`` states of an episode, cached (4096 episodes) without keeping files open."""
+        """``float64 [N, 7]`` states of an episode, cached (4096 episodes); read without opening its videos
+        where the format allows (``read_states``), since a cached run never decodes a frame."""
         if os.getpid() != self._pid:
             self._cache, self._states_cache, self._pid = OrderedDict(), OrderedDict(), os.getpid()
         key = (s, e)
@@ -302,10 +303,12 @@ class ClipDataset(torch.utils.data.Dataset):
                 st = self._cache[key].states
             else:
                 src, row = self.sources[s], self.sources[s].episodes[e]
-                with read_episode(
-                    row["path"], format=src.format, episode=row["key"] or None, **src.reader_options
-                ) as ep:
-                    st = ep.states
+                st = read_states(row["path"], format=src.format, episode=row["key"] or None, **src.reader_options)
+                if len(st) < row["length"]:
+                    raise DataError(
+                        f"{row['path']}: episode has {len(st)} states, the index says {row['length']} (re-index)"
+                    )
+                st = st[: row["length"]]  # DROID raw: the rows past a shorter video
             self._states_cache[key] = st
             while len(self._states_cache) > 4096:
                 self._states_cache.popitem(last=False)

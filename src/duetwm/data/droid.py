@@ -72,12 +72,9 @@ def _droid_video(folder: Path, meta: dict, cam: str, serial: str) -> Path:
     raise MissingCameraError(f"{folder}: camera {cam} (serial {serial}) has no video: {cands[0]} is missing")
 
 
-def read_droid_raw(path: str | os.PathLike, side_camera: str = "right", frame_slack: int = 1) -> Episode:
-    """One DROID raw trajectory folder (or its ``trajectory.h5``) -> :class:`Episode`.
-
-    The episode is indexed by h5 rows (15 Hz). A video with up to ``frame_slack`` frames fewer than
-    the h5 shortens the episode to the video; a larger mismatch is a :class:`DataError`.
-    """
+def _read_h5(path: str | os.PathLike):
+    """``(folder, metadata, its path, camera serials, states float64 [T, 7], exterior camera y's)`` of a DROID
+    raw trajectory folder, one state per h5 row: everything but the videos."""
     h5py = require("h5py", "droid", "the DROID raw reader")
     folder = Path(path)
     if folder.name == "trajectory.h5":
@@ -118,14 +115,29 @@ def read_droid_raw(path: str | os.PathLike, side_camera: str = "right", frame_sl
         raise DataError(f"{h5_path}: unreadable h5 ({type(e).__name__}: {e})") from None
     if pose.ndim != 2 or pose.shape[1] != 6:
         raise DataError(f"{h5_path}: {H5_POSE} must be [T, 6], got {list(pose.shape)}")
+    return folder, meta, meta_path, serials, np.concatenate([pose, np.clip(grip, 0.0, 1.0)], 1), ys
+
+
+def read_droid_raw_states(path: str | os.PathLike) -> np.ndarray:
+    """``float64 [T, 7]`` states of a DROID raw trajectory from its h5 alone, one row per h5 row (no video is
+    opened, so no row is dropped for a shorter video: the index's ``length`` says how many are usable)."""
+    return _read_h5(path)[4]
+
+
+def read_droid_raw(path: str | os.PathLike, side_camera: str = "right", frame_slack: int = 1) -> Episode:
+    """One DROID raw trajectory folder (or its ``trajectory.h5``) -> :class:`Episode`.
+
+    The episode is indexed by h5 rows (15 Hz). A video with up to ``frame_slack`` frames fewer than
+    the h5 shortens the episode to the video; a larger mismatch is a :class:`DataError`.
+    """
+    folder, meta, meta_path, serials, states, ys = _read_h5(path)
     side_cam = pick_exterior(side_camera, ys["ext1"], ys["ext2"], str(meta_path))
     side = VideoFrames(str(_droid_video(folder, meta, side_cam, serials[side_cam])))
     wrist = VideoFrames(str(_droid_video(folder, meta, "wrist", serials["wrist"])))
-    n = len(pose)
+    n = len(states)
     for cam, src in ((side_cam, side), ("wrist", wrist)):
-        n = min(n, check_frame_count(len(pose), src.num_frames, cam, src.path, slack=frame_slack))
+        n = min(n, check_frame_count(len(states), src.num_frames, cam, src.path, slack=frame_slack))
     side._num, wrist._num = n, n
-    states = np.concatenate([pose, np.clip(grip, 0.0, 1.0)], 1)[:n]
     parts = folder.parts
     success = meta.get("success")
     if success is None and ("success" in parts or "failure" in parts):
@@ -139,9 +151,9 @@ def read_droid_raw(path: str | os.PathLike, side_camera: str = "right", frame_sl
         "scene": None if meta.get("scene_id") is None else str(meta.get("scene_id")),
         "building": meta.get("building"),
         "cameras": {"side": side_cam, "side_serial": serials[side_cam], "wrist_serial": serials["wrist"]},
-        "h5_length": len(pose),
+        "h5_length": len(states),
     }
-    return Episode(states=states, rate=DROID_RATE, side=side, wrist=wrist, meta=info)
+    return Episode(states=states[:n], rate=DROID_RATE, side=side, wrist=wrist, meta=info)
 
 
 # ---------------------------------------------------------------------------------------------

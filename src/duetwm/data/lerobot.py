@@ -587,17 +587,16 @@ class LeRobotDataset:
                 raise DataError(f"{where}: camera {key!r} has an empty image cell (frame row {r})")
         return out
 
-    def episode(self, i: int) -> Episode:
+    def _read_rows(self, i: int, extra_cols: list[str]):
+        """``(episodes-table row, data table, frame order, states float64 [n, 7], data file)`` of episode
+        ``i``: its rows of its data file, with the state columns and ``extra_cols``."""
         _, pq = _pa()
         r = self._row(i)
         n = int(r["length"])
         path = self.root / self.info["data_path"].format(
             chunk_index=r["data/chunk_index"], file_index=r["data/file_index"]
         )
-        cols = [self.state_key] + ([self.gripper_key] if self.gripper_key else [])
-        feats = self.info["features"]
-        image_keys = [k for k in (self.side_key, self.wrist_key) if feats[k]["dtype"] == "image"]
-        cols += list(dict.fromkeys(image_keys))
+        cols = [self.state_key] + ([self.gripper_key] if self.gripper_key else []) + extra_cols
         try:
             table = pq.read_table(
                 path, columns=cols + ["episode_index", "frame_index"], filters=[("episode_index", "=", i)]
@@ -614,7 +613,20 @@ class LeRobotDataset:
             g = np.asarray(table.column(self.gripper_key).to_pylist(), dtype=np.float64).reshape(n, -1)[order, :1]
             pose = np.concatenate([pose.reshape(n, 6), g], 1)
         states = pose.reshape(n, 7).copy()
+        if not np.isfinite(states).all():
+            raise DataError(f"{path}: states of episode {i} contain NaN or inf")
         states[:, 6] = np.clip(states[:, 6], 0.0, 1.0)
+        return r, table, order, states, path
+
+    def states(self, i: int) -> np.ndarray:
+        """``float64 [n, 7]`` states of episode ``i`` from its data file alone (no video is opened)."""
+        return self._read_rows(i, [])[3]
+
+    def episode(self, i: int) -> Episode:
+        feats = self.info["features"]
+        image_keys = [k for k in (self.side_key, self.wrist_key) if feats[k]["dtype"] == "image"]
+        r, table, order, states, path = self._read_rows(i, list(dict.fromkeys(image_keys)))
+        n = len(states)
         cams = {}
         for view, key in (("side", self.side_key), ("wrist", self.wrist_key)):
             if key in image_keys:  # one encoded image (PNG / JPEG) per frame in the data file

@@ -11,12 +11,15 @@ import functools
 import os
 from pathlib import Path
 
+import numpy as np
+
 from duetwm.data.config import FORMATS
 from duetwm.data.droid import (
     SIDE_CAMERAS,
     find_droid_raw,
     find_rlds_shards,
     read_droid_raw,
+    read_droid_raw_states,
     read_droid_rlds,
     scan_tfrecord,
 )
@@ -70,6 +73,17 @@ def lerobot_options(side_camera: str = "right", **format_options) -> dict:
     return opts
 
 
+def _lerobot_at(path: str, side_camera: str, **format_options) -> LeRobotDataset:
+    """The LeRobot dataset at a root or hub repo id, with the keys the reader options name."""
+    opts = lerobot_options(side_camera, **format_options)
+    root = _resolved(path)
+    if not Path(root, "meta", "info.json").exists():
+        raise DataError(f"{root}: not a LeRobot dataset (meta/info.json is missing)")
+    return _lerobot(
+        str(Path(root).resolve()), opts["side_key"], opts["wrist_key"], opts["state_key"], opts["gripper_key"]
+    )
+
+
 def read_episode(
     path: str | os.PathLike,
     format: str = "droid-raw",
@@ -103,14 +117,28 @@ def read_episode(
         key = "0" if episode in (None, "") else str(episode)
         num, _, off = key.partition(":")
         return read_droid_rlds(path, episode=int(num), side_camera=side_camera, offset=int(off) if off else None)
-    opts = lerobot_options(side_camera, **format_options)
-    path = _resolved(path)
-    if not Path(path, "meta", "info.json").exists():
-        raise DataError(f"{path}: not a LeRobot dataset (meta/info.json is missing)")
-    ds = _lerobot(
-        str(Path(path).resolve()), opts["side_key"], opts["wrist_key"], opts["state_key"], opts["gripper_key"]
-    )
-    return ds.episode(int(episode or 0))
+    return _lerobot_at(path, side_camera, **format_options).episode(int(episode or 0))
+
+
+def read_states(
+    path: str | os.PathLike,
+    format: str = "droid-raw",
+    side_camera: str = "right",
+    episode: int | str | None = None,
+    **format_options,
+) -> np.ndarray:
+    """``float64 [N, 7]`` states of one episode (the arguments of :func:`read_episode`), reading no video
+    where the format allows: DROID raw reads its h5, LeRobot its data file. The frame counts are not
+    checked, so DROID raw may give a row or two more than :func:`read_episode` (its video was shorter): the
+    caller keeps the index's ``length`` rows. RoboArena and RLDS read the whole episode, as
+    :func:`read_episode` does (an RLDS record holds its images; a RoboArena npz holds no frame count)."""
+    _check_format(format)
+    if format == "droid-raw":
+        return read_droid_raw_states(path)
+    if format == "lerobot":
+        return _lerobot_at(str(path), side_camera, **format_options).states(int(episode or 0))
+    with read_episode(path, format, side_camera, episode, **format_options) as ep:
+        return ep.states
 
 
 def list_episodes(root: str | os.PathLike, format: str, **format_options) -> list[tuple[str, str]]:

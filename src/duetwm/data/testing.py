@@ -229,6 +229,36 @@ def write_lerobot(
     return out
 
 
+def pack_lerobot(root: str | os.PathLike, lengths, h: int = 32, w: int = 48, fps: float = 15.0) -> None:
+    """Rewrite a :func:`write_lerobot` dataset of ``lengths`` as LeRobot itself packs one: every episode's rows
+    in one data file and, per camera, every episode's frames one after another in one video, each episode
+    found by its ``from_timestamp``."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    root = Path(root)
+    table_path = root / "meta/episodes/chunk-000/file-000.parquet"
+    eps = pq.read_table(table_path).to_pylist()
+    data = sorted((root / "data/chunk-000").glob("file-*.parquet"))
+    pq.write_table(pa.concat_tables([pq.read_table(f) for f in data]), data[0])
+    for f in data[1:]:
+        f.unlink()
+    starts = np.concatenate([[0], np.cumsum(lengths)])
+    for key, cam in (("observation.images.side", 1), ("observation.images.wrist", 3)):
+        videos = sorted((root / f"videos/{key}/chunk-000").glob("file-*.mp4"))
+        frames = np.concatenate([row_frames(n, cam, h, w) for n in lengths])
+        encode_video(videos[0], frames, fps, pix_fmt="yuv444p", crf=0)
+        for f in videos[1:]:
+            f.unlink()
+        for e, ep in enumerate(eps):
+            ep[f"videos/{key}/file_index"] = 0
+            ep[f"videos/{key}/from_timestamp"] = starts[e] / fps
+            ep[f"videos/{key}/to_timestamp"] = starts[e + 1] / fps
+    for ep in eps:
+        ep["data/file_index"] = 0
+    pq.write_table(pa.Table.from_pylist(eps), table_path)
+
+
 def write_hub_snapshot(
     cache_dir: str | os.PathLike,
     repo_id: str,

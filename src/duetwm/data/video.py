@@ -2,16 +2,18 @@
 
 Frames are addressed by their position in presentation order (frame 0 is the first frame shown),
 never by the container's frame-rate tag: DROID's and RoboArena's tags are unreliable (RoboArena writes
-``fps=10`` for a 15 Hz stream). Opening a :class:`VideoReader` demuxes the packets once (no decoding)
-to learn every frame's timestamp and where the keyframes are; :meth:`VideoReader.read` then seeks to
-the keyframe before the first wanted frame and decodes forward only as far as needed.
+``fps=10`` for a 15 Hz stream). :func:`scan_video` demuxes a file's packets once per process (no
+decoding) to learn every frame's timestamp and where the keyframes are; :meth:`VideoReader.read` then
+seeks to the keyframe before the first wanted frame and decodes forward only as far as needed.
 """
 
 from __future__ import annotations
 
 import contextlib
+import functools
 import io
 import os
+from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
 from typing import Literal
@@ -153,69 +155,129 @@ def resize_frames(
     return (x if channels == "first" else x.permute(0, 2, 3, 1)).contiguous()
 
 
-class VideoReader:
-    """Random access to the frames of one video file (opened on first use, kept open).
+@dataclass(frozen=True)
+class VideoScan:
+    """What demuxing a video's packets once tells (no frame is decoded).
 
-    ``num_frames``, ``height``, ``width``, ``fps_tag`` (the container's claim, for reporting only),
-    ``times`` (seconds of each frame in presentation order). Errors name the file.
+    ``pts`` ``int64 [F]``: presentation timestamps, sorted (frame ``i`` is the ``i``-th shown);
+    ``key_idx`` ``int64 [K]``: the frame indices of the keyframes, sorted; ``time_base`` seconds per pts
+    unit; ``height``, ``width``; ``fps_tag`` the container's frame-rate claim (reporting only).
     """
 
-    def __init__(self, path: str | os.PathLike):
-        self.path = str(path)
-        self._container = None
-        self._pts: np.ndarray | None = None  # [F] int64, sorted presentation timestamps
-        self._key_idx: np.ndarray | None = None  # frame indices of keyframes, sorted
-        self._next = -1  # index of the frame the decoder yields next after the last read (-1: unknown)
-        self._decoder = None
+    pts: np.ndarray
+    key_idx: np.ndarray
+    time_base: float
+    height: int
+    width: int
+    fps_tag: float
 
-    # -- opening and scanning -------------------------------------------------------------
-    def _open(self):
-        if self._container is not None:
-            return
-        av = _av()
-        if not os.path.exists(self.path):
-            raise DataError(f"{self.path}: video file is missing")
-        try:
-            container = av.open(self.path)
+
+def scan_video(path: str | os.PathLike) -> VideoScan:
+    """The :class:`VideoScan` of a file, once per process while the file is unchanged.
+
+    LeRobot packs hundreds of episodes into one MP4 per camera, and a demux reads the whole file: without
+    the cache every episode opened (to index it, to read its frames or its states) read the file again.
+    The key holds the file's size and modification time, so a rewritten file is scanned anew.
+    """
+    path = str(path)
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise DataError(f"{path}: video file is missing") from None
+    return _scan(path, st.st_mtime_ns, st.st_size)
+
+
+@functools.lru_cache(maxsize=128)  # a 300k-frame file's scan is about 2.5 MB
+def _scan(path: str, mtime_ns: int, size: int) -> VideoScan:
+    av = _av()
+    try:
+        with av.open(path) as container:
             if not container.streams.video:
-                container.close()
-                raise DataError(f"{self.path}: no video stream in the file")
+                raise DataError(f"{path}: no video stream in the file")
             stream = container.streams.video[0]
-            # One decoding thread: FFmpeg's worker threads (decoder and swscale pools) do not survive a
-            # fork, and DataLoader workers fork; parallelism comes from the workers instead.
-            stream.codec_context.thread_count = 1
             pts, keys = [], []
             for packet in container.demux(stream):
                 if packet.pts is None or packet.size == 0:
                     continue
                 pts.append(packet.pts)
                 keys.append(bool(packet.is_keyframe))
+            rate = stream.average_rate or stream.guessed_rate
+            height, width = stream.codec_context.height, stream.codec_context.width
+            time_base = float(stream.time_base)
+    except av.error.FFmpegError as e:
+        raise DataError(f"{path}: unreadable video ({e})") from None
+    if not pts:
+        raise DataError(f"{path}: video has no frames (empty or truncated file)")
+    raw = np.asarray(pts, dtype=np.int64)
+    order = np.argsort(raw, kind="stable")
+    key_idx = np.flatnonzero(np.isin(raw[order], raw[np.asarray(keys, dtype=bool)]))
+    return VideoScan(
+        pts=raw[order],
+        key_idx=key_idx if len(key_idx) else np.zeros(1, np.int64),
+        time_base=time_base,
+        height=int(height),
+        width=int(width),
+        fps_tag=float(rate) if rate else float("nan"),
+    )
+
+
+class VideoReader:
+    """Random access to the frames of one video file (opened on first read, kept open).
+
+    ``num_frames``, ``height``, ``width``, ``fps_tag`` (the container's claim, for reporting only),
+    ``times`` (seconds of each frame in presentation order) come from :func:`scan_video` and open no
+    decoder. Errors name the file.
+    """
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = str(path)
+        self._info: VideoScan | None = None
+        self._container = None
+        self._next = -1  # index of the frame the decoder yields next after the last read (-1: unknown)
+        self._decoder = None
+
+    @property
+    def scan(self) -> VideoScan:
+        if self._info is None:
+            self._info = scan_video(self.path)
+        return self._info
+
+    def _open(self):
+        if self._container is not None:
+            return
+        av = _av()
+        scan = self.scan  # raises the file's own error first (missing, empty, unreadable)
+        try:
+            container = av.open(self.path)
         except av.error.FFmpegError as e:
             raise DataError(f"{self.path}: unreadable video ({e})") from None
-        if not pts:
-            container.close()
-            raise DataError(f"{self.path}: video has no frames (empty or truncated file)")
-        order = np.argsort(pts, kind="stable")
-        self._pts = np.asarray(pts, dtype=np.int64)[order]
-        key_pts = {p for p, k in zip(pts, keys) if k}
-        self._key_idx = np.asarray([i for i, p in enumerate(self._pts) if p in key_pts] or [0], dtype=np.int64)
-        self._container, self._stream = container, stream
-        self._time_base = float(stream.time_base)
-        self.height, self.width = stream.codec_context.height, stream.codec_context.width
-        rate = stream.average_rate or stream.guessed_rate
-        self.fps_tag = float(rate) if rate else float("nan")
+        self._container, self._stream = container, container.streams.video[0]
+        # One decoding thread: FFmpeg's worker threads (decoder and swscale pools) do not survive a
+        # fork, and DataLoader workers fork; parallelism comes from the workers instead.
+        self._stream.codec_context.thread_count = 1
+        self._pts, self._key_idx = scan.pts, scan.key_idx
         self._next = -1
 
     @property
+    def height(self) -> int:
+        return self.scan.height
+
+    @property
+    def width(self) -> int:
+        return self.scan.width
+
+    @property
+    def fps_tag(self) -> float:
+        return self.scan.fps_tag
+
+    @property
     def num_frames(self) -> int:
-        self._open()
-        return len(self._pts)
+        return len(self.scan.pts)
 
     @property
     def times(self) -> np.ndarray:
         """Presentation time in seconds of every frame ``[F]``."""
-        self._open()
-        return self._pts * self._time_base
+        return self.scan.pts * self.scan.time_base
 
     def index_at_time(self, t: float) -> int:
         """Index of the frame shown at time ``t`` seconds (nearest timestamp)."""
