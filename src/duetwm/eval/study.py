@@ -178,6 +178,7 @@ def quick(preset: StudyPreset) -> StudyPreset:
         independent=False,
         baselines=tuple(b for b in preset.baselines if b != "oracle"),
         suites=(SuiteRun("reach", runs=1, cases=2, max_steps=8, sim_runs=1 if preset.sim_plan else 0),),
+        plan={**preset.plan, "samples": 16, "topk": 4, "iterations": 1},  # a quarter of a step's rollouts
         sim_plan={**preset.sim_plan, "samples": 4, "topk": 2, "iterations": 1},
     )
 
