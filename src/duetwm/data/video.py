@@ -211,9 +211,13 @@ def _scan(path: str, mtime_ns: int, size: int) -> VideoScan:
     raw = np.asarray(pts, dtype=np.int64)
     order = np.argsort(raw, kind="stable")
     key_idx = np.flatnonzero(np.isin(raw[order], raw[np.asarray(keys, dtype=bool)]))
+    key_idx = key_idx if len(key_idx) else np.zeros(1, np.int64)
+    sorted_pts = raw[order]
+    for a in (sorted_pts, key_idx):  # shared by every reader of the file in this process
+        a.flags.writeable = False
     return VideoScan(
-        pts=raw[order],
-        key_idx=key_idx if len(key_idx) else np.zeros(1, np.int64),
+        pts=sorted_pts,
+        key_idx=key_idx,
         time_base=time_base,
         height=int(height),
         width=int(width),
