@@ -1,6 +1,8 @@
 # The CPU study's search with half its rotation std (0.05 rad per step instead of 0.1): the planner
-# ablation of docs/results.md ("Planner search"). It helps reach (less early orientation drift) and
-# breaks angled reach (45 deg turns no longer fit in 40 steps); not the study's setting.
+# ablation of docs/results.md ("Planner search"). Under the paper's rule it helps reach (less early
+# orientation drift) and breaks angled reach (45 deg turns no longer fit in 40 steps); with
+# plan.select=best and plan.normalization=per_view it costs angled reach less (docs/results.md, "Half the
+# rotation noise under the two options"). Not the study's setting.
 samples: 64
 topk: 8
 iterations: 2
