@@ -73,7 +73,7 @@ def lerobot_options(side_camera: str = "right", **format_options) -> dict:
     return opts
 
 
-def _lerobot_at(path: str, side_camera: str, **format_options) -> LeRobotDataset:
+def _lerobot_at(path: str, side_camera: str = "right", **format_options) -> LeRobotDataset:
     """The LeRobot dataset at a root or hub repo id, with the keys the reader options name."""
     opts = lerobot_options(side_camera, **format_options)
     root = _resolved(path)
@@ -158,8 +158,4 @@ def list_episodes(root: str | os.PathLike, format: str, **format_options) -> lis
         for shard in find_rlds_shards(root):
             out += [(shard, f"{i}:{off}") for i, (off, _) in enumerate(scan_tfrecord(shard))]  # headers only
         return out
-    opts = lerobot_options(**format_options)
-    ds = _lerobot(
-        str(Path(root).resolve()), opts["side_key"], opts["wrist_key"], opts["state_key"], opts["gripper_key"]
-    )
-    return [(root, str(r["episode_index"])) for r in ds.episodes]
+    return [(root, str(r["episode_index"])) for r in _lerobot_at(root, **format_options).episodes]

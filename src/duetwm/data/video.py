@@ -250,7 +250,6 @@ class VideoReader:
         if self._container is not None:
             return
         av = _av()
-        scan = self.scan  # raises the file's own error first (missing, empty, unreadable)
         try:
             container = av.open(self.path)
         except av.error.FFmpegError as e:
@@ -259,7 +258,6 @@ class VideoReader:
         # One decoding thread: FFmpeg's worker threads (decoder and swscale pools) do not survive a
         # fork, and DataLoader workers fork; parallelism comes from the workers instead.
         self._stream.codec_context.thread_count = 1
-        self._pts, self._key_idx = scan.pts, scan.key_idx
         self._next = -1
 
     @property
@@ -296,8 +294,9 @@ class VideoReader:
     # -- decoding ---------------------------------------------------------------------------
     def _seek(self, index: int) -> None:
         """Position the decoder at the keyframe at or before frame ``index``."""
-        k = int(self._key_idx[np.searchsorted(self._key_idx, index, side="right") - 1])
-        self._container.seek(int(self._pts[k]), stream=self._stream, backward=True, any_frame=False)
+        keys = self.scan.key_idx
+        k = int(keys[np.searchsorted(keys, index, side="right") - 1])
+        self._container.seek(int(self.scan.pts[k]), stream=self._stream, backward=True, any_frame=False)
         self._decoder = self._container.decode(self._stream)
         self._next = k
 
@@ -307,17 +306,18 @@ class VideoReader:
         ``size=(h, w)`` scales each frame (area filter) during the YUV -> RGB conversion, which is
         about ten times cheaper than decoding at full size and resizing afterwards.
         """
+        pts, keys = self.scan.pts, self.scan.key_idx  # the file's own error first (missing, empty, unreadable)
         self._open()
         av = _av()
         indices = np.asarray(indices, dtype=np.int64).reshape(-1)
-        n = len(self._pts)
+        n = len(pts)
         if len(indices) and (indices.min() < 0 or indices.max() >= n):
             raise DataError(f"{self.path}: frame index out of range (asked {indices.min()}..{indices.max()}, has {n})")
         wanted = sorted(set(indices.tolist()))
         got: dict[int, np.ndarray] = {}
         for idx in wanted:
             # Continue decoding forward if no keyframe lies between the decoder's position and idx.
-            k = int(self._key_idx[np.searchsorted(self._key_idx, idx, side="right") - 1])
+            k = int(keys[np.searchsorted(keys, idx, side="right") - 1])
             if self._next < 0 or self._next > idx or self._next < k:
                 self._seek(idx)
             try:
@@ -325,7 +325,7 @@ class VideoReader:
                     frame = next(self._decoder, None)
                     if frame is None:
                         raise DataError(f"{self.path}: video ended before frame {idx} (truncated file?)")
-                    pos = int(np.searchsorted(self._pts, frame.pts)) if frame.pts is not None else self._next
+                    pos = int(np.searchsorted(pts, frame.pts)) if frame.pts is not None else self._next
                     self._next = pos + 1
                     if pos == idx:
                         # one thread: swscale's automatic thread pool deadlocks in forked DataLoader workers
