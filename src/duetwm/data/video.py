@@ -292,10 +292,8 @@ class VideoReader:
         return i
 
     # -- decoding ---------------------------------------------------------------------------
-    def _seek(self, index: int) -> None:
-        """Position the decoder at the keyframe at or before frame ``index``."""
-        keys = self.scan.key_idx
-        k = int(keys[np.searchsorted(keys, index, side="right") - 1])
+    def _seek(self, k: int) -> None:
+        """Position the decoder at frame ``k``, a keyframe."""
         self._container.seek(int(self.scan.pts[k]), stream=self._stream, backward=True, any_frame=False)
         self._decoder = self._container.decode(self._stream)
         self._next = k
@@ -319,7 +317,7 @@ class VideoReader:
             # Continue decoding forward if no keyframe lies between the decoder's position and idx.
             k = int(keys[np.searchsorted(keys, idx, side="right") - 1])
             if self._next < 0 or self._next > idx or self._next < k:
-                self._seek(idx)
+                self._seek(k)
             try:
                 while True:
                     frame = next(self._decoder, None)
