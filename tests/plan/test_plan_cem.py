@@ -189,6 +189,29 @@ def test_select_best_returns_the_lowest_scored_candidate(seed):
         PlanConfig(select="last")
 
 
+class MirrorModel(SequenceModel):
+    """Only each action's magnitude matters: elites from mirror images of the target average to a mean
+    that scores worse than the best of them."""
+
+    def rollout(self, z0, s0, actions):
+        B, H, _ = actions.shape
+        return {"side": (actions / self.scale).abs().unsqueeze(1).expand(B, H, H, 7)}
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_select_mean_or_zero_never_returns_a_lone_sample(seed):
+    cfg = dict(samples=12, topk=3, iterations=2, horizon=2, temperature=0.1)
+    model, goal = MirrorModel(), {"side": (TARGET / SequenceModel.scale).abs()}
+    mean = _plan(PlanConfig(**cfg), seed, model=model, goal=goal)
+    guarded = _plan(PlanConfig(**cfg, select="mean_or_zero"), seed, model=model, goal=goal)
+    # a search this small has a sample better than its mean: `best` would return it, this must not
+    assert mean.info["best_sample_cost"] < mean.cost < 1.0
+    assert guarded.cost == mean.cost and torch.equal(guarded.actions, mean.actions)
+    # and where every move is worse, it stays
+    stay = _plan(PlanConfig(**cfg, select="mean_or_zero"), seed, model=StayModel(), goal={"side": torch.zeros(2, 7)})
+    assert stay.cost == 1.0 and torch.equal(stay.actions, torch.zeros(2, 7))
+
+
 def test_warm_start_shift_and_bad_init_mean():
     plan = torch.arange(21, dtype=torch.float32).reshape(3, 7)
     shifted = shift_plan(plan, 1)

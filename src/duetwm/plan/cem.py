@@ -171,13 +171,12 @@ class CEMPlanner:
         plan = self.clip(mean)
         final, raw = cost(plan.unsqueeze(0))
         plan_cost, plan_raw = float(final[0]), {v: float(c[0]) for v, c in raw.items()}
-        if cfg.select == "best":
+        if cfg.select != "mean":
             # Every candidate already has its cost: the final mean, the best sample, and not moving.
-            options = [
-                (plan_cost, plan, plan_raw),
-                (best_cost, best_actions, best_raw),
-                (cost.zero_cost, torch.zeros(H, 7), {v: float(c) for v, c in cost.baseline.items()}),
-            ]
+            options = [(plan_cost, plan, plan_raw)]
+            if cfg.select == "best":
+                options.append((best_cost, best_actions, best_raw))
+            options.append((cost.zero_cost, torch.zeros(H, 7), {v: float(c) for v, c in cost.baseline.items()}))
             plan_cost, plan, plan_raw = min(options, key=lambda o: o[0])
         return PlanResult(
             actions=plan,

@@ -39,7 +39,11 @@ class PlanConfig:
         select: which sequence a planning step returns. ``mean``: the final CEM / MPPI mean (the paper's).
             ``best``: the lowest-cost of the final mean, the best sequence sampled in any iteration and
             the zero-action sequence (the normaliser itself), so a step never executes a plan its own cost
-            scores worse than not moving. Ours; it costs no extra rollouts.
+            scores worse than not moving. ``mean_or_zero``: the final mean, or the zero-action sequence where
+            that scores lower; unlike ``best`` it never executes a single sample, whose full proposal noise
+            on the dimensions the cost hardly sees (a rotation the heads barely predict) would otherwise
+            accumulate step after step, while the mean averages it over the elites. Ours; neither costs
+            extra rollouts.
         min_std: floor on the proposal standard deviation.
         momentum: blend of the previous mean/std into each update (0 = paper).
         warm_start: initialise the mean from the previous step's plan shifted by ``execute``.
@@ -58,7 +62,7 @@ class PlanConfig:
     init_std: tuple[float, ...] = (0.05, 0.05, 0.05, 0.2, 0.2, 0.2, 0.5)
     max_action: tuple[float, ...] = (0.06, 0.06, 0.06, 0.3, 0.3, 0.3, 1.0)
     normalization: Literal["model", "joint", "per_view"] = "model"
-    select: Literal["mean", "best"] = "mean"
+    select: Literal["mean", "best", "mean_or_zero"] = "mean"
     min_std: float = 1e-3
     momentum: float = 0.0
     warm_start: bool = False
@@ -92,5 +96,10 @@ class PlanConfig:
             self.normalization,
             "must be 'model', 'joint' or 'per_view'",
         )
-        check(self.select in ("mean", "best"), "plan.select", self.select, "must be 'mean' or 'best'")
+        check(
+            self.select in ("mean", "best", "mean_or_zero"),
+            "plan.select",
+            self.select,
+            "must be 'mean', 'best' or 'mean_or_zero'",
+        )
         check(self.dtype in ("float32", "bfloat16"), "plan.dtype", self.dtype, "must be 'float32' or 'bfloat16'")
