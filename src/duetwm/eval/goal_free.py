@@ -31,6 +31,7 @@ import math
 import numpy as np
 
 from duetwm.errors import DataError
+from duetwm.workers import worker_pool
 
 COLLECT_SEED_OFFSET = 1_000_000
 RANDOM_ACTION_P = 0.2
@@ -154,12 +155,6 @@ def _close_worker_envs() -> None:
     _WORKER_ENVS.clear()
 
 
-def _init_worker() -> None:
-    import atexit
-
-    atexit.register(_close_worker_envs)
-
-
 def collect_goal_free(
     out, episodes: int, steps: int, image_size: int, seed: int = 0, workers: int = 1, progress: bool = True
 ) -> dict:
@@ -190,9 +185,7 @@ def collect_goal_free(
     pool = None
     try:
         if workers > 1 and len(jobs) > 1:
-            import multiprocessing as mp
-
-            pool = mp.get_context("spawn").Pool(min(workers, len(jobs)), initializer=_init_worker)
+            pool = worker_pool(min(workers, len(jobs)), at_exit=_close_worker_envs)
             # one episode per task, so the workers share out a scene's episodes (one build each) and no
             # worker idles at the end; the ordered results fix the written order
             results = pool.imap(_worker, jobs)

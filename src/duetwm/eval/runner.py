@@ -28,6 +28,7 @@ from duetwm.eval import tables
 from duetwm.eval.report import write_report
 from duetwm.eval.tables import run_path
 from duetwm.plan.config import PlanConfig
+from duetwm.workers import worker_pool
 
 BASELINES = ("oracle", "random", "zero")
 PLANNERS = ("cem", "cem-sim") + BASELINES  # cem: a learned world model; cem-sim: the simulator as one
@@ -341,17 +342,10 @@ def evaluate(
             bar.set_postfix_str(f"{j['entry']}/{j['task']} {'ok' if rec['success'] else 'fail'}")
             bar.update(1)
     else:
-        import concurrent.futures as cf
-        import multiprocessing as mp
-
         threads = max(1, (os.cpu_count() or 1) // workers)
-        with cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
-            futs = [
-                pool.submit(_worker, (by_name[j["entry"]], j, out, video, threads, max_steps, stop_on_success, device))
-                for j in todo
-            ]
-            for f in cf.as_completed(futs):
-                f.result()
+        args = [(by_name[j["entry"]], j, out, video, threads, max_steps, stop_on_success, device) for j in todo]
+        with worker_pool(workers) as pool:  # leaving the block (done or an error) stops every worker
+            for _ in pool.imap_unordered(_worker, args):
                 bar.update(1)
     bar.close()
     # the table holds every entry evaluated into ``out``: this call's, and earlier calls' over their own

@@ -26,6 +26,7 @@ import numpy as np
 from duetwm import geometry as G
 from duetwm.core import write_json
 from duetwm.errors import ConfigError
+from duetwm.workers import worker_pool
 
 SCENES = ("reach", "lift", "mixed")
 LAYOUT_CHOICES = ("breakfast", "L1", "L2", "L3", "L4", "L5")
@@ -256,15 +257,7 @@ def close_cached_envs() -> None:
         _CACHE = None
 
 
-_ATEXIT = []
-
-
 def _worker(job: tuple) -> dict:
-    if not _ATEXIT:
-        import atexit
-
-        atexit.register(close_cached_envs)
-        _ATEXIT.append(True)
     return generate_episode(*job)
 
 
@@ -295,9 +288,7 @@ def collect(cfg: CollectConfig, out: str, progress: bool = True) -> dict:
         if cfg.workers == 1 or len(jobs) <= 1:
             results = (generate_episode(*j) for j in jobs)
         else:
-            import multiprocessing as mp
-
-            pool = mp.get_context("spawn").Pool(min(cfg.workers, len(jobs)))
+            pool = worker_pool(min(cfg.workers, len(jobs)), at_exit=close_cached_envs)
             results = pool.imap_unordered(_worker, jobs)
         for ep in results:
             if ep.get("failed"):
