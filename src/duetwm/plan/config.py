@@ -42,8 +42,9 @@ class PlanConfig:
             scores worse than not moving. ``mean_or_zero``: the final mean, or the zero-action sequence where
             that scores lower; unlike ``best`` it never executes a single sample, whose full proposal noise
             on the dimensions the cost hardly sees (a rotation the heads barely predict) would otherwise
-            accumulate step after step, while the mean averages it over the elites. Ours; neither costs
-            extra rollouts.
+            accumulate step after step, while the mean averages it over the elites (measured on the CPU
+            study: no better reach, much worse angled reach; docs/results.md). Ours; neither costs extra
+            rollouts.
         min_std: floor on the proposal standard deviation.
         momentum: blend of the previous mean/std into each update (0 = paper).
         warm_start: initialise the mean from the previous step's plan shifted by ``execute``.
