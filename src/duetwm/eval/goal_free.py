@@ -27,6 +27,7 @@ With W workers a scene is built at most W times (the `cpu` preset's 300 episodes
 from __future__ import annotations
 
 import math
+from contextlib import ExitStack
 
 import numpy as np
 
@@ -182,27 +183,22 @@ def collect_goal_free(
     jobs = [(s, steps, image_size) for s in collection_order([s for s in seeds if s not in done])]
     failed = []
     bar = tqdm(total=episodes, initial=episodes - len(jobs), desc="collect", unit="ep", disable=not progress)
-    pool = None
     try:
-        if workers > 1 and len(jobs) > 1:
-            pool = worker_pool(min(workers, len(jobs)), at_exit=_close_worker_envs)
-            # one episode per task, so the workers share out a scene's episodes (one build each) and no
-            # worker idles at the end; the ordered results fix the written order
-            results = pool.imap(_worker, jobs)
-        else:
-            results = (goal_free_episode(*j, env_cache=_WORKER_ENVS) for j in jobs)
-        for ep in results:
-            bar.update(1)
-            if ep.get("failed"):
-                failed.append({"seed": ep["seed"], "reason": ep["reason"]})
-                continue
-            writer.add_episode(ep["side"], ep["wrist"], ep["states"], None, task=ep["task"], extra=ep["extra"])
-        if pool is not None:
-            pool.close()
-            pool.join()
+        with ExitStack() as stack:
+            if workers > 1 and len(jobs) > 1:
+                pool = stack.enter_context(worker_pool(min(workers, len(jobs)), at_exit=_close_worker_envs))
+                # one episode per task, so the workers share out a scene's episodes (one build each) and
+                # no worker idles at the end; the ordered results fix the written order
+                results = pool.map(_worker, jobs)
+            else:
+                results = (goal_free_episode(*j, env_cache=_WORKER_ENVS) for j in jobs)
+            for ep in results:
+                bar.update(1)
+                if ep.get("failed"):
+                    failed.append({"seed": ep["seed"], "reason": ep["reason"]})
+                    continue
+                writer.add_episode(ep["side"], ep["wrist"], ep["states"], None, task=ep["task"], extra=ep["extra"])
     finally:
-        if pool is not None:
-            pool.terminate()
         bar.close()
         writer.close()
         _close_worker_envs()

@@ -28,7 +28,7 @@ from duetwm.eval import tables
 from duetwm.eval.report import write_report
 from duetwm.eval.tables import run_path
 from duetwm.plan.config import PlanConfig
-from duetwm.workers import worker_pool
+from duetwm.workers import as_finished, worker_pool
 
 BASELINES = ("oracle", "random", "zero")
 PLANNERS = ("cem", "cem-sim") + BASELINES  # cem: a learned world model; cem-sim: the simulator as one
@@ -344,8 +344,8 @@ def evaluate(
     else:
         threads = max(1, (os.cpu_count() or 1) // workers)
         args = [(by_name[j["entry"]], j, out, video, threads, max_steps, stop_on_success, device) for j in todo]
-        with worker_pool(workers) as pool:  # leaving the block (done or an error) stops every worker
-            for _ in pool.imap_unordered(_worker, args):
+        with worker_pool(workers) as pool:
+            for _ in as_finished(pool, _worker, args):
                 bar.update(1)
     bar.close()
     # the table holds every entry evaluated into ``out``: this call's, and earlier calls' over their own

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import os
+from contextlib import ExitStack
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,7 +27,7 @@ import numpy as np
 from duetwm import geometry as G
 from duetwm.core import write_json
 from duetwm.errors import ConfigError
-from duetwm.workers import worker_pool
+from duetwm.workers import as_finished, worker_pool
 
 SCENES = ("reach", "lift", "mixed")
 LAYOUT_CHOICES = ("breakfast", "L1", "L2", "L3", "L4", "L5")
@@ -275,7 +276,6 @@ def collect(cfg: CollectConfig, out: str, progress: bool = True) -> dict:
     jobs = [(cfg.scene, s, cfg.steps, cfg.image_size) for s in seeds]
     written, failed = [], []
     bar = tqdm(total=cfg.episodes, initial=cfg.episodes - len(jobs), desc="collect", unit="ep", disable=not progress)
-    pool = None
     try:
         for s in range(cfg.seed, cfg.seed + cfg.episodes):  # a skipped episode must be the one asked for
             e, kind = extras.get(s), scene_for_seed(cfg.scene, s)["kind"]
@@ -285,25 +285,22 @@ def collect(cfg: CollectConfig, out: str, progress: bool = True) -> dict:
                     f"kind={e.get('kind')!r}; resuming asks for steps={cfg.steps}, kind={kind!r} "
                     f"(use the same settings, another --seed range or a new --out)"
                 )
-        if cfg.workers == 1 or len(jobs) <= 1:
-            results = (generate_episode(*j) for j in jobs)
-        else:
-            pool = worker_pool(min(cfg.workers, len(jobs)), at_exit=close_cached_envs)
-            results = pool.imap_unordered(_worker, jobs)
-        for ep in results:
-            if ep.get("failed"):
-                failed.append({"seed": ep["extra"]["seed"], "reason": ep["reason"]})  # retried by a rerun
+        with ExitStack() as stack:
+            if cfg.workers == 1 or len(jobs) <= 1:
+                results = (generate_episode(*j) for j in jobs)
+            else:
+                pool = stack.enter_context(worker_pool(min(cfg.workers, len(jobs)), at_exit=close_cached_envs))
+                results = as_finished(pool, _worker, jobs)
+            for ep in results:
+                if ep.get("failed"):
+                    failed.append({"seed": ep["extra"]["seed"], "reason": ep["reason"]})  # retried by a rerun
+                    bar.update(1)
+                    continue
+                extra = ep["extra"]
+                idx = writer.add_episode(ep["side"], ep["wrist"], ep["states"], None, task=ep["task"], extra=extra)
+                written.append(dict(extra, episode_index=idx, frames=int(len(ep["states"]))))
                 bar.update(1)
-                continue
-            idx = writer.add_episode(ep["side"], ep["wrist"], ep["states"], None, task=ep["task"], extra=ep["extra"])
-            written.append(dict(ep["extra"], episode_index=idx, frames=int(len(ep["states"]))))
-            bar.update(1)
-        if pool is not None:
-            pool.close()
-            pool.join()
     finally:
-        if pool is not None:  # a worker's error stops the others now (and no Pool.__del__ noise at exit)
-            pool.terminate()
         bar.close()
         writer.close()
         close_cached_envs()
