@@ -12,7 +12,7 @@ import importlib
 import os
 import sys
 
-from duetwm.errors import DuetError
+from duetwm.errors import REQUEUE_EXIT_CODE, DuetError, Preempted
 
 # (module providing add_parser). Order = order in `duet --help`.
 COMMAND_MODULES = (
@@ -54,6 +54,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         rc = args.func(args)
+    except Preempted as e:
+        print(f"duet {args.command}: {e} (exit {REQUEUE_EXIT_CODE}: requeue me)", file=sys.stderr)
+        return REQUEUE_EXIT_CODE
     except DuetError as e:
         print(f"duet {args.command}: error: {e}", file=sys.stderr)
         return 2

@@ -22,6 +22,15 @@ class CheckpointError(DuetError, ValueError):
     """A checkpoint or feature cache is missing, corrupt or does not match the config."""
 
 
+# EX_TEMPFAIL (sysexits.h): a temporary failure, the job asks to be run again.
+REQUEUE_EXIT_CODE = 75
+
+
+class Preempted(DuetError):
+    """A stage stopped on a preemption signal after writing its checkpoint; rerunning the same command
+    resumes it. The CLI exits with :data:`REQUEUE_EXIT_CODE`."""
+
+
 class RenderingError(DuetError):
     """MuJoCo's offscreen rendering cannot start (no EGL / OSMesa driver, or GLFW without a display).
 

@@ -340,6 +340,30 @@ def test_a_trained_entry_is_reused_only_for_the_config_it_was_trained_with(tmp_p
     assert S.config_changes(trained, trained) == []
 
 
+def test_a_preempted_training_stops_the_study_with_the_requeue_code(tmp_path, monkeypatch):
+    # SIGTERM used to end DUET's training cleanly and the study then went on to train, and would have
+    # evaluated, a half-trained model
+    import duetwm.train.trainer as trainer
+    from duetwm.errors import Preempted
+
+    cut = {"preempted": "SIGTERM", "steps": 394, "total_steps": 1000, "checkpoint": "ckpt/step_00000394"}
+    monkeypatch.setattr(trainer, "train", lambda *a, **k: cut)
+    with pytest.raises(Preempted, match=r"SIGTERM at step 394/1000 .*step_00000394.*rerun"):
+        S.train_stage("study-duet", tmp_path / "data", tmp_path / "cache", tmp_path / "train" / "DUET", 1000)
+
+
+def test_duet_study_exits_with_the_requeue_code_when_a_stage_is_preempted(tmp_path, monkeypatch, capsys):
+    from duetwm.cli import main
+    from duetwm.errors import REQUEUE_EXIT_CODE, Preempted
+
+    def preempted(*a, **k):
+        raise Preempted("training runs/x stopped by SIGTERM at step 3/10 (checkpoint c); rerun the same command")
+
+    monkeypatch.setattr(S, "run_study", preempted)
+    assert main(["study", "--preset", "demo", "--out", str(tmp_path)]) == REQUEUE_EXIT_CODE == 75
+    assert "SIGTERM at step 3/10" in capsys.readouterr().err
+
+
 def test_a_collection_refuses_episodes_of_another_length(tmp_path):
     # `--quick` then the full study into one directory used to mix 16-step episodes into 40-step data
     import numpy as np

@@ -32,7 +32,7 @@ import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
-from duetwm.errors import ConfigError
+from duetwm.errors import ConfigError, Preempted
 
 
 @dataclass(frozen=True)
@@ -245,7 +245,8 @@ def train_stage(
     device: str = "cpu",
 ) -> dict:
     """Train (or resume, or skip when its ``summary.json`` has ``steps``) one entry on ``device``; returns its
-    summary."""
+    summary. Raises :class:`Preempted` when a preemption signal stopped the training (its checkpoint is
+    written; the same call resumes it)."""
     from duetwm.config import load_config
     from duetwm.train.checkpoint import latest_checkpoint
     from duetwm.train.trainer import train
@@ -267,6 +268,11 @@ def train_stage(
     s = train(
         cfg, run_dir, cache_dir=cache_dir, resume=latest_checkpoint(run_dir) is not None, device=device, progress=False
     )
+    if s["preempted"]:  # the later stages must not train on or evaluate a half-trained model
+        raise Preempted(
+            f"training {run_dir} stopped by {s['preempted']} at step {s['steps']}/{s['total_steps']} "
+            f"(checkpoint {s['checkpoint']}); rerun the same command to resume it"
+        )
     return {**s, "skipped": False}
 
 

@@ -14,10 +14,10 @@ import threading
 
 import torch
 
+from duetwm.errors import REQUEUE_EXIT_CODE
 from duetwm.train import dist
 
-# EX_TEMPFAIL (sysexits.h): a temporary failure, the job asks to be run again.
-REQUEUE_EXIT_CODE = 75
+__all__ = ["PREEMPT_SIGNALS", "REQUEUE_EXIT_CODE", "Preemption"]
 PREEMPT_SIGNALS = (signal.SIGUSR1, signal.SIGTERM)
 
 
