@@ -14,9 +14,9 @@ import torch
 from _train_helpers import tiny_config
 from safetensors.torch import load_file
 
+from duetwm.errors import REQUEUE_EXIT_CODE
 from duetwm.train import trainer
 from duetwm.train.checkpoint import latest_checkpoint, list_checkpoints
-from duetwm.train.preempt import REQUEUE_EXIT_CODE
 from duetwm.train.trainer import train, truncate_metrics
 
 REPO = Path(__file__).resolve().parents[2]

@@ -172,7 +172,7 @@ class CEMPlanner:
         final, raw = cost(plan.unsqueeze(0))
         plan_cost, plan_raw = float(final[0]), {v: float(c[0]) for v, c in raw.items()}
         if cfg.select != "mean":
-            # Every candidate already has its cost: the final mean, the best sample, and not moving.
+            # Every candidate already has its cost: the final mean, the best sample (`best` only), not moving.
             options = [(plan_cost, plan, plan_raw)]
             if cfg.select == "best":
                 options.append((best_cost, best_actions, best_raw))

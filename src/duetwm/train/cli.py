@@ -95,7 +95,7 @@ def run_train(args) -> int:
         progress=not args.no_progress,
     )
     if s["preempted"]:
-        from duetwm.train.preempt import REQUEUE_EXIT_CODE
+        from duetwm.errors import REQUEUE_EXIT_CODE
 
         if s.get("checkpoint") is not None:  # rank 0
             print(

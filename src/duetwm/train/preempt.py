@@ -4,7 +4,7 @@ Cluster schedulers signal a job before they stop it (SLURM: ``--signal=USR1@300`
 the time limit or on preemption). :class:`Preemption` turns those signals into a request the training
 loop checks once per optimiser step; every rank agrees on it (a sum over ranks), so all ranks leave
 the loop after the same step, rank 0 writes that step's checkpoint atomically, and the process exits
-with :data:`REQUEUE_EXIT_CODE` ("requeue me": ``--resume`` continues exactly from that checkpoint).
+with :data:`duetwm.errors.REQUEUE_EXIT_CODE` ("requeue me": ``--resume`` continues exactly from that checkpoint).
 """
 
 from __future__ import annotations
@@ -14,10 +14,8 @@ import threading
 
 import torch
 
-from duetwm.errors import REQUEUE_EXIT_CODE
 from duetwm.train import dist
 
-__all__ = ["PREEMPT_SIGNALS", "REQUEUE_EXIT_CODE", "Preemption"]
 PREEMPT_SIGNALS = (signal.SIGUSR1, signal.SIGTERM)
 
 
