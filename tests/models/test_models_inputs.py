@@ -1,4 +1,4 @@
-"""Input normalisation of the predictor heads: ``model.action_scale`` and ``model.state_encoding``."""
+"""Inputs of the predictor heads: ``model.action_scale``, ``model.state_encoding``, ``model.condition_patches``."""
 
 import math
 
@@ -64,6 +64,8 @@ def test_input_options_are_validated():
     with pytest.raises(ConfigError, match="model.state_encoding"):
         ModelConfig(state_encoding="quaternion")
     assert ModelConfig(state_encoding="sincos").state_inputs == 10 and ModelConfig().state_inputs == 7
+    with pytest.raises(ConfigError, match="model.condition_patches"):
+        ModelConfig(condition_patches="yes")
 
 
 def test_predictions_live_in_the_targets_normalised_space():
@@ -99,3 +101,39 @@ def test_residual_head_starts_as_copy_and_keeps_the_cache_exact():
     for v in fast:
         torch.testing.assert_close(fast[v], naive[v], rtol=1e-4, atol=1e-5)
         assert (fast[v][:, 0] - z0[v]).abs().mean() > 1e-3  # and it does predict a change once trained
+
+
+def test_condition_patches_gives_the_patches_the_action_without_attention():
+    """With the attention cut off (every block's output projection zeroed), a patch sees only itself:
+    its prediction then depends on the action with ``condition_patches`` and not without it."""
+    z, states, actions = tiny_clip()
+    other = actions + 0.5
+    for on in (True, False):
+        m = tiny_model(condition_patches=on, action_scale=SCALE).eval()
+        with torch.no_grad():
+            for v in m.views:
+                for blk in m.predictors[v].blocks:
+                    blk.attn.proj.weight.zero_()
+                    blk.attn.proj.bias.zero_()
+            a, b = m.forward_clip(z, states, actions), m.forward_clip(z, states, other)
+        gap = max(float((a[v] - b[v]).abs().max()) for v in a)
+        assert (gap > 1e-3) == on, (on, gap)
+
+
+def test_condition_patches_keeps_causality_and_the_cache_exact():
+    """A later frame's action must not reach an earlier prediction through the patch path either."""
+    z, states, actions = tiny_clip()
+    m = tiny_model(condition_patches=True, action_scale=SCALE, residual=True).eval()
+    with torch.no_grad():
+        for v in m.views:
+            torch.nn.init.normal_(m.predictors[v].out.weight, std=0.05)
+    later = actions.clone()
+    later[:, 2:] += 0.5
+    a, b = m.forward_clip(z, states, actions), m.forward_clip(z, states, later)
+    for v in a:
+        torch.testing.assert_close(a[v][:, :2], b[v][:, :2])
+        assert (a[v][:, 2:] - b[v][:, 2:]).abs().max() > 1e-3
+    z0 = {v: z[v][:, 0] for v in m.views}
+    fast, naive = m.rollout(z0, states[:, 0], actions[:, :3]), m.rollout_naive(z0, states[:, 0], actions[:, :3])
+    for v in fast:
+        torch.testing.assert_close(fast[v], naive[v], rtol=1e-4, atol=1e-5)

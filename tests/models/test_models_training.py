@@ -18,7 +18,9 @@ class CopyLastFrame:
     """A stand-in model with known predictions: TF predicts the previous true frame, AR repeats z0."""
 
     views = ("side", "wrist")
-    cfg = types.SimpleNamespace(ar_steps=2)
+
+    def __init__(self, loss_norm="l1"):
+        self.cfg = types.SimpleNamespace(ar_steps=2, loss_norm=loss_norm)
 
     def forward_clip(self, z, states, actions):
         return {v: z[v][:, :-1] for v in self.views}
@@ -43,6 +45,40 @@ def test_loss_equals_hand_computed_value_on_small_tensors():
     assert terms["wrist/tf"].item() == pytest.approx(1.0)
     assert terms["wrist/ar"].item() == pytest.approx(1.0)
     assert total.item() == pytest.approx(5.75)
+    # squared: side TF 1 4 4 1 -> 10/4, AR 1 4 9 9 -> 23/4; wrist TF 16/4, AR 16/4
+    _, sq = prediction_loss(CopyLastFrame("l2"), z, states, actions)
+    assert [sq[k].item() for k in ("side/tf", "side/ar", "wrist/tf", "wrist/ar")] == pytest.approx([2.5, 5.75, 4, 4])
+
+
+class ConstantChange(nn.Module):
+    """Predicts ``z_t + c`` with one ``c`` for every element, to read off the ``c`` each loss prefers."""
+
+    views = ("side",)
+
+    def __init__(self, loss_norm):
+        super().__init__()
+        self.cfg = types.SimpleNamespace(ar_steps=1, loss_norm=loss_norm)
+        self.c = nn.Parameter(torch.zeros(()))
+
+    def forward_clip(self, z, states, actions):
+        return {"side": z["side"][:, :-1] + self.c}
+
+    def rollout_teacher_states(self, z0, states, actions):
+        return {"side": z0["side"][:, None] + self.c}
+
+
+@pytest.mark.parametrize("loss_norm, want", [("l1", 0.0), ("l2", 0.2)])
+def test_l1_is_lowest_at_the_median_change_and_l2_at_the_mean(loss_norm, want):
+    """One element in five moves by 1, the rest stay: L1 is lowest at "no change", L2 at the mean move."""
+    side = torch.zeros(1, 2, 1, 10)
+    side[0, 1, 0, :2] = 1.0
+    model, grid = ConstantChange(loss_norm), torch.linspace(-0.5, 1.0, 151)
+    losses = []
+    for c in grid:
+        with torch.no_grad():
+            model.c.fill_(float(c))
+        losses.append(prediction_loss(model, {"side": side}, torch.zeros(1, 2, 7), torch.zeros(1, 1, 7))[0].item())
+    assert float(grid[int(torch.tensor(losses).argmin())]) == pytest.approx(want, abs=1e-6)
 
 
 def test_model_loss_matches_manual_sum_over_its_own_predictions():
@@ -165,3 +201,8 @@ def test_latents_layer_norm_without_affine_or_identity():
     torch.testing.assert_close(out["side"].var(-1, unbiased=False), torch.ones(2, P), atol=1e-3, rtol=0)
     same = tiny_model("duet", normalize_targets=False).latents(feats)
     assert same["side"] is feats["side"]
+
+
+def test_loss_norm_is_validated():
+    with pytest.raises(DuetError, match="model.loss_norm"):
+        ModelConfig(loss_norm="huber")

@@ -38,6 +38,11 @@ class ModelConfig:
         rope_theta: RoPE base frequency (V-JEPA 2-AC: 10000).
         max_frames: longest clip (frames) the predictor accepts (bounds rollouts: context + horizon).
         ar_steps: K, the autoregressive rollout length of the loss (paper 2).
+        loss_norm: the distance of the loss's terms, per element: ``l1`` (paper eq. 4, V-JEPA 2-AC) or
+            ``l2`` (squared error; ours). L1 is minimised by the median of what may come next, so a
+            head that cannot yet tell which patches an action moves predicts "no change" for them;
+            the squared error is minimised by the mean, which moves with the action as soon as the
+            head knows that a move is likely.
         normalize_targets: layer-normalise encoder features (no affine; inputs and targets) as
             V-JEPA 2 does, so the L1 loss and planning costs are on a per-patch unit scale.
         normalize_predictions: layer-normalise every predicted frame the same way (V-JEPA 2-AC's
@@ -61,6 +66,10 @@ class ModelConfig:
             weights) or ``sincos`` (xyz, sin and cos of roll-pitch-yaw, gripper: 10 inputs). A gripper
             pointing down has roll near +-pi, where the raw Euler angle jumps by 2 pi between nearly equal
             poses; ``sincos`` is continuous there.
+        condition_patches: also add the frame's action and state embeddings to each of its patch tokens
+            (ours, default off as in V-JEPA 2-AC, whose patches see the action only through attention to
+            the action token). A patch then knows the action from its first block on, instead of having to
+            learn to look it up among P + 2 tokens; the tokens themselves are kept.
     """
 
     variant: Literal["duet", "single", "noxattn", "independent"] = "duet"
@@ -76,6 +85,7 @@ class ModelConfig:
     rope_theta: float = 10000.0
     max_frames: int = 64
     ar_steps: int = 2
+    loss_norm: Literal["l1", "l2"] = "l1"
     normalize_targets: bool = True
     normalize_predictions: bool = True
     residual: bool = False
@@ -84,6 +94,7 @@ class ModelConfig:
     state_dim: int = 7
     action_scale: tuple[float, ...] | None = None
     state_encoding: Literal["raw", "sincos"] = "raw"
+    condition_patches: bool = False
 
     def __post_init__(self):
         check(self.variant in VARIANTS, "model.variant", self.variant, f"must be one of {list(VARIANTS)}")
@@ -123,6 +134,7 @@ class ModelConfig:
                 self.xattn_depth,
                 "duet needs at least one cross-view block (use variant 'noxattn' for none)",
             )
+        check(self.loss_norm in ("l1", "l2"), "model.loss_norm", self.loss_norm, "must be 'l1' or 'l2'")
         check(self.rope in ("duet", "vjepa2"), "model.rope", self.rope, "must be 'duet' or 'vjepa2'")
         if self.action_scale is not None:
             check(
@@ -149,6 +161,12 @@ class ModelConfig:
             "model.state_encoding",
             self.state_encoding,
             "must be 'raw' or 'sincos'",
+        )
+        check(
+            isinstance(self.condition_patches, bool),
+            "model.condition_patches",
+            self.condition_patches,
+            "must be true or false",
         )
         if self.state_encoding == "sincos":
             check(

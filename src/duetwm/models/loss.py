@@ -9,7 +9,8 @@ For every view v of the model:
   error against the true frames 2..K+1.
 
 "Mean" is over every element (frames, patches, channels, batch), i.e. eq. 4's ``1/(T-1) sum_t`` and
-``1/K sum_k`` with ``||.||_1`` taken as the per-element mean. The total is the sum over views of
+``1/K sum_k`` with ``||.||_1`` taken as the per-element mean (``model.loss_norm: l2``, an option of ours,
+takes the mean squared error instead). The total is the sum over views of
 ``tf + ar``. The AR steps condition on the clip's recorded states (the true proprioception), as
 V-JEPA 2-AC does; gradients flow through the fed-back predictions.
 """
@@ -48,11 +49,12 @@ def prediction_loss(
     pred_tf = model.forward_clip(z, states, actions)  # {v: [B, T-1, P, D]}
     z0 = {v: z[v][:, 0] for v in model.views}
     pred_ar = model.rollout_teacher_states(z0, states[:, :K], actions[:, :K])  # {v: [B, K, P, D]}
+    dist = torch.abs if model.cfg.loss_norm == "l1" else torch.square
     total = 0.0
     terms = {}
     for v in model.views:
-        tf = (pred_tf[v] - z[v][:, 1:]).abs().mean()
-        ar = (pred_ar[v] - z[v][:, 1 : K + 1]).abs().mean()
+        tf = dist(pred_tf[v] - z[v][:, 1:]).mean()
+        ar = dist(pred_ar[v] - z[v][:, 1 : K + 1]).mean()
         total = total + tf + ar
         terms[f"{v}/tf"] = tf.detach() if detach_terms else tf
         terms[f"{v}/ar"] = ar.detach() if detach_terms else ar

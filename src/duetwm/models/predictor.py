@@ -3,7 +3,8 @@
 Per frame the tokens are ``[action, state, patch_1 .. patch_P]`` (N = P + 2 tokens): the action and
 the state each go through their own linear map to the predictor width, the patch latents through a
 linear map from the encoder width. Pre-norm transformer blocks attend block-causally over frames
-(every token of frame t sees every token of frames <= t); positions are 3-D RoPE on the patches
+(every token of frame t sees every token of frames <= t); with ``condition_patches`` the two
+conditioning embeddings are also added to each patch token of their frame. Positions are 3-D RoPE on the patches
 (time, row, column) and the time part only on the two conditioning tokens. A final norm and a linear
 map back to the encoder width give the predicted next-frame patch latents.
 
@@ -257,6 +258,7 @@ class ActionConditionedPredictor(nn.Module):
         self.mlp_hidden = int(cfg.width * cfg.mlp_ratio)
         self.action_dim, self.state_dim = cfg.action_dim, cfg.state_dim
         self.state_encoding = cfg.state_encoding
+        self.condition_patches = cfg.condition_patches
         scale = torch.tensor(cfg.action_scale if cfg.action_scale is not None else [1.0] * cfg.action_dim)
         self.register_buffer("action_scale", scale, persistent=False)  # [7], from the config
         self.action_embed = nn.Linear(cfg.action_dim, cfg.width)
@@ -335,14 +337,11 @@ class ActionConditionedPredictor(nn.Module):
             patches = self.patch_embed(z[:1]).expand(B, -1, -1, -1)
         else:
             patches = self.patch_embed(z)  # [B, T, P, W]
-        x = torch.cat(
-            [
-                self.action_embed(actions / self.action_scale.to(actions.dtype))[:, :, None],  # [B, T, 1, W]
-                self.state_embed(self._state_inputs(states))[:, :, None],  # [B, T, 1, W]
-                patches,
-            ],
-            dim=2,
-        )  # [B, T, N, W]
+        action_tok = self.action_embed(actions / self.action_scale.to(actions.dtype))[:, :, None]  # [B, T, 1, W]
+        state_tok = self.state_embed(self._state_inputs(states))[:, :, None]  # [B, T, 1, W]
+        if self.condition_patches:
+            patches = patches + action_tok + state_tok  # [B, T, P, W]
+        x = torch.cat([action_tok, state_tok, patches], dim=2)  # [B, T, N, W]
         x = x.reshape(B, T * self.tokens_per_frame, self.width)  # [B, T*N, W]
         cos, sin = self._rope(past, T, x.dtype)
         mask = self._mask(past, T, x.device)
