@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from duetwm import core
-from duetwm.core import atomic_path, file_sha256, pose_errors, write_json, write_text
+from duetwm.core import atomic_path, exclusive_dir, file_sha256, pose_errors, write_json, write_text
 
 SRC = Path(core.__file__).resolve().parent
 CORE = Path(core.__file__).resolve()
@@ -144,3 +144,30 @@ def test_config_modules_and_the_simulator_do_not_import_torch():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_exclusive_dir_admits_one_holder_and_frees_the_directory_when_its_holder_dies(tmp_path):
+    import subprocess
+    import sys
+
+    from duetwm.errors import DuetError
+
+    with exclusive_dir(tmp_path / "d"):
+        with pytest.raises(DuetError, match=f"pid {os.getpid()}"):
+            with exclusive_dir(tmp_path / "d"):
+                pass
+    with exclusive_dir(tmp_path / "d"):  # released on exit
+        pass
+    # a holder killed with SIGKILL runs no cleanup; the kernel drops its lock all the same
+    code = "import sys, time; from duetwm.core import exclusive_dir\nwith exclusive_dir(sys.argv[1]):\n print('held', flush=True); time.sleep(60)"
+    proc = subprocess.Popen([sys.executable, "-c", code, str(tmp_path / "d")], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "held"
+        with pytest.raises(DuetError, match=f"pid {proc.pid}"):
+            with exclusive_dir(tmp_path / "d"):
+                pass
+    finally:
+        proc.kill()
+        proc.wait()
+    with exclusive_dir(tmp_path / "d"):
+        pass

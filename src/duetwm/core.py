@@ -8,7 +8,7 @@ atomic writer).
 - :class:`WorldModel`: what the planner, the MPC loop and the policy server call.
 - :class:`Environment`: what the MPC loop drives (the simulator, or a test double).
 - :func:`atomic_path`, :func:`write_text`, :func:`write_json`: files appear whole or not at all;
-  :func:`file_sha256` names a file by its bytes.
+  :func:`file_sha256` names a file by its bytes; :func:`exclusive_dir`: one writer per directory.
 - :func:`pose_errors`: position error in metres and orientation error in the unit asked for.
 - :data:`HUB_ID`: the form of a Hugging Face Hub repo id, ``user/name`` (models, datasets, encoders).
 """
@@ -16,6 +16,7 @@ atomic writer).
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import hashlib
 import json
 import os
@@ -29,6 +30,7 @@ from typing import TYPE_CHECKING, Any, Literal, Protocol
 import numpy as np
 
 from duetwm import geometry
+from duetwm.errors import DuetError
 
 if TYPE_CHECKING:
     import torch
@@ -132,6 +134,36 @@ def atomic_path(path: str | os.PathLike, *, directory: bool = False) -> Iterator
     except BaseException:
         _remove(tmp)
         raise
+
+
+@contextlib.contextmanager
+def exclusive_dir(path: str | os.PathLike, what: str = "a job") -> Iterator[Path]:
+    """Hold ``path`` (created if missing) for this process only while the block runs.
+
+    Two jobs writing into one directory (two trainings of one run, say) corrupt each other's checkpoints
+    and logs; the second one to start fails here instead, with the first one's pid. The lock is a
+    ``flock`` on ``path/.lock``, which the kernel drops when its holder exits, however it exits.
+    """
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    with open(path / ".lock", "a+") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            fh.seek(0)
+            holder = fh.read().strip() or "unknown"
+            raise DuetError(
+                f"{path} is in use by another process (pid {holder}): {what} is already writing into it; "
+                "wait for it to end, or use another directory"
+            ) from None
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"{os.getpid()}\n")
+        fh.flush()
+        try:
+            yield path
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
 
 
 def write_text(path: str | os.PathLike, text: str) -> None:

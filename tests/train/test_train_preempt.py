@@ -111,3 +111,18 @@ def test_sigusr1_to_a_running_duet_train_exits_requeue_and_resumes_bit_exact(tin
     train(cfg, tmp_path / "full", cache_dir=tiny_cache, device="cpu", progress=False)
     _assert_same_weights(_weights(tmp_path / "full"), _weights(run))
     assert _train_steps((run / "metrics.jsonl").read_text().splitlines()) == list(range(1, 41))
+
+
+def test_a_second_training_into_a_run_directory_in_use_fails_and_writes_nothing(tiny_data, tiny_cache, tmp_path):
+    """Two trainings of one run directory would interleave checkpoints and logs: the second one fails at
+    once, naming the directory, and the first one's files are untouched."""
+    from duetwm.core import exclusive_dir
+    from duetwm.errors import DuetError
+
+    cfg = tiny_config(tiny_data, steps=5, ckpt_every=100, log_every=1, val_every=100)
+    with exclusive_dir(tmp_path / "run", "a test"):
+        with pytest.raises(DuetError, match=r"run is in use by another process \(pid \d+\)"):
+            train(cfg, tmp_path / "run", cache_dir=tiny_cache, device="cpu", progress=False)
+        assert sorted(p.name for p in (tmp_path / "run").iterdir()) == [".lock"]
+    train(cfg, tmp_path / "run", cache_dir=tiny_cache, device="cpu", progress=False)  # free again
+    assert (tmp_path / "run" / "summary.json").is_file()

@@ -31,7 +31,7 @@ from torch import nn
 from torch.utils.data import DataLoader
 from tqdm.auto import tqdm
 
-from duetwm.core import write_json, write_text
+from duetwm.core import exclusive_dir, write_json, write_text
 from duetwm.errors import ConfigError, DuetError
 from duetwm.train import dist
 from duetwm.train.batches import CachedClips, EpochItems, build_clip_datasets, clip_features, collate_clips, val_indices
@@ -317,7 +317,9 @@ def train(
         cfg = apply_sources(cfg, sources)
     env = dist.setup(device)
     try:
-        with Preemption() as preempt:
+        # rank 0 writes the run directory; a second training into it would interleave checkpoints and logs
+        held = exclusive_dir(out_dir, "a training") if env.is_main else contextlib.nullcontext()
+        with held, Preemption() as preempt:
             return _train(
                 cfg,
                 Path(out_dir),
